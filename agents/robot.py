@@ -1,0 +1,80 @@
+"""One robot's decision loop: observe, learn, act, snapshot (paper section 3.4, steps 1-7).
+
+:class:`Robot` knows nothing of how observations arrive: the in-process trainer calls it
+directly, the agent process calls it from the bus.  It turns each observation into a
+tabular state with the world's observation space (a bijective index), feeds the previous
+transition to its learner and picks the next action.
+
+When a robot acts greedily (evaluation, deployment) on a state its Q-table never visited it
+asks its ``fallback`` policy, the seam where the approximator service plugs in.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+from learner.wolf_phc import WoLFPHC
+from world.spaces import MultiDiscrete
+
+Fallback = Callable[[Sequence[int]], int | None]
+
+
+class Robot:
+    """A learning robot: ``observe`` each observation of its episode, get its next action."""
+
+    def __init__(
+        self,
+        agent_id: int,
+        learner: WoLFPHC,
+        space: MultiDiscrete,
+        *,
+        fallback: Fallback | None = None,
+    ) -> None:
+        self.agent_id = agent_id
+        self.learner = learner
+        self.space = space
+        self.fallback = fallback
+        self._prev: tuple[int, int] | None = None  # (state, action) awaiting its outcome
+
+    def observe(
+        self,
+        observation: Sequence[int],
+        reward: float,
+        terminated: bool,
+        truncated: bool,
+    ) -> int | None:
+        """Learn from the step that led to ``observation``; return the next action, or None
+        when the episode is over (``terminated``: delivered, no bootstrap; ``truncated``: time
+        limit, bootstrap from the last state).
+
+        ``reward`` is the reward of the step into ``observation`` (ignored on the first
+        observation of an episode).
+        """
+        state = self.space.index(observation)
+        if self._prev is not None:
+            s, a = self._prev
+            self.learner.update(s, a, reward, state, terminated)
+        if terminated or truncated:
+            self._prev = None
+            self.learner.end_episode()
+            return None
+        action = self.learner.act(state)
+        self._prev = (state, action)
+        return action
+
+    @property
+    def in_episode(self) -> bool:
+        return self._prev is not None
+
+    def greedy_action(self, observation: Sequence[int]) -> int:
+        """The learned action for ``observation`` (eq. 26); the fallback answers states the
+        Q-table never visited, if one is set and it has an answer."""
+        state = self.space.index(observation)
+        if not self.learner.has_state(state) and self.fallback is not None:
+            action = self.fallback(observation)
+            if action is not None:
+                return action
+        return self.learner.greedy_action(state)
+
+    def snapshot(self) -> bytes:
+        return self.learner.to_snapshot()

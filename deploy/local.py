@@ -1,0 +1,128 @@
+"""In-process training: the world and every robot in one Python process.
+
+The same :class:`world.episodes.Lockstep` loop and :class:`agents.robot.Robot` objects that
+the distributed runtime uses, with function calls in place of the bus, so a local run and a
+distributed run of one spec and seed leave byte-identical snapshots.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from agents.robot import Robot
+from deploy.report import convergence, greedy_check
+from deploy.rundir import RunDir
+from deploy.spec import RunSpec
+from learner.wolf_phc import WoLFPHC
+from world.episodes import Lockstep
+
+
+@dataclass
+class LocalRun:
+    report: dict
+    robots: list[Robot]
+
+
+def make_robots(spec: RunSpec, n_actions: int, space) -> list[Robot]:
+    return [
+        Robot(i, WoLFPHC.from_config(n_actions, spec.learner, seed=spec.agent_seed(i)), space)
+        for i in range(spec.world.agents)
+    ]
+
+
+def train_local(spec: RunSpec, run_dir: RunDir | None = None, *, progress: bool = False) -> LocalRun:
+    """Train ``spec`` in this process; write the run directory if one is given."""
+    env = spec.world.build(spec.world_seed())
+    eval_env = spec.world.build(spec.world_seed())
+    robots = make_robots(spec, env.n_actions, env.observation_space)
+    loop = Lockstep(env, spec.run.episodes)
+    every_eval = spec.evaluation.every
+    every_snap = spec.snapshots.every
+    if run_dir is not None:
+        run_dir.write_spec(spec.to_toml())
+        log = run_dir.episodes_writer()
+    bar = _progress(spec) if progress else None
+    records: list[dict] = []
+    steps = 0
+    t0 = time.perf_counter()
+    try:
+        while not loop.finished:
+            views = loop.views()
+            actions = [
+                r.observe(v.observation, v.reward, v.terminated, v.truncated)
+                for r, v in zip(robots, views, strict=True)
+            ]
+            summary = loop.advance(actions)
+            if summary is None:
+                continue
+            steps += summary.steps
+            rec = summary.to_dict()
+            if every_eval and (summary.episode + 1) % every_eval == 0:
+                roll = greedy_check(eval_env, robots)
+                rec["greedy_delivered"] = roll["delivered"]
+                rec["greedy_steps"] = roll["steps"]
+            records.append(rec)
+            if run_dir is not None:
+                log.append(rec)
+                if (summary.episode + 1) % every_snap == 0:
+                    for r in robots:
+                        run_dir.write_snapshot(r.agent_id, r.snapshot(), summary.episode + 1)
+            if bar is not None:
+                _tick(bar, records, steps, time.perf_counter() - t0)
+    finally:
+        if bar is not None:
+            bar.close()
+        if run_dir is not None:
+            log.close()
+    seconds = time.perf_counter() - t0
+    report = build_report(spec, robots, records, steps, seconds, mode="local")
+    if run_dir is not None:
+        for r in robots:
+            run_dir.write_snapshot(r.agent_id, r.snapshot())
+        run_dir.write_json("report.json", report)
+    return LocalRun(report, robots)
+
+
+def build_report(spec: RunSpec, robots: list[Robot], records: list[dict], steps: int,
+                 seconds: float, *, mode: str) -> dict:
+    env = spec.world.build(spec.world_seed())
+    return {
+        "run": spec.run.name,
+        "mode": mode,
+        "seed": spec.run.seed,
+        "episodes": spec.run.episodes,
+        "agents": spec.world.agents,
+        "spec_digest": spec.digest(),
+        "training": {
+            "steps": steps,
+            "seconds": round(seconds, 3),
+            "steps_per_second": round(steps / seconds, 1) if seconds > 0 else None,
+            "deliveries": sum(1 for r in records if r["delivered"]),
+        },
+        "convergence": convergence(records),
+        "greedy": greedy_check(env, robots),
+        "learners": [
+            {"id": r.agent_id, "states": r.learner.n_states, "epsilon": r.learner.epsilon}
+            for r in robots
+        ],
+    }
+
+
+def _progress(spec: RunSpec):
+    from tqdm import tqdm
+
+    return tqdm(total=spec.run.episodes, unit="ep", desc=spec.run.name, dynamic_ncols=True)
+
+
+def _tick(bar, records: list[dict], steps: int, seconds: float) -> None:
+    last = records[-1]
+    recent = records[-20:]
+    bar.update(1)
+    bar.set_postfix(
+        ret=f"{sum(last['returns']):.0f}",
+        steps=last["steps"],
+        success=f"{sum(r['delivered'] for r in recent) / len(recent):.0%}",
+        sps=f"{steps / seconds:,.0f}" if seconds > 0 else "-",
+        refresh=False,
+    )

@@ -1,0 +1,213 @@
+"""Run specs: one TOML file says everything a run is a function of (with its seed).
+
+::
+
+    [run]          name, seed, episodes
+    [world]        kind, layout, agents, max_steps, obstacles, layout_seed   (world.config)
+    [learner]      alpha, gamma, delta_win, delta_lose, epsilon, epsilon_decay, epsilon_min,
+                   trace_lambda                                            (learner.wolf_phc)
+    [snapshots]    every        (publish / write each agent's snapshot every K episodes)
+    [evaluation]   every        (in-process runs: greedy check of the joint policy every N)
+
+Unknown tables or keys are errors, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import tomllib
+import zlib
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from learner.wolf_phc import WoLFPHCConfig
+from world.config import WorldConfig
+
+RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+class SpecError(ValueError):
+    """A spec file that cannot be used, with the reason."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    name: str = "run"
+    seed: int = 0
+    episodes: int = 100
+
+    def __post_init__(self) -> None:
+        check_run_name(self.name)
+        if self.episodes < 1:
+            raise ValueError(f"run.episodes must be >= 1, got {self.episodes}")
+        if not 0 <= self.seed < 2**63:
+            raise ValueError(f"run.seed must be in [0, 2^63), got {self.seed}")
+
+
+@dataclass(frozen=True)
+class SnapshotConfig:
+    every: int = 10
+
+    def __post_init__(self) -> None:
+        if self.every < 1:
+            raise ValueError(f"snapshots.every must be >= 1, got {self.every}")
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    every: int = 1
+
+    def __post_init__(self) -> None:
+        if self.every < 0:
+            raise ValueError(f"evaluation.every must be >= 0 (0 = never), got {self.every}")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    run: RunConfig = field(default_factory=RunConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    learner: WoLFPHCConfig = field(default_factory=WoLFPHCConfig)
+    snapshots: SnapshotConfig = field(default_factory=SnapshotConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+
+    # -- derived --------------------------------------------------------------------------
+    def world_seed(self) -> int:
+        return derive_seed(self.run.seed, "world", 0)
+
+    def agent_seed(self, agent_id: int) -> int:
+        return derive_seed(self.run.seed, "agent", agent_id)
+
+    def to_dict(self) -> dict:
+        return {f.name: _clean(asdict(getattr(self, f.name))) for f in fields(self)}
+
+    def digest(self) -> str:
+        """Content hash of the resolved spec (what world and agents must agree on)."""
+        canon = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canon.encode()).hexdigest()[:16]
+
+    def with_overrides(
+        self, *, seed: int | None = None, episodes: int | None = None, name: str | None = None
+    ) -> RunSpec:
+        run = self.run
+        try:
+            run = replace(
+                run,
+                seed=run.seed if seed is None else seed,
+                episodes=run.episodes if episodes is None else episodes,
+                name=run.name if name is None else name,
+            )
+        except ValueError as exc:
+            raise SpecError(str(exc)) from exc
+        return replace(self, run=run)
+
+    def to_toml(self) -> str:
+        return dumps_toml(self.to_dict())
+
+
+def _clean(d: dict) -> dict:
+    return {k: v for k, v in d.items() if v is not None}
+
+
+def check_run_name(name: str) -> str:
+    if not isinstance(name, str) or not RUN_NAME.match(name):
+        raise ValueError(
+            f"run name {name!r} must be 1-64 characters of letters, digits, '_', '.', '-' "
+            "(it becomes a Zenoh key segment and a directory name)"
+        )
+    return name
+
+
+def derive_seed(seed: int, role: str, index: int) -> int:
+    """A 63-bit seed for one random generator of a run (world, agent i, ...)."""
+    ss = np.random.SeedSequence(entropy=[seed, zlib.crc32(role.encode()), index])
+    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+_SECTIONS = {
+    "run": RunConfig,
+    "world": WorldConfig,
+    "learner": WoLFPHCConfig,
+    "snapshots": SnapshotConfig,
+    "evaluation": EvaluationConfig,
+}
+
+
+def spec_from_dict(data: dict, source: str = "<spec>") -> RunSpec:
+    unknown = set(data) - set(_SECTIONS)
+    if unknown:
+        raise SpecError(f"{source}: unknown table(s) {sorted(unknown)}; known: {list(_SECTIONS)}")
+    parts = {}
+    for name, cls in _SECTIONS.items():
+        table = data.get(name, {})
+        if not isinstance(table, dict):
+            raise SpecError(f"{source}: [{name}] must be a table")
+        known = {f.name: f for f in fields(cls)}
+        bad = set(table) - set(known)
+        if bad:
+            raise SpecError(f"{source}: unknown key(s) {sorted(bad)} in [{name}]; known: {list(known)}")
+        for key, value in table.items():
+            expected = known[key].type
+            if not _type_ok(value, str(expected)):
+                raise SpecError(f"{source}: {name}.{key} = {value!r} should be {expected}")
+        try:
+            parts[name] = cls(**table)
+        except (TypeError, ValueError) as exc:
+            raise SpecError(f"{source}: {exc}") from exc
+    return RunSpec(**parts)
+
+
+def _type_ok(value: object, annotation: str) -> bool:
+    if isinstance(value, bool):
+        return "bool" in annotation
+    if isinstance(value, int):
+        return "int" in annotation or "float" in annotation
+    if isinstance(value, float):
+        return "float" in annotation
+    if isinstance(value, str):
+        return "str" in annotation
+    return False
+
+
+def load_spec(path: str | Path) -> RunSpec:
+    p = Path(path)
+    if not p.is_file():
+        raise SpecError(f"spec file not found: {p}")
+    try:
+        data = tomllib.loads(p.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SpecError(f"{p}: not valid TOML: {exc}") from exc
+    spec = spec_from_dict(data, str(p))
+    return _coerce_floats(spec)
+
+
+def _coerce_floats(spec: RunSpec) -> RunSpec:
+    """TOML writes 1 for 1.0; make float fields floats so digests do not depend on it."""
+    ln = spec.learner
+    return replace(spec, learner=replace(ln, **{k: float(v) for k, v in asdict(ln).items()}))
+
+
+def dumps_toml(data: dict) -> str:
+    """A minimal TOML writer for specs: tables of scalars and lists of scalars."""
+    out = []
+    for table, items in data.items():
+        out.append(f"[{table}]")
+        for k, v in items.items():
+            out.append(f"{k} = {_toml_value(v)}")
+        out.append("")
+    return "\n".join(out)
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")

@@ -1,0 +1,1 @@
+"""Bus to Rerun bridge and report plots.  Reserved for the viewer issue."""

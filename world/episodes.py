@@ -1,0 +1,113 @@
+"""Drive a world through a run of episodes one lockstep tick at a time.
+
+The in-process trainer and the world server share this loop, so a run is the same function
+of (spec, seed) wherever its agents live.  At every tick each agent gets an
+:class:`AgentView` (the joint observation, its own reward for the step into it, and whether
+the episode ended there) and answers with an action, or with None on the tick that ends an
+episode.  Then :meth:`Lockstep.advance` steps the world, or starts the next episode.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+from world.grid import GridTransport
+
+
+class AgentView(NamedTuple):
+    tick: int
+    episode: int
+    step: int
+    observation: tuple[int, ...]
+    reward: float
+    terminated: bool
+    truncated: bool
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated
+
+
+@dataclass(frozen=True)
+class EpisodeSummary:
+    episode: int
+    steps: int
+    returns: tuple[float, ...]
+    delivered: bool
+
+    def to_dict(self) -> dict:
+        return {
+            "episode": self.episode,
+            "steps": self.steps,
+            "returns": list(self.returns),
+            "delivered": self.delivered,
+        }
+
+
+class Lockstep:
+    """A run of ``episodes`` episodes of ``env``, advanced one tick at a time."""
+
+    def __init__(self, env: GridTransport, episodes: int) -> None:
+        if episodes < 1:
+            raise ValueError("a run needs at least one episode")
+        self.env = env
+        self.episodes = episodes
+        self.tick = 0
+        self.episode = 0
+        self.finished = False
+        self._start_episode()
+
+    def _start_episode(self) -> None:
+        self._obs = self.env.reset()
+        self._rewards: tuple[float, ...] = (0.0,) * self.env.n_agents
+        self._returns = [0.0] * self.env.n_agents
+        self._terminated = False
+        self._truncated = False
+
+    @property
+    def done(self) -> bool:
+        """True on the tick that ends an episode (agents answer it with None)."""
+        return self._terminated or self._truncated
+
+    def views(self) -> list[AgentView]:
+        """What each agent observes at the current tick."""
+        if self.finished:
+            raise RuntimeError("the run is finished")
+        return [
+            AgentView(
+                self.tick,
+                self.episode,
+                self.env.steps,
+                self._obs,
+                r,
+                self._terminated,
+                self._truncated,
+            )
+            for r in self._rewards
+        ]
+
+    def advance(self, actions: Sequence[int | None]) -> EpisodeSummary | None:
+        """Apply this tick's actions; returns the episode's summary on its last tick."""
+        if self.finished:
+            raise RuntimeError("the run is finished")
+        self.tick += 1
+        if self.done:
+            summary = EpisodeSummary(
+                self.episode, self.env.steps, tuple(self._returns), self._terminated
+            )
+            if self.episode + 1 < self.episodes:
+                self.episode += 1
+                self._start_episode()
+            else:
+                self.finished = True
+            return summary
+        res = self.env.step(actions)  # type: ignore[arg-type]
+        self._obs = res.observation
+        self._rewards = res.rewards
+        for i, r in enumerate(res.rewards):
+            self._returns[i] += r
+        self._terminated = res.terminated
+        self._truncated = res.truncated
+        return None

@@ -1,0 +1,404 @@
+"""The cooperative transport task on a grid (paper section 4.1, Figure 3).
+
+n robots (default 2) that are never told where the obstacles are must reach a target, grasp
+it together and carry it to the home base (the top row).  Rules, as implemented here:
+
+* Actions (paper order, 0-based): 0 left, 1 right, 2 down, 3 up, 4 stand.  Moves are
+  simultaneous.
+* A free agent's move fails, and the agent stays, if the destination is outside the grid, an
+  obstacle, a cell another agent occupies now, or a cell another agent also tries to enter
+  ("they will stop if the target cell is not empty").
+* Grasping: trying to move into the target's cell from the cell to its left grasps it on
+  that side, g = left (from the right: g = right; with three or more agents also from
+  below, and with four from above).  The agent receives reward 1 and holds on: its later
+  actions do nothing until every agent holds the target.
+* Carrying: once every agent holds, the group (target and holders) moves one cell only if
+  every agent chose the same move and every destination cell is free; otherwise nobody moves.
+* Delivery: when the carried group reaches the home row (for up to three agents that is the
+  target itself entering it), every agent receives reward 10 and the episode terminates.
+  Episodes are truncated after ``max_steps`` steps.
+
+The observation of every agent is the joint state of the paper, s = [x1, y1, g1, x2, y2, g2,
+...] with g in {0 free, 1 left, 2 right, 3 below, 4 above}; the target and the obstacles are
+not part of it.  :attr:`GridTransport.observation_space` indexes it bijectively.
+"""
+
+from __future__ import annotations
+
+import random
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from world.spaces import MultiDiscrete
+
+LEFT, RIGHT, DOWN, UP, STAND = range(5)
+ACTION_NAMES = ("left", "right", "down", "up", "stand")
+N_ACTIONS = 5
+
+FREE, HOLD_LEFT, HOLD_RIGHT, HOLD_BELOW, HOLD_ABOVE = range(5)
+GRASP_NAMES = ("free", "left", "right", "below", "above")
+# The side an agent ends up holding when it moves into the target with a given action.
+_SIDE_OF_ACTION = (HOLD_RIGHT, HOLD_LEFT, HOLD_ABOVE, HOLD_BELOW, FREE)
+
+GRASP_REWARD = 1.0
+DELIVERY_REWARD = 10.0
+MAX_AGENTS = 4
+
+
+def grasp_sides(n_agents: int) -> int:
+    """How many sides of the target can be held: left/right, then below, then above."""
+    return max(2, n_agents)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A grid map: size, home row, target cell, obstacle cells and agent start cells."""
+
+    name: str
+    target: tuple[int, int]
+    obstacles: frozenset[tuple[int, int]]
+    starts: tuple[tuple[int, int], ...]
+    width: int = 8
+    height: int = 7
+    home_row: int = 7
+
+    def __post_init__(self) -> None:
+        w, h = self.width, self.height
+        if not (3 <= w <= 64 and 3 <= h <= 64):
+            raise ValueError(f"layout {self.name!r}: size {w}x{h} outside 3..64")
+        if not 1 <= self.home_row <= h:
+            raise ValueError(f"layout {self.name!r}: home_row {self.home_row} outside 1..{h}")
+        cells = [self.target, *self.obstacles, *self.starts]
+        for x, y in cells:
+            if not (1 <= x <= w and 1 <= y <= h):
+                raise ValueError(f"layout {self.name!r}: cell ({x}, {y}) outside the grid")
+        if self.target in self.obstacles:
+            raise ValueError(f"layout {self.name!r}: the target is on an obstacle")
+        if self.target[1] == self.home_row:
+            raise ValueError(f"layout {self.name!r}: the target starts in the home row")
+        if len(set(self.starts)) != len(self.starts):
+            raise ValueError(f"layout {self.name!r}: two agents start on one cell")
+        for s in self.starts:
+            if s in self.obstacles or s == self.target:
+                raise ValueError(f"layout {self.name!r}: start {s} is not a free cell")
+        if not self.starts:
+            raise ValueError(f"layout {self.name!r}: no start cells")
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "width": self.width,
+            "height": self.height,
+            "home_row": self.home_row,
+            "target": list(self.target),
+            "obstacles": [list(c) for c in sorted(self.obstacles)],
+            "starts": [list(c) for c in self.starts],
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Layout:
+        try:
+            height = int(d.get("height", 7))
+            return cls(
+                name=str(d.get("name", "custom")),
+                width=int(d.get("width", 8)),
+                height=height,
+                home_row=int(d.get("home_row", height)),
+                target=_cell(d["target"]),
+                obstacles=frozenset(_cell(c) for c in d.get("obstacles", [])),
+                starts=tuple(_cell(c) for c in d["starts"]),
+            )
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"malformed layout: {exc!r}") from exc
+
+
+def _cell(c: Sequence[int]) -> tuple[int, int]:
+    if len(c) != 2:
+        raise ValueError(f"a cell is [x, y], got {c!r}")
+    return int(c[0]), int(c[1])
+
+
+def builtin_layouts() -> list[str]:
+    files = resources.files("world") / "layouts"
+    return sorted(p.name.removesuffix(".toml") for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def load_layout(name_or_path: str | Path) -> Layout:
+    """A built-in layout by name (``paper``) or a layout TOML file by path."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise FileNotFoundError(f"layout file not found: {p}")
+        text = p.read_text()
+    else:
+        res = resources.files("world") / "layouts" / f"{name_or_path}.toml"
+        if not res.is_file():
+            raise FileNotFoundError(
+                f"no built-in layout {str(name_or_path)!r}; built-ins: {builtin_layouts()}"
+            )
+        text = res.read_text()
+    try:
+        return Layout.from_dict(tomllib.loads(text))
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"layout {name_or_path}: {exc}") from exc
+
+
+def random_layout(
+    seed: int,
+    *,
+    n_agents: int = 2,
+    n_obstacles: int = 6,
+    width: int = 8,
+    height: int = 7,
+    max_tries: int = 1000,
+) -> Layout:
+    """A seeded random layout whose task the exact solver proves solvable.
+
+    Agents start on distinct bottom-row cells; the target lies strictly between the bottom
+    and home rows, with room for its holders.
+    """
+    from world.solver import optimal_steps  # the solver is built on this module
+
+    if not 1 <= n_agents <= MAX_AGENTS:
+        raise ValueError(f"n_agents must be in 1..{MAX_AGENTS}")
+    rng = random.Random(seed)
+    for _ in range(max_tries):
+        target = (rng.randint(2, width - 1), rng.randint(2, height - 2))
+        starts = tuple((x, 1) for x in rng.sample(range(1, width + 1), n_agents))
+        reserved = {target, *starts}
+        free = [
+            (x, y)
+            for x in range(1, width + 1)
+            for y in range(1, height)
+            if (x, y) not in reserved
+        ]
+        obstacles = frozenset(rng.sample(free, min(n_obstacles, len(free))))
+        layout = Layout(
+            name=f"random-{seed}",
+            target=target,
+            obstacles=obstacles,
+            starts=starts,
+            width=width,
+            height=height,
+            home_row=height,
+        )
+        if optimal_steps(layout, n_agents) is not None:
+            return layout
+    raise RuntimeError(f"no solvable random layout found in {max_tries} tries (seed {seed})")
+
+
+@dataclass(frozen=True)
+class GridState:
+    """Everything that determines the future of an episode (for solvers and tests)."""
+
+    cells: tuple[tuple[int, int], ...]
+    grasps: tuple[int, ...]
+    target: tuple[int, int]
+    steps: int = 0
+
+
+@dataclass(frozen=True)
+class StepResult:
+    observation: tuple[int, ...]
+    rewards: tuple[float, ...]
+    terminated: bool
+    truncated: bool
+    info: dict = field(default_factory=dict)
+
+
+class GridTransport:
+    """The transport task as a plain simultaneous-move environment (no I/O, no randomness).
+
+    ``reset()`` starts an episode from the layout's start cells (or given ones) and returns the
+    joint observation; ``step(actions)`` applies one joint action.
+    """
+
+    n_actions = N_ACTIONS
+    action_names = ACTION_NAMES
+
+    def __init__(self, layout: Layout, n_agents: int = 2, max_steps: int = 500) -> None:
+        if not 1 <= n_agents <= MAX_AGENTS:
+            raise ValueError(f"n_agents must be in 1..{MAX_AGENTS}, got {n_agents}")
+        if len(layout.starts) < n_agents:
+            raise ValueError(
+                f"layout {layout.name!r} has {len(layout.starts)} start cells, need {n_agents}"
+            )
+        if max_steps < 1:
+            raise ValueError("max_steps must be >= 1")
+        self.layout = layout
+        self.n_agents = n_agents
+        self.max_steps = max_steps
+        self.n_sides = grasp_sides(n_agents)
+        w, h = layout.width, layout.height
+        self._stride = stride = w + 2  # cells are p = x + stride * y, with a wall border
+        self._blocked = bytearray(stride * (h + 2))
+        for p in range(len(self._blocked)):
+            x, y = p % stride, p // stride
+            if x < 1 or x > w or y < 1 or y > h or (x, y) in layout.obstacles:
+                self._blocked[p] = 1
+        self._dp = (-1, 1, -stride, stride, 0)
+        self._x = [p % stride for p in range(len(self._blocked))]
+        self._y = [p // stride for p in range(len(self._blocked))]
+        self._home = layout.home_row
+        low, high = [], []
+        for _ in range(n_agents):
+            low += [1, 1, 0]
+            high += [w, h, self.n_sides]
+        self.observation_space = MultiDiscrete(tuple(low), tuple(high))
+        self._pos: list[int] = []
+        self._g: list[int] = []
+        self._target = 0
+        self._carrying = False
+        self._t = 0
+        self._done = True
+
+    # -- episode ---------------------------------------------------------------------------
+    def reset(self, starts: Sequence[tuple[int, int]] | None = None) -> tuple[int, ...]:
+        cells = tuple(starts) if starts is not None else self.layout.starts[: self.n_agents]
+        tx, ty = self.layout.target
+        self.set_state(GridState(cells=cells, grasps=(FREE,) * self.n_agents, target=(tx, ty)))
+        return self.observation()
+
+    def step(self, actions: Sequence[int]) -> StepResult:
+        if self._done:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        n = self.n_agents
+        if len(actions) != n:
+            raise ValueError(f"expected {n} actions, got {len(actions)}")
+        for a in actions:
+            if a.__class__ is not int or not 0 <= a < N_ACTIONS:
+                raise ValueError(f"action {a!r} is not an int in 0..{N_ACTIONS - 1}")
+        rewards, delivered = self._advance(actions)
+        self._t += 1
+        truncated = not delivered and self._t >= self.max_steps
+        self._done = delivered or truncated
+        return StepResult(self.observation(), rewards, delivered, truncated)
+
+    def _advance(self, actions: Sequence[int]) -> tuple[tuple[float, ...], bool]:
+        """Apply the rules to a validated joint action; return (rewards, delivered)."""
+        n = self.n_agents
+        pos, g, blocked, dp = self._pos, self._g, self._blocked, self._dp
+        if self._carrying:
+            a = actions[0]
+            if a == STAND:
+                return (0.0,) * n, False
+            for b in actions:
+                if b != a:
+                    return (0.0,) * n, False
+            d = dp[a]
+            if blocked[self._target + d]:
+                return (0.0,) * n, False
+            for p in pos:
+                if blocked[p + d]:
+                    return (0.0,) * n, False
+            self._target += d
+            for i in range(n):
+                pos[i] += d
+            ys = self._y
+            if ys[self._target] >= self._home or max(ys[p] for p in pos) >= self._home:
+                return (DELIVERY_REWARD,) * n, True
+            return (0.0,) * n, False
+
+        rewards = [0.0] * n
+        dest = [-1] * n
+        target = self._target
+        for i in range(n):
+            a = actions[i]
+            if g[i] or a == STAND:
+                continue
+            q = pos[i] + dp[a]
+            if q == target:
+                side = _SIDE_OF_ACTION[a]
+                if side <= self.n_sides:
+                    g[i] = side
+                    rewards[i] = GRASP_REWARD
+                continue
+            if blocked[q] or q in pos:
+                continue
+            dest[i] = q
+        for i in range(n):
+            q = dest[i]
+            if q < 0:
+                continue
+            clash = False
+            for j in range(n):
+                if j != i and dest[j] == q:
+                    clash = True
+                    dest[j] = -2  # both fail; -2 keeps later clashes with this cell visible
+            if clash:
+                dest[i] = -2
+        for i in range(n):
+            if dest[i] >= 0:
+                pos[i] = dest[i]
+        self._carrying = all(g)
+        return tuple(rewards), False
+
+    # -- views ------------------------------------------------------------------------------
+    def observation(self) -> tuple[int, ...]:
+        xs, ys, g = self._x, self._y, self._g
+        out: list[int] = []
+        for i, p in enumerate(self._pos):
+            out += (xs[p], ys[p], g[i])
+        return tuple(out)
+
+    @property
+    def steps(self) -> int:
+        return self._t
+
+    @property
+    def done(self) -> bool:
+        return self._done
+
+    def state(self) -> GridState:
+        xs, ys = self._x, self._y
+        return GridState(
+            cells=tuple((xs[p], ys[p]) for p in self._pos),
+            grasps=tuple(self._g),
+            target=(xs[self._target], ys[self._target]),
+            steps=self._t,
+        )
+
+    def set_state(self, state: GridState) -> None:
+        if len(state.cells) != self.n_agents or len(state.grasps) != self.n_agents:
+            raise ValueError("state does not match the number of agents")
+        s = self._stride
+        pos = [x + s * y for x, y in state.cells]
+        tx, ty = state.target
+        target = tx + s * ty
+        if len(set(pos)) != len(pos) or target in pos:
+            raise ValueError(f"overlapping cells in {state}")
+        for p in [*pos, target]:
+            if self._blocked[p]:
+                raise ValueError(f"cell ({p % s}, {p // s}) is outside the grid or an obstacle")
+        self._pos = pos
+        self._g = list(state.grasps)
+        self._target = target
+        self._carrying = all(self._g)
+        self._t = state.steps
+        self._done = False
+
+    def render_ansi(self) -> str:
+        """The grid as text, top row first: '#' obstacle, 'T' target, digits agents (a
+        holding agent is shown in brackets on the legend line), '=' free home-row cells."""
+        lay = self.layout
+        where = {(self._x[p], self._y[p]): str(i + 1) for i, p in enumerate(self._pos)}
+        t = (self._x[self._target], self._y[self._target]) if self._pos else lay.target
+        lines = []
+        for y in range(lay.height, 0, -1):
+            row = []
+            for x in range(1, lay.width + 1):
+                if (x, y) in where:
+                    row.append(where[(x, y)])
+                elif (x, y) == t:
+                    row.append("T")
+                elif (x, y) in lay.obstacles:
+                    row.append("#")
+                else:
+                    row.append("=" if y == lay.home_row else ".")
+            lines.append(" ".join(row))
+        holds = ", ".join(f"{i + 1}:{GRASP_NAMES[g]}" for i, g in enumerate(self._g))
+        lines.append(f"step {self._t}  grasp {holds}")
+        return "\n".join(lines) + "\n"
