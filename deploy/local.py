@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+from agents.evaluate import greedy_rollout
 from agents.robot import Robot
 from deploy.report import convergence, greedy_check
 from deploy.rundir import RunDir
@@ -31,7 +32,9 @@ def make_robots(spec: RunSpec, n_actions: int, space) -> list[Robot]:
     ]
 
 
-def train_local(spec: RunSpec, run_dir: RunDir | None = None, *, progress: bool = False) -> LocalRun:
+def train_local(
+    spec: RunSpec, run_dir: RunDir | None = None, *, progress: bool = False
+) -> LocalRun:
     """Train ``spec`` in this process; write the run directory if one is given."""
     env = spec.world.build(spec.world_seed())
     eval_env = spec.world.build(spec.world_seed())
@@ -59,9 +62,9 @@ def train_local(spec: RunSpec, run_dir: RunDir | None = None, *, progress: bool 
             steps += summary.steps
             rec = summary.to_dict()
             if every_eval and (summary.episode + 1) % every_eval == 0:
-                roll = greedy_check(eval_env, robots)
-                rec["greedy_delivered"] = roll["delivered"]
-                rec["greedy_steps"] = roll["steps"]
+                roll = greedy_rollout(eval_env, robots)
+                rec["greedy_delivered"] = roll.delivered
+                rec["greedy_steps"] = roll.steps if roll.delivered else None
             records.append(rec)
             if run_dir is not None:
                 log.append(rec)
@@ -84,8 +87,15 @@ def train_local(spec: RunSpec, run_dir: RunDir | None = None, *, progress: bool 
     return LocalRun(report, robots)
 
 
-def build_report(spec: RunSpec, robots: list[Robot], records: list[dict], steps: int,
-                 seconds: float, *, mode: str) -> dict:
+def build_report(
+    spec: RunSpec,
+    robots: list[Robot],
+    records: list[dict],
+    steps: int,
+    seconds: float,
+    *,
+    mode: str,
+) -> dict:
     env = spec.world.build(spec.world_seed())
     return {
         "run": spec.run.name,

@@ -148,7 +148,9 @@ def spec_from_dict(data: dict, source: str = "<spec>") -> RunSpec:
         known = {f.name: f for f in fields(cls)}
         bad = set(table) - set(known)
         if bad:
-            raise SpecError(f"{source}: unknown key(s) {sorted(bad)} in [{name}]; known: {list(known)}")
+            raise SpecError(
+                f"{source}: unknown key(s) {sorted(bad)} in [{name}]; known: {list(known)}"
+            )
         for key, value in table.items():
             expected = known[key].type
             if not _type_ok(value, str(expected)):

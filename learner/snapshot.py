@@ -115,9 +115,7 @@ def _array(body: dict, key: str, dtype: str, count: int) -> np.ndarray:
         raise SnapshotError(f"snapshot field {key!r} is missing or not bytes")
     item = np.dtype(dtype).itemsize
     if len(buf) != item * count:
-        raise SnapshotError(
-            f"snapshot field {key!r} has {len(buf)} bytes, expected {item * count}"
-        )
+        raise SnapshotError(f"snapshot field {key!r} has {len(buf)} bytes, expected {item * count}")
     return np.frombuffer(buf, dtype=dtype).copy()
 
 
@@ -155,7 +153,9 @@ def unpack_snapshot(data: bytes) -> Snapshot:
     if n_actions < 2 or n < 0 or width < 0:
         raise SnapshotError("snapshot has impossible sizes")
     flat = _array(body, "states", "<i8", n * max(width, 1))
-    states: list = flat.tolist() if width == 0 else [tuple(r) for r in flat.reshape(n, width).tolist()]
+    states: list = (
+        flat.tolist() if width == 0 else [tuple(r) for r in flat.reshape(n, width).tolist()]
+    )
     tables = {
         "q": _array(body, "q", "<f8", n * n_actions).reshape(n, n_actions),
         "pi": _array(body, "pi", "<f8", n * n_actions).reshape(n, n_actions),

@@ -126,9 +126,7 @@ class WoLFPHC:
         self._set_constants()
 
     @classmethod
-    def from_config(
-        cls, n_actions: int, config: WoLFPHCConfig, seed: int | None = None
-    ) -> WoLFPHC:
+    def from_config(cls, n_actions: int, config: WoLFPHCConfig, seed: int | None = None) -> WoLFPHC:
         return cls(n_actions, seed=seed, **asdict(config))
 
     def _set_constants(self) -> None:

@@ -170,10 +170,7 @@ def random_layout(
         starts = tuple((x, 1) for x in rng.sample(range(1, width + 1), n_agents))
         reserved = {target, *starts}
         free = [
-            (x, y)
-            for x in range(1, width + 1)
-            for y in range(1, height)
-            if (x, y) not in reserved
+            (x, y) for x in range(1, width + 1) for y in range(1, height) if (x, y) not in reserved
         ]
         obstacles = frozenset(rng.sample(free, min(n_obstacles, len(free))))
         layout = Layout(

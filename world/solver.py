@@ -91,11 +91,25 @@ def optimal_steps(
     heuristic: bool = True,
     max_expansions: int = 2_000_000,
 ) -> int | None:
-    """Minimum number of joint steps from ``state`` (default: the layout's start) to delivery.
+    """Minimum number of joint steps from ``state`` (default: the layout's start) to delivery,
+    or None if delivery is impossible.  See :func:`optimal_plan`."""
+    plan = optimal_plan(layout, n_agents, state, heuristic=heuristic, max_expansions=max_expansions)
+    return None if plan is None else len(plan)
 
-    Returns None if delivery is impossible. Raises RuntimeError past ``max_expansions``.
-    Only states before the first grasp of the whole group use the target's start cell; a
-    ``state`` with the group already holding may have the target anywhere.
+
+def optimal_plan(
+    layout: Layout,
+    n_agents: int = 2,
+    state: GridState | None = None,
+    *,
+    heuristic: bool = True,
+    max_expansions: int = 2_000_000,
+) -> list[tuple[int, ...]] | None:
+    """A shortest list of joint actions from ``state`` (default: the layout's start) to
+    delivery, or None if delivery is impossible.  RuntimeError past ``max_expansions``.
+
+    A ``state`` whose agents all hold may have the target anywhere; before that the target
+    is on its layout cell.
     """
     env = GridTransport(layout, n_agents, max_steps=1 << 30)
     if state is None:
@@ -129,6 +143,15 @@ def optimal_steps(
     h0 = h(state)
     if h0 >= inf:
         return None
+    parent: dict[tuple, tuple[tuple, tuple[int, ...]] | None] = {key(state): None}
+
+    def plan_to(k: tuple, last: tuple[int, ...]) -> list[tuple[int, ...]]:
+        actions = [last]
+        while parent[k] is not None:
+            k, a = parent[k]
+            actions.append(a)
+        return actions[::-1]
+
     best = {key(state): 0}
     tie = itertools.count()
     heap = [(h0, 0, next(tie), state)]
@@ -144,7 +167,7 @@ def optimal_steps(
             env.set_state(s)
             _, delivered = env._advance(actions)
             if delivered:
-                return cost + 1
+                return plan_to(key(s), tuple(actions))
             nxt = env.state()
             nxt = GridState(nxt.cells, nxt.grasps, nxt.target, 0)
             k = key(nxt)
@@ -153,6 +176,7 @@ def optimal_steps(
                 if hn >= inf:
                     continue
                 best[k] = cost + 1
+                parent[k] = (key(s), tuple(actions))
                 heapq.heappush(heap, (cost + 1 + hn, cost + 1, next(tie), nxt))
     return None
 

@@ -3,7 +3,8 @@
 An observation is a vector of small integers, element ``k`` in ``[low[k], high[k]]``.
 :meth:`MultiDiscrete.index` maps it bijectively to one integer (mixed radix, first element
 most significant), which is the tabular state a Q-table row is keyed by.  For the grid with
-two agents that is the paper's ``|S| = (8*7*3)^2 = 112,896`` (section 4.1).
+two agents that is the paper's ``|S| = (8*7*3)^2`` (section 4.1), which is 28,224 (the
+paper prints 112,896).
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ class MultiDiscrete:
             raise ValueError("low and high must be non-empty and of equal length")
         if any(lo > hi for lo, hi in zip(self.low, self.high, strict=True)):
             raise ValueError(f"empty range in space: low={self.low} high={self.high}")
-        object.__setattr__(self, "_radix", tuple(h - lo + 1 for lo, h in zip(self.low, self.high)))
+        radix = tuple(h - lo + 1 for lo, h in zip(self.low, self.high, strict=True))
+        object.__setattr__(self, "_radix", radix)
 
     @property
     def shape(self) -> int:
@@ -46,7 +48,7 @@ class MultiDiscrete:
     def contains(self, obs: Sequence[int]) -> bool:
         if len(obs) != len(self.low):
             return False
-        for o, lo, hi in zip(obs, self.low, self.high):
+        for o, lo, hi in zip(obs, self.low, self.high, strict=True):
             if type(o) is not int or not lo <= o <= hi:
                 return False
         return True
@@ -66,7 +68,7 @@ class MultiDiscrete:
         if not 0 <= index < self.size:
             raise ValueError(f"state index {index} outside [0, {self.size})")
         out = []
-        for lo, r in zip(reversed(self.low), reversed(self.nvec)):
+        for lo, r in zip(reversed(self.low), reversed(self.nvec), strict=True):
             index, d = divmod(index, r)
             out.append(lo + d)
         return tuple(reversed(out))
