@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 import time
 from importlib import resources
@@ -94,6 +95,61 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_up(args: argparse.Namespace) -> int:
+    from deploy.launcher import up_from_args
+
+    return up_from_args(args)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from bus.session import config_from_args
+    from deploy.nodes import run_router
+
+    if not args.listen:
+        args.listen = ["tcp/0.0.0.0:7447"]
+    run_router(config_from_args(args), args.run)
+    return 0
+
+
+def cmd_world(args: argparse.Namespace) -> int:
+    from bus.session import config_from_args
+    from deploy.nodes import run_world
+
+    spec = spec_from_args(args, dated=False)
+    run_world(
+        spec,
+        config_from_args(args),
+        args.runs_dir,
+        resend_after=args.resend_after,
+        join_timeout=args.join_timeout,
+        agent_timeout=args.agent_timeout,
+    )
+    return 0
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from bus.session import config_from_args
+    from deploy.nodes import run_agent
+
+    if args.spec is None:
+        if args.run is None:
+            raise SpecError("give --run NAME (the world's run) or --spec")
+        spec, run = None, args.run
+    else:
+        spec = spec_from_args(args, dated=False)
+        run = spec.run.name
+    run_agent(
+        args.id,
+        run,
+        spec,
+        config_from_args(args),
+        args.runs_dir,
+        info_timeout=args.join_timeout,
+        world_timeout=args.world_timeout,
+    )
+    return 0
+
+
 def cmd_layout(args: argparse.Namespace) -> int:
     from world.grid import GridTransport, builtin_layouts, load_layout
     from world.solver import optimal_steps
@@ -133,7 +189,106 @@ def build_parser() -> argparse.ArgumentParser:
     _add_spec_args(p, dated=True)
     p.add_argument("--local", action="store_true", help="train in this process, no Zenoh")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--listen", action="append", help="without --local: the router's endpoint (see `up`)"
+    )
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "up",
+        help="run a spec distributed over Zenoh on this machine",
+        description="Start a Zenoh router, the world and one process per agent on this "
+        "machine, stream their logs, show progress, and stop everything at the end. "
+        "Snapshots are byte-identical to `wolfpack train --local` with the same spec and seed.",
+    )
+    _add_spec_args(p, dated=True)
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="the router's listen endpoint (default tcp/127.0.0.1:7447)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--child-log-level",
+        default="INFO",
+        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+        help="logging level of the child processes",
+    )
+    p.set_defaults(func=cmd_up)
+
+    from bus.session import add_session_args
+
+    p = sub.add_parser(
+        "router",
+        help="run a Zenoh router (one per site)",
+        description="A Zenoh router in this process (zenoh-python in router mode). World, "
+        "agents and viewers connect to it. Stops on Ctrl-C or SIGTERM.",
+    )
+    p.add_argument("--run", metavar="NAME", help="also announce alive/router/0 for this run")
+    add_session_args(p, default_mode="router")
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser(
+        "world",
+        help="run the world simulator of a run",
+        description="Serve the world of a spec: wait until every agent is alive, run the "
+        "lockstep ticks, end after the spec's episodes. Writes episodes.jsonl and "
+        "world-0.stats.json into runs/<NAME>/.",
+    )
+    _add_spec_args(p, dated=False)
+    add_session_args(p)
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=120.0,
+        help="seconds to wait for every agent to join (default 120)",
+    )
+    p.add_argument(
+        "--agent-timeout",
+        type=float,
+        default=30.0,
+        help="seconds an agent may be gone mid-run before the run fails (default 30)",
+    )
+    p.add_argument(
+        "--resend-after",
+        type=float,
+        default=0.25,
+        help="seconds before an unanswered observation is sent again (default 0.25)",
+    )
+    p.set_defaults(func=cmd_world)
+
+    p = sub.add_parser(
+        "agent",
+        help="run one robot of a run",
+        description="One robot: joins the run through world/info, learns with WoLF-PHC, "
+        "writes its snapshots to runs/<NAME>/agent-<ID>/. Without --spec it takes the "
+        "world's spec (then --run is required).",
+    )
+    p.add_argument("--id", type=int, required=True, help="agent id, 0..agents-1")
+    p.add_argument(
+        "--spec", default=None, help="run spec (TOML path or built-in name); must match the world's"
+    )
+    p.add_argument("--seed", type=int, help="override the spec's run.seed")
+    p.add_argument("--episodes", type=int, help="override the spec's run.episodes")
+    p.add_argument("--run", metavar="NAME", help="run name (default: the spec's name)")
+    p.add_argument(
+        "--runs-dir", default="runs", type=Path, help="where run directories go (default ./runs)"
+    )
+    add_session_args(p)
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=120.0,
+        help="seconds to wait for the world to answer (default 120)",
+    )
+    p.add_argument(
+        "--world-timeout",
+        type=float,
+        default=30.0,
+        help="seconds the world may be gone mid-run before giving up (default 30)",
+    )
+    p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser(
         "layout",
@@ -156,14 +311,29 @@ def main(argv: list[str] | None = None) -> int:
         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
         datefmt="%H:%M:%S",
     )
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         return args.func(args)
     except (SpecError, FileNotFoundError, ValueError) as exc:
         print(f"wolfpack: error: {exc}", file=sys.stderr)
         return 2
+    except (RuntimeError, ConnectionError, TimeoutError) as exc:
+        log.error("%s", exc)
+        print(f"wolfpack: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("wolfpack: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        return 143
+
+
+class Terminated(BaseException):
+    """SIGTERM: unwind (closing Zenoh sessions on the way) and exit 143."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated()
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from deploy.rundir import RunDir
 from deploy.spec import RunSpec
 from learner.wolf_phc import WoLFPHC
 from world.episodes import Lockstep
+from world.spaces import MultiDiscrete
 
 
 @dataclass
@@ -25,11 +26,15 @@ class LocalRun:
     robots: list[Robot]
 
 
-def make_robots(spec: RunSpec, n_actions: int, space) -> list[Robot]:
-    return [
-        Robot(i, WoLFPHC.from_config(n_actions, spec.learner, seed=spec.agent_seed(i)), space)
-        for i in range(spec.world.agents)
-    ]
+def make_robot(spec: RunSpec, agent_id: int, n_actions: int, space: MultiDiscrete) -> Robot:
+    """Robot ``agent_id`` of a run, its learner seeded from the run seed: the one place robots
+    are built, in-process and in agent processes alike."""
+    learner = WoLFPHC.from_config(n_actions, spec.learner, seed=spec.agent_seed(agent_id))
+    return Robot(agent_id, learner, space)
+
+
+def make_robots(spec: RunSpec, n_actions: int, space: MultiDiscrete) -> list[Robot]:
+    return [make_robot(spec, i, n_actions, space) for i in range(spec.world.agents)]
 
 
 def train_local(

@@ -1,0 +1,296 @@
+"""Message schemas of the wire contract: versioned msgpack maps, validated on decode.
+
+Every message is a msgpack map with ``"v"`` (schema version, :data:`SCHEMA_VERSION`) and
+``"kind"`` (the message type) beside its fields.  Decoding checks, in order: payload size,
+msgpack, map, version, kind, then every field's type and range.  Any failure raises
+:class:`MessageError`, whose ``reason`` says which check failed (for drop counters).
+Unknown extra fields are ignored, so a minor addition does not need a new version.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any, ClassVar
+
+import msgpack
+
+SCHEMA_VERSION = 1
+_I63 = 2**63
+_I31 = 2**31
+MAX_VECTOR = 4096
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message; ``reason`` is one of oversized, malformed,
+    version, kind, field, range."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+# -- field validators: return the normalised value or raise MessageError("field"|"range") ----
+def _uint(name: str, v: Any) -> int:
+    if v.__class__ is not int:
+        raise MessageError("field", f"{name} must be an int, got {type(v).__name__}")
+    if not 0 <= v < _I63:
+        raise MessageError("range", f"{name} = {v} outside [0, 2^63)")
+    return v
+
+
+def _number(name: str, v: Any) -> float:
+    if v.__class__ is float or v.__class__ is int:
+        f = float(v)
+        if math.isfinite(f):
+            return f
+        raise MessageError("range", f"{name} must be finite, got {v}")
+    raise MessageError("field", f"{name} must be a number, got {type(v).__name__}")
+
+
+def _bool(name: str, v: Any) -> bool:
+    if v.__class__ is not bool:
+        raise MessageError("field", f"{name} must be a bool, got {type(v).__name__}")
+    return v
+
+
+def _str(name: str, v: Any) -> str:
+    if not isinstance(v, str):
+        raise MessageError("field", f"{name} must be a string, got {type(v).__name__}")
+    return v
+
+
+def _bytes(name: str, v: Any) -> bytes:
+    if not isinstance(v, bytes):
+        raise MessageError("field", f"{name} must be bytes, got {type(v).__name__}")
+    return v
+
+
+def _map(name: str, v: Any) -> dict:
+    if not isinstance(v, dict):
+        raise MessageError("field", f"{name} must be a map, got {type(v).__name__}")
+    return v
+
+
+def _ints(name: str, v: Any) -> tuple[int, ...]:
+    if not isinstance(v, list | tuple) or len(v) > MAX_VECTOR:
+        raise MessageError("field", f"{name} must be a list of at most {MAX_VECTOR} ints")
+    for x in v:
+        if x.__class__ is not int:
+            raise MessageError("field", f"{name} must hold ints, got {type(x).__name__}")
+        if not -_I31 <= x < _I31:
+            raise MessageError("range", f"{name} element {x} outside 32-bit range")
+    return tuple(v)
+
+
+def _numbers(name: str, v: Any) -> tuple[float, ...]:
+    if not isinstance(v, list | tuple) or len(v) > MAX_VECTOR:
+        raise MessageError("field", f"{name} must be a list of at most {MAX_VECTOR} numbers")
+    return tuple(_number(name, x) for x in v)
+
+
+def _optional_action(name: str, v: Any) -> int | None:
+    if v is None:
+        return None
+    if v.__class__ is not int:
+        raise MessageError("field", f"{name} must be an int or nil, got {type(v).__name__}")
+    if not 0 <= v < 65536:
+        raise MessageError("range", f"{name} = {v} outside [0, 65536)")
+    return v
+
+
+def _f(validator, doc: str = ""):
+    return field(metadata={"check": validator, "doc": doc})
+
+
+# -- the messages ------------------------------------------------------------------------------
+_SCHEMAS: dict[type, tuple[tuple[str, Any], ...]] = {}
+
+
+def _schema(cls: type) -> tuple[tuple[str, Any], ...]:
+    """(field name, validator) pairs of a message class, computed once."""
+    s = _SCHEMAS.get(cls)
+    if s is None:
+        s = _SCHEMAS[cls] = tuple((f.name, f.metadata["check"]) for f in fields(cls))
+    return s
+
+
+class Message:
+    """Base of every message: encode to / decode from msgpack bytes."""
+
+    kind: ClassVar[str]
+    max_bytes: ClassVar[int]
+
+    def encode(self) -> bytes:
+        body = {"v": SCHEMA_VERSION, "kind": self.kind}
+        for name, _ in _schema(type(self)):
+            v = getattr(self, name)
+            body[name] = list(v) if isinstance(v, tuple) else v
+        data = msgpack.packb(body, use_bin_type=True)
+        if len(data) > self.max_bytes:
+            raise MessageError(
+                "oversized", f"{self.kind} message of {len(data)} bytes > {self.max_bytes}"
+            )
+        return data
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview):
+        if len(payload) > cls.max_bytes:
+            raise MessageError(
+                "oversized", f"{cls.kind} payload of {len(payload)} bytes > {cls.max_bytes}"
+            )
+        try:
+            body = msgpack.unpackb(
+                payload,
+                raw=False,
+                strict_map_key=True,
+                max_str_len=cls.max_bytes,
+                max_bin_len=cls.max_bytes,
+                max_array_len=MAX_VECTOR,
+                max_map_len=1024,
+            )
+        except Exception as exc:  # msgpack raises many ValueError subclasses and more
+            raise MessageError("malformed", f"{cls.kind}: not msgpack ({exc})") from None
+        if not isinstance(body, dict):
+            raise MessageError(
+                "malformed", f"{cls.kind}: expected a map, got {type(body).__name__}"
+            )
+        v = body.get("v")
+        if v != SCHEMA_VERSION:
+            raise MessageError(
+                "version", f"{cls.kind}: schema version {v!r}, this build speaks {SCHEMA_VERSION}"
+            )
+        if body.get("kind") != cls.kind:
+            raise MessageError("kind", f"expected a {cls.kind} message, got {body.get('kind')!r}")
+        values = []
+        for name, check in _schema(cls):
+            if name not in body:
+                raise MessageError("field", f"{cls.kind}: missing field {name!r}")
+            values.append(check(name, body[name]))
+        return cls(*values)
+
+
+@dataclass(frozen=True)
+class Obs(Message):
+    """world -> one agent, each tick: what it observes and the outcome of its last action."""
+
+    kind: ClassVar[str] = "obs"
+    max_bytes: ClassVar[int] = 16 * 1024
+    tick: int = _f(_uint, "lockstep tick of the run, from 0, +1 per tick")
+    episode: int = _f(_uint, "episode number, from 0")
+    step: int = _f(_uint, "step within the episode, from 0")
+    observation: tuple[int, ...] = _f(_ints, "the observation vector (world/info gives bounds)")
+    reward: float = _f(_number, "this agent's reward for the step into this observation")
+    terminated: bool = _f(_bool, "the episode ended here by reaching the goal")
+    truncated: bool = _f(_bool, "the episode ended here by its step limit")
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated
+
+
+@dataclass(frozen=True)
+class Act(Message):
+    """agent -> world: the agent's answer to the observation of ``tick``."""
+
+    kind: ClassVar[str] = "act"
+    max_bytes: ClassVar[int] = 1024
+    tick: int = _f(_uint, "the tick of the observation this answers")
+    action: int | None = _f(_optional_action, "action index; nil acknowledges an episode end")
+
+    @classmethod
+    def decode_for(cls, payload: bytes, n_actions: int) -> Act:
+        """Decode and check the action against the world's action space."""
+        msg = cls.decode(payload)
+        if msg.action is not None and msg.action >= n_actions:
+            raise MessageError("range", f"action {msg.action} outside 0..{n_actions - 1}")
+        return msg
+
+
+@dataclass(frozen=True)
+class WorldState(Message):
+    """world -> viewers, each tick (never blocks the tick)."""
+
+    kind: ClassVar[str] = "state"
+    max_bytes: ClassVar[int] = 64 * 1024
+    tick: int = _f(_uint)
+    episode: int = _f(_uint)
+    step: int = _f(_uint)
+    observation: tuple[int, ...] = _f(_ints, "the joint observation")
+    target: tuple[int, ...] = _f(_ints, "target cell [x, y]")
+    rewards: tuple[float, ...] = _f(_numbers, "per-agent reward of the step into this state")
+    terminated: bool = _f(_bool)
+    truncated: bool = _f(_bool)
+
+
+@dataclass(frozen=True)
+class EpisodeEnd(Message):
+    """world -> anyone: the summary of a finished episode; ``final`` on the run's last."""
+
+    kind: ClassVar[str] = "episode"
+    max_bytes: ClassVar[int] = 16 * 1024
+    episode: int = _f(_uint)
+    steps: int = _f(_uint)
+    returns: tuple[float, ...] = _f(_numbers, "per-agent return")
+    delivered: bool = _f(_bool)
+    tick: int = _f(_uint, "the tick that ended the episode")
+    final: bool = _f(_bool, "the last episode of the run")
+
+
+@dataclass(frozen=True)
+class SnapshotMsg(Message):
+    """agent -> anyone: a learner snapshot (learner.snapshot format) of one agent."""
+
+    kind: ClassVar[str] = "snapshot"
+    max_bytes: ClassVar[int] = 256 * 1024 * 1024
+    agent: int = _f(_uint)
+    episode: int = _f(_uint, "episodes the learner had finished when the snapshot was taken")
+    snapshot_version: int = _f(_uint, "1 for the agent's first snapshot of the run, +1 each")
+    data: bytes = _f(_bytes, "learner snapshot bytes (learner/snapshot.py format)")
+
+
+def _space(name: str, v: Any) -> dict:
+    d = _map(name, v)
+    low = _ints(f"{name}.low", d.get("low"))
+    high = _ints(f"{name}.high", d.get("high"))
+    if len(low) != len(high) or not low or any(lo > hi for lo, hi in zip(low, high, strict=True)):
+        raise MessageError("range", f"{name}: low and high must be equal-length, low <= high")
+    return {"low": list(low), "high": list(high)}
+
+
+def _action_space(name: str, v: Any) -> dict:
+    d = _map(name, v)
+    n = _uint(f"{name}.n", d.get("n"))
+    if not 2 <= n < 65536:
+        raise MessageError("range", f"{name}.n = {n} outside [2, 65536)")
+    names = d.get("names", [])
+    if not isinstance(names, list) or not all(isinstance(s, str) for s in names):
+        raise MessageError("field", f"{name}.names must be a list of strings")
+    return {"n": n, "names": names}
+
+
+def _agent_ids(name: str, v: Any) -> tuple[int, ...]:
+    ids = _ints(name, v)
+    if not ids or any(i < 0 for i in ids) or len(set(ids)) != len(ids):
+        raise MessageError("range", f"{name} must be distinct non-negative ids")
+    return ids
+
+
+@dataclass(frozen=True)
+class WorldInfo(Message):
+    """Reply of the ``world/info`` queryable: what an agent needs to join the run."""
+
+    kind: ClassVar[str] = "info"
+    max_bytes: ClassVar[int] = 1024 * 1024
+    run: str = _f(_str)
+    world: str = _f(_str, "world kind, e.g. grid")
+    spec: dict = _f(_map, "the resolved run spec (TOML tables as maps)")
+    spec_digest: str = _f(_str, "content hash of the resolved spec")
+    agents: tuple[int, ...] = _f(_agent_ids, "ids of the agents the world waits for")
+    observation_space: dict = _f(_space, "{low: [...], high: [...]}, inclusive bounds")
+    action_space: dict = _f(_action_space, "{n: int, names: [...]}")
+    episodes: int = _f(_uint, "episodes in the run")
+    max_steps: int = _f(_uint, "step limit of an episode")
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (Obs, Act, WorldState, EpisodeEnd, SnapshotMsg, WorldInfo)

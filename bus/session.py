@@ -1,0 +1,130 @@
+"""Zenoh sessions: configuration from a JSON5 file and/or flags, always closed after use.
+
+Multicast scouting is off unless asked for (``--multicast``): processes find each other
+through the endpoints they are given, typically one router per site.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+import zenoh
+
+log = logging.getLogger("wolfpack.bus")
+
+MODES = ("peer", "client", "router")
+
+
+def make_config(
+    config_file: str | Path | None = None,
+    *,
+    mode: str | None = None,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    multicast: bool = False,
+) -> zenoh.Config:
+    """A zenoh.Config: the file's settings (if any), then the flags on top."""
+    if config_file is not None:
+        p = Path(config_file)
+        if not p.is_file():
+            raise FileNotFoundError(f"Zenoh config file not found: {p}")
+        try:
+            conf = zenoh.Config.from_file(str(p))
+        except Exception as exc:  # zenoh raises its own error type for bad JSON5
+            raise ValueError(f"Zenoh config {p}: {exc}") from exc
+    else:
+        conf = zenoh.Config()
+    if mode is not None:
+        if mode not in MODES:
+            raise ValueError(f"Zenoh mode {mode!r} is not one of {MODES}")
+        conf.insert_json5("mode", json.dumps(mode))
+    if config_file is None or multicast:
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return conf
+
+
+def add_session_args(p: argparse.ArgumentParser, *, default_mode: str = "peer") -> None:
+    g = p.add_argument_group("Zenoh session")
+    g.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
+    g.add_argument(
+        "--mode",
+        choices=MODES,
+        default=None,
+        help=f"Zenoh mode (default {default_mode}, or the config file's)",
+    )
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
+    )
+    g.add_argument("--multicast", action="store_true", help="enable multicast scouting")
+    p.set_defaults(default_mode=default_mode)
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    mode = args.mode
+    if mode is None and args.zenoh_config is None:
+        mode = args.default_mode
+    return make_config(
+        args.zenoh_config,
+        mode=mode,
+        connect=args.connect,
+        listen=args.listen,
+        multicast=args.multicast,
+    )
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """``with open_session(conf) as session:`` (zenoh sessions are context managers)."""
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:
+        raise ConnectionError(f"could not open a Zenoh session: {exc}") from exc
+
+
+def payload_bytes(sample_or_query) -> bytes:
+    """The payload of a sample or query as bytes (b"" if there is none)."""
+    p = sample_or_query.payload
+    return b"" if p is None else p.to_bytes()
+
+
+def query_one(session: zenoh.Session, key: str, decode, *, timeout: float, retry: float = 0.2):
+    """Query ``key`` until a reply decodes with ``decode`` or ``timeout`` seconds pass.
+
+    Returns the decoded message, or raises TimeoutError naming the key and the last problem.
+    """
+    import time
+
+    deadline = time.monotonic() + timeout
+    last = "no reply"
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError(f"no valid reply on {key} within {timeout}s ({last})")
+        for reply in session.get(key, timeout=min(1.0, max(left, 0.05))):
+            if reply.ok is None:
+                last = f"error reply: {payload_bytes(reply.err)!r}"
+                continue
+            try:
+                return decode(payload_bytes(reply.ok))
+            except ValueError as exc:
+                last = str(exc)
+                log.warning("ignoring a bad reply on %s: %s", key, exc)
+        time.sleep(retry)

@@ -1,0 +1,288 @@
+"""``wolfpack up``: a whole distributed run on this machine.
+
+Starts a router, the world and one process per agent as children, streams their logs with
+a ``[name]`` prefix, shows training progress from the bus (``world/episode``), stops
+everything on completion or Ctrl-C, and exits non-zero naming the child that failed.  The
+children are the same commands a user would start by hand on several machines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from agents.robot import Robot
+from bus.keys import Keys
+from bus.messages import EpisodeEnd, MessageError
+from bus.session import make_config, open_session, payload_bytes
+from deploy.local import build_report
+from deploy.report import format_report
+from deploy.rundir import RunDir
+from deploy.spec import RunSpec
+from learner.wolf_phc import WoLFPHC
+
+log = logging.getLogger("wolfpack.up")
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+class ChildFailed(RuntimeError):
+    pass
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    proc: subprocess.Popen | None = None
+    tail: deque = field(default_factory=lambda: deque(maxlen=30))
+    reader: threading.Thread | None = None
+
+
+def _connect_endpoint(listen: str) -> str:
+    """Where local children connect for a router listening on ``listen``."""
+    proto, _, addr = listen.partition("/")
+    host, _, port = addr.rpartition(":")
+    if host in ("0.0.0.0", "[::]", ""):
+        host = "127.0.0.1"
+    return f"{proto}/{host}:{port}"
+
+
+def _wait_for_port(endpoint: str, timeout: float, child: Child) -> None:
+    _, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if child.proc is not None and child.proc.poll() is not None:
+            raise ChildFailed(f"{child.name} exited with code {child.proc.returncode}")
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.1)
+    raise ChildFailed(f"{child.name} is not listening on {endpoint} after {timeout}s")
+
+
+class Supervisor:
+    """Child processes with prefixed log streaming and clean shutdown."""
+
+    def __init__(self, write=print) -> None:
+        self.children: list[Child] = []
+        self._write = write
+        self._lock = threading.Lock()
+
+    def start(self, name: str, argv: list[str]) -> Child:
+        child = Child(name, argv)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        child.proc = subprocess.Popen(
+            argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            bufsize=1,
+            env=env,
+        )
+        child.reader = threading.Thread(target=self._pump, args=(child,), daemon=True)
+        child.reader.start()
+        self.children.append(child)
+        return child
+
+    def _pump(self, child: Child) -> None:
+        assert child.proc is not None and child.proc.stdout is not None
+        for line in child.proc.stdout:
+            line = line.rstrip("\n")
+            child.tail.append(line)
+            with self._lock:
+                self._write(f"[{child.name}] {line}")
+
+    def failed(self, names: set[str] | None = None) -> Child | None:
+        for c in self.children:
+            if names is not None and c.name not in names:
+                continue
+            rc = c.proc.poll() if c.proc else None
+            if rc is not None and rc != 0:
+                return c
+        return None
+
+    def all_exited(self, names: set[str]) -> bool:
+        return all(c.proc.poll() is not None for c in self.children if c.name in names)
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """SIGTERM every live child, SIGKILL what is still alive after ``timeout``."""
+        live = [c for c in self.children if c.proc and c.proc.poll() is None]
+        for c in live:
+            c.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout
+        for c in live:
+            try:
+                c.proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self._write(f"[{c.name}] did not stop in {timeout}s; killing it")
+                c.proc.kill()
+                c.proc.wait()
+        for c in self.children:
+            if c.reader is not None:
+                c.reader.join(timeout=2.0)
+
+
+def child_argv(role: str, *args: str, log_level: str) -> list[str]:
+    return [sys.executable, "-m", "deploy.cli", "--log-level", log_level, role, *args]
+
+
+def up(
+    spec: RunSpec,
+    runs_dir: Path,
+    *,
+    listen: str = DEFAULT_LISTEN,
+    progress: bool = True,
+    log_level: str = "INFO",
+) -> dict:
+    """Run ``spec`` distributed on this machine; returns the report (also written)."""
+    run = spec.run.name
+    run_dir = RunDir(runs_dir / run)
+    run_dir.write_spec(spec.to_toml())
+    spec_file = str(run_dir.path / "spec.toml")
+    connect = _connect_endpoint(listen)
+    common = ["--run", run, "--runs-dir", str(runs_dir), "--connect", connect]
+
+    bar = _progress_bar(spec) if progress else None
+    write = bar.write if bar is not None else print
+    sup = Supervisor(write)
+    t0 = time.perf_counter()
+    try:
+        router = sup.start(
+            "router", child_argv("router", "--listen", listen, "--run", run, log_level=log_level)
+        )
+        _wait_for_port(connect, 15.0, router)
+        sup.start("world", child_argv("world", "--spec", spec_file, *common, log_level=log_level))
+        for i in range(spec.world.agents):
+            sup.start(
+                f"agent-{i}",
+                child_argv("agent", "--id", str(i), "--spec", spec_file, *common,
+                           log_level=log_level),
+            )  # fmt: skip
+        workers = {"world"} | {f"agent-{i}" for i in range(spec.world.agents)}
+        with _Progress(connect, Keys(run), bar):
+            while not sup.all_exited(workers):
+                bad = sup.failed()
+                if bad is not None:
+                    raise ChildFailed(
+                        f"{bad.name} exited with code {bad.proc.returncode}; its last lines:\n"
+                        + "\n".join(f"  {line}" for line in bad.tail)
+                    )
+                time.sleep(0.1)
+        bad = sup.failed(workers)
+        if bad is not None:
+            raise ChildFailed(f"{bad.name} exited with code {bad.proc.returncode}")
+    finally:
+        if bar is not None:
+            bar.close()
+        sup.stop()
+    seconds = time.perf_counter() - t0
+    report = report_from_run(spec, run_dir, seconds)
+    run_dir.write_json("report.json", report)
+    return report
+
+
+def report_from_run(spec: RunSpec, run_dir: RunDir, seconds: float) -> dict:
+    """The report of a finished distributed run, from what its processes left on disk."""
+    env = spec.world.build(spec.world_seed())
+    robots = [
+        Robot(i, WoLFPHC.from_snapshot(run_dir.read_snapshot(i)), env.observation_space)
+        for i in range(spec.world.agents)
+    ]
+    records = run_dir.read_episodes()
+    steps = sum(r["steps"] for r in records)
+    report = build_report(spec, robots, records, steps, seconds, mode="distributed")
+    world_stats = run_dir.path / "world-0.stats.json"
+    if world_stats.is_file():
+        import json
+
+        report["bus"] = json.loads(world_stats.read_text())
+    return report
+
+
+class _Progress:
+    """Follows ``world/episode`` on the bus to drive the progress bar."""
+
+    def __init__(self, connect: str, keys: Keys, bar) -> None:
+        self.connect, self.keys, self.bar = connect, keys, bar
+        self._session = None
+        self._recent: deque = deque(maxlen=20)
+        self._steps = 0
+        self._t0 = time.perf_counter()
+
+    def __enter__(self) -> _Progress:
+        if self.bar is None:
+            return self
+        conf = make_config(mode="client", connect=[self.connect])
+        self._session = open_session(conf)
+        self._session.declare_subscriber(self.keys.world_episode, self._on_episode)
+        return self
+
+    def _on_episode(self, sample) -> None:
+        try:
+            msg = EpisodeEnd.decode(payload_bytes(sample))
+        except MessageError:
+            return
+        self._recent.append(msg.delivered)
+        self._steps += msg.steps
+        dt = time.perf_counter() - self._t0
+        self.bar.update(1)
+        self.bar.set_postfix(
+            ret=f"{sum(msg.returns):.0f}",
+            steps=msg.steps,
+            success=f"{sum(self._recent) / len(self._recent):.0%}",
+            sps=f"{self._steps / dt:,.0f}",
+            refresh=False,
+        )
+
+    def __exit__(self, *exc: object) -> None:
+        if self._session is not None:
+            self._session.close()
+
+
+def _progress_bar(spec: RunSpec):
+    from tqdm import tqdm
+
+    return tqdm(total=spec.run.episodes, unit="ep", desc=spec.run.name, dynamic_ncols=True)
+
+
+def up_from_args(args: argparse.Namespace) -> int:
+    from deploy.cli import spec_from_args
+
+    spec = spec_from_args(args, dated=True)
+    listen = args.listen[0] if getattr(args, "listen", None) else DEFAULT_LISTEN
+    try:
+        report = up(
+            spec,
+            args.runs_dir,
+            listen=listen,
+            progress=not getattr(args, "no_progress", False),
+            log_level=getattr(args, "child_log_level", "INFO"),
+        )
+    except ChildFailed as exc:
+        print(f"wolfpack up: {exc}", file=sys.stderr)
+        return 1
+    print(format_report(report))
+    bus = report.get("bus", {})
+    if bus:
+        lat = bus["tick_latency_us"]
+        print(
+            f"  bus                      {bus['ticks_per_second']:,.0f} ticks/s, tick latency "
+            f"p50 {lat['p50']} us, p99 {lat['p99']} us, {bus['resends']} resends, "
+            f"{sum(bus['drops'].values())} drops"
+        )
+    print(f"  run directory            {RunDir(args.runs_dir / spec.run.name).path}")
+    return 0

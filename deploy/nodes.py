@@ -1,0 +1,157 @@
+"""Entry points of the processes: router, world, agent.
+
+Each opens its Zenoh session (``with``, so it is always closed), builds the pure core from
+the spec exactly as the in-process trainer does, hands both to its shell
+(:class:`world.server.WorldServer`, :class:`agents.process.AgentProcess`) and writes what it
+leaves behind into the run directory.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from pathlib import Path
+
+import zenoh
+
+from agents.process import AgentProcess
+from agents.robot import Robot
+from bus.keys import Keys
+from bus.messages import WorldInfo
+from bus.session import open_session, query_one
+from deploy.local import make_robot
+from deploy.rundir import RunDir
+from deploy.spec import RunSpec, SpecError, spec_from_dict
+from world.server import WorldServer
+from world.spaces import MultiDiscrete
+
+log = logging.getLogger("wolfpack")
+
+
+class JoinError(RuntimeError):
+    """An agent cannot take part in the run it was pointed at."""
+
+
+def run_router(conf: zenoh.Config, run: str | None = None, stop: threading.Event | None = None):
+    """A Zenoh router in this process, until ``stop`` is set (or the process is signalled)."""
+    stop = stop or threading.Event()
+    with open_session(conf) as session:
+        token = None
+        if run is not None:
+            token = session.liveliness().declare_token(Keys(run).alive("router", 0))
+        log.info("router %s is up", session.zid())
+        try:
+            while not stop.wait(1.0):
+                pass
+        finally:
+            if token is not None:
+                token.undeclare()
+
+
+def world_info(spec: RunSpec, env) -> WorldInfo:
+    return WorldInfo(
+        run=spec.run.name,
+        world=spec.world.kind,
+        spec=spec.to_dict(),
+        spec_digest=spec.digest(),
+        agents=tuple(range(spec.world.agents)),
+        observation_space=env.observation_space.to_dict(),
+        action_space={"n": env.n_actions, "names": list(env.action_names)},
+        episodes=spec.run.episodes,
+        max_steps=spec.world.max_steps,
+    )
+
+
+def run_world(
+    spec: RunSpec,
+    conf: zenoh.Config,
+    runs_dir: Path,
+    *,
+    resend_after: float = 0.25,
+    join_timeout: float = 120.0,
+    agent_timeout: float = 30.0,
+) -> dict:
+    keys = Keys(spec.run.name)
+    env = spec.world.build(spec.world_seed())
+    run_dir = RunDir(runs_dir / spec.run.name)
+    run_dir.write_spec(spec.to_toml())
+    with run_dir.episodes_writer() as episodes, open_session(conf) as session:
+        server = WorldServer(
+            session,
+            keys,
+            env,
+            world_info(spec, env),
+            on_episode=lambda summary: episodes.append(summary.to_dict()),
+            resend_after=resend_after,
+            join_timeout=join_timeout,
+            agent_timeout=agent_timeout,
+        )
+        try:
+            stats = server.run()
+        finally:
+            run_dir.write_stats("world", 0, server.stats.to_dict())
+    s = stats.to_dict()
+    log.info(
+        "run %s done: %d episodes, %d ticks, %.0f ticks/s, tick p50 %s us p99 %s us, "
+        "%d resends, drops %s",
+        spec.run.name, s["episodes"], s["ticks"], s["ticks_per_second"] or 0,
+        s["tick_latency_us"]["p50"], s["tick_latency_us"]["p99"], s["resends"], s["drops"] or 0,
+    )  # fmt: skip
+    return s
+
+
+def resolve_agent_spec(info: WorldInfo, spec: RunSpec | None) -> RunSpec:
+    """The world's spec, checked against this agent's own if it was given one."""
+    if spec is None:
+        try:
+            return spec_from_dict(info.spec, "world/info")
+        except SpecError as exc:
+            raise JoinError(f"the world's spec is not usable by this build: {exc}") from exc
+    if spec.digest() != info.spec_digest:
+        raise JoinError(
+            f"this agent's spec (digest {spec.digest()}) differs from the world's "
+            f"({info.spec_digest}); give both the same spec, --seed and --episodes, or start "
+            "the agent without --spec to take the world's"
+        )
+    return spec
+
+
+def run_agent(
+    agent_id: int,
+    run: str,
+    spec: RunSpec | None,
+    conf: zenoh.Config,
+    runs_dir: Path,
+    *,
+    info_timeout: float = 120.0,
+    world_timeout: float = 30.0,
+) -> dict:
+    keys = Keys(run)
+    with open_session(conf) as session:
+        log.info("agent %d: asking %s", agent_id, keys.world_info)
+        info = query_one(session, keys.world_info, WorldInfo.decode, timeout=info_timeout)
+        spec = resolve_agent_spec(info, spec)
+        if agent_id not in info.agents:
+            raise JoinError(f"agent id {agent_id} is not one of the run's {list(info.agents)}")
+        robot: Robot = make_robot(
+            spec, agent_id, info.action_space["n"], MultiDiscrete.from_dict(info.observation_space)
+        )
+        run_dir = RunDir(runs_dir / run)
+        proc = AgentProcess(
+            session,
+            keys,
+            robot,
+            episodes=info.episodes,
+            snapshot_every=spec.snapshots.every,
+            save_snapshot=run_dir.write_snapshot,
+            world_timeout=world_timeout,
+        )
+        try:
+            stats = proc.run()
+        finally:
+            run_dir.write_stats("agent", agent_id, proc.stats())
+    log.info(
+        "agent %d done: %d episodes, %d states, %d snapshots, drops %s",
+        agent_id, stats["episodes"], stats["states"], stats["snapshots"], stats["drops"] or 0,
+    )  # fmt: skip
+    return stats

@@ -1,0 +1,281 @@
+"""The world process: runs :class:`world.episodes.Lockstep` with its agents on the bus.
+
+One tick: publish each agent's observation on ``agent/<id>/obs`` (and the full state on
+``world/state``, never waiting for anyone), collect every agent's ``act`` for that tick, step.
+Observations that get no answer within ``resend_after`` seconds are sent again; agents
+answer a repeated tick with the same action, so loss or a slow start never changes a run.
+Messages that fail validation, answer another tick, or come from unknown agents are dropped,
+logged and counted.  The session is given (I/O injected); this module never opens one.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from array import array
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import zenoh
+
+from bus.drops import DropCounter
+from bus.keys import Keys
+from bus.messages import Act, EpisodeEnd, MessageError, Obs, WorldInfo, WorldState
+from bus.session import payload_bytes
+from world.episodes import EpisodeSummary, Lockstep
+from world.grid import GridTransport
+
+log = logging.getLogger("wolfpack.world")
+
+
+class AgentLost(RuntimeError):
+    """An expected agent did not join, or left the run and did not come back in time."""
+
+
+@dataclass
+class WorldStats:
+    ticks: int = 0
+    episodes: int = 0
+    resends: int = 0
+    duplicates: int = 0
+    seconds: float = 0.0
+    tick_seconds: array = field(default_factory=lambda: array("d"))
+    drops: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        lat = sorted(self.tick_seconds)
+
+        def pct(q: float) -> float | None:
+            return round(lat[min(len(lat) - 1, int(q * len(lat)))] * 1e6, 1) if lat else None
+
+        return {
+            "ticks": self.ticks,
+            "episodes": self.episodes,
+            "resends": self.resends,
+            "duplicates": self.duplicates,
+            "seconds": round(self.seconds, 3),
+            "ticks_per_second": round(self.ticks / self.seconds, 1) if self.seconds else None,
+            "tick_latency_us": {"p50": pct(0.5), "p99": pct(0.99), "max": pct(1.0)},
+            "drops": self.drops,
+        }
+
+
+class WorldServer:
+    """Serve one run of ``episodes`` episodes of ``env`` to agents ``0..n-1``."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        env: GridTransport,
+        info: WorldInfo,
+        *,
+        on_episode: Callable[[EpisodeSummary], None] | None = None,
+        resend_after: float = 0.25,
+        join_timeout: float = 120.0,
+        agent_timeout: float = 30.0,
+        publish_state: bool = True,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.env = env
+        self.info = info
+        self.agent_ids = list(info.agents)
+        self.on_episode = on_episode
+        self.resend_after = resend_after
+        self.join_timeout = join_timeout
+        self.agent_timeout = agent_timeout
+        self.publish_state = publish_state
+        self.drops = DropCounter(log)
+        self.stats = WorldStats()
+        self._n_actions = info.action_space["n"]
+        self._info_bytes = info.encode()
+        self._lock = threading.Lock()
+        self._answered = threading.Event()
+        self._tick = -1
+        self._tick_done = False
+        self._pending: set[int] = set()
+        self._actions: dict[int, int | None] = {}
+        self._alive: set[int] = set()
+        self._lost_since: dict[int, float] = {}
+        self._alive_changed = threading.Event()
+
+    # -- callbacks (zenoh threads) -----------------------------------------------------------
+    def _on_act(self, sample: zenoh.Sample) -> None:
+        aid = self.keys.agent_of(str(sample.key_expr))
+        if aid is None or aid not in self.agent_ids:
+            self.drops.drop("act", "unknown-agent", sample.key_expr)
+            return
+        try:
+            msg = Act.decode_for(payload_bytes(sample), self._n_actions)
+        except MessageError as exc:
+            self.drops.drop("act", exc.reason, f"agent {aid}: {exc}")
+            return
+        with self._lock:
+            if msg.tick != self._tick:
+                why = "stale-tick" if msg.tick < self._tick else "future-tick"
+                self.drops.drop("act", why, f"agent {aid} tick {msg.tick}, world at {self._tick}")
+            elif aid not in self._pending:
+                self.stats.duplicates += 1
+            elif (msg.action is None) != self._tick_done:
+                want = "an acknowledgement (nil)" if self._tick_done else "an action"
+                self.drops.drop("act", "protocol", f"agent {aid} tick {msg.tick}: expected {want}")
+            else:
+                self._actions[aid] = msg.action
+                self._pending.discard(aid)
+                if not self._pending:
+                    self._answered.set()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        parts = Keys.alive_parts(str(sample.key_expr))
+        if parts is None or parts[0] != "agent" or not parts[1].isdigit():
+            return
+        aid = int(parts[1])
+        if aid not in self.agent_ids:
+            log.warning("an unexpected agent %d announced itself; it is ignored", aid)
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(aid)
+                self._lost_since.pop(aid, None)
+                log.info("agent %d is alive", aid)
+            else:
+                self._alive.discard(aid)
+                self._lost_since[aid] = time.monotonic()
+                log.warning("agent %d left", aid)
+        self._alive_changed.set()
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.world_info, self._info_bytes)
+
+    # -- main loop ---------------------------------------------------------------------------
+    def run(self) -> WorldStats:
+        s, k = self.session, self.keys
+        block = zenoh.CongestionControl.BLOCK
+        obs_pubs = {
+            i: s.declare_publisher(k.obs(i), congestion_control=block, express=True)
+            for i in self.agent_ids
+        }
+        state_pub = s.declare_publisher(
+            k.world_state, congestion_control=zenoh.CongestionControl.DROP
+        )
+        episode_pub = s.declare_publisher(k.world_episode, congestion_control=block)
+        s.declare_subscriber(k.all_acts, self._on_act)
+        s.declare_queryable(k.world_info, self._on_info)
+        s.liveliness().declare_subscriber(k.alive_role("agent"), self._on_alive, history=True)
+        token = s.liveliness().declare_token(k.alive("world", 0))
+        try:
+            self._wait_for_agents()
+            self._serve(obs_pubs, state_pub, episode_pub)
+            self._wait_for_agents_to_leave()
+        finally:
+            token.undeclare()
+            self.stats.drops = self.drops.as_dict()
+        return self.stats
+
+    def _wait_for_agents(self) -> None:
+        deadline = time.monotonic() + self.join_timeout
+        log.info("waiting for agents %s on %s", self.agent_ids, self.keys.root)
+        while True:
+            with self._lock:
+                missing = sorted(set(self.agent_ids) - self._alive)
+            if not missing:
+                log.info("all %d agents are alive; starting", len(self.agent_ids))
+                return
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AgentLost(
+                    f"agents {missing} did not join {self.keys.root} within {self.join_timeout}s"
+                )
+            self._alive_changed.wait(min(left, 1.0))
+            self._alive_changed.clear()
+
+    def _serve(self, obs_pubs, state_pub, episode_pub) -> None:
+        loop = Lockstep(self.env, self.info.episodes)
+        ids = self.agent_ids
+        stats = self.stats
+        latencies = stats.tick_seconds
+        t_run = time.perf_counter()
+        while not loop.finished:
+            views = loop.views()
+            v0 = views[0]
+            with self._lock:
+                self._tick = v0.tick
+                self._tick_done = v0.done
+                self._pending = set(ids)
+                self._actions = {}
+                self._answered.clear()
+            payloads = {
+                i: Obs(
+                    v.tick, v.episode, v.step, v.observation, v.reward, v.terminated, v.truncated
+                ).encode()
+                for i, v in zip(ids, views, strict=True)
+            }
+            t0 = time.perf_counter()
+            for i in ids:
+                obs_pubs[i].put(payloads[i])
+            if self.publish_state:
+                self._put_state(state_pub, views)
+            while not self._answered.wait(self.resend_after):
+                self._check_agents()
+                with self._lock:
+                    late = sorted(self._pending)
+                stats.resends += len(late)
+                if stats.resends <= 3 or stats.resends % 100 == 0:
+                    log.info("tick %d: no answer yet from %s; sending again", v0.tick, late)
+                for i in late:
+                    obs_pubs[i].put(payloads[i])
+            latencies.append(time.perf_counter() - t0)
+            stats.ticks += 1
+            summary = loop.advance([self._actions[i] for i in ids])
+            if summary is not None:
+                stats.episodes += 1
+                episode_pub.put(
+                    EpisodeEnd(
+                        summary.episode,
+                        summary.steps,
+                        summary.returns,
+                        summary.delivered,
+                        v0.tick,
+                        loop.finished,
+                    ).encode()
+                )
+                if self.on_episode is not None:
+                    self.on_episode(summary)
+        stats.seconds = time.perf_counter() - t_run
+
+    def _put_state(self, pub, views) -> None:
+        v = views[0]
+        st = self.env.state()
+        pub.put(
+            WorldState(
+                v.tick,
+                v.episode,
+                v.step,
+                v.observation,
+                st.target,
+                tuple(x.reward for x in views),
+                v.terminated,
+                v.truncated,
+            ).encode()
+        )
+
+    def _check_agents(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            gone = {i: now - t for i, t in self._lost_since.items() if i not in self._alive}
+        for i, for_s in gone.items():
+            if for_s > self.agent_timeout:
+                raise AgentLost(f"agent {i} left the run and has not come back for {for_s:.0f}s")
+
+    def _wait_for_agents_to_leave(self, timeout: float = 10.0) -> None:
+        """Agents leave once they saw the final episode summary; give them the time to."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                if not self._alive:
+                    return
+            self._alive_changed.wait(0.2)
+            self._alive_changed.clear()
+        log.warning("agents %s still alive %.0fs after the end of the run", self._alive, timeout)
