@@ -8,6 +8,7 @@ distributed run of one spec and seed leave byte-identical snapshots.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from agents.evaluate import greedy_rollout
@@ -16,7 +17,8 @@ from deploy.report import convergence, greedy_check
 from deploy.rundir import RunDir
 from deploy.spec import RunSpec
 from learner.wolf_phc import WoLFPHC
-from world.episodes import Lockstep
+from world.episodes import EpisodeSummary, Lockstep
+from world.grid import GridTransport
 from world.spaces import MultiDiscrete
 
 
@@ -37,6 +39,25 @@ def make_robots(spec: RunSpec, n_actions: int, space: MultiDiscrete) -> list[Rob
     return [make_robot(spec, i, n_actions, space) for i in range(spec.world.agents)]
 
 
+def run_episodes(
+    env: GridTransport,
+    robots: Sequence[Robot],
+    episodes: int,
+    on_episode: Callable[[EpisodeSummary], None] | None = None,
+) -> None:
+    """The lockstep loop with the robots called directly: what the world server and the
+    agent processes do together over the bus."""
+    loop = Lockstep(env, episodes)
+    while not loop.finished:
+        actions = [
+            r.observe(v.observation, v.reward, v.terminated, v.truncated)
+            for r, v in zip(robots, loop.views(), strict=True)
+        ]
+        summary = loop.advance(actions)
+        if summary is not None and on_episode is not None:
+            on_episode(summary)
+
+
 def train_local(
     spec: RunSpec, run_dir: RunDir | None = None, *, progress: bool = False
 ) -> LocalRun:
@@ -44,7 +65,6 @@ def train_local(
     env = spec.world.build(spec.world_seed())
     eval_env = spec.world.build(spec.world_seed())
     robots = make_robots(spec, env.n_actions, env.observation_space)
-    loop = Lockstep(env, spec.run.episodes)
     every_eval = spec.evaluation.every
     every_snap = spec.snapshots.every
     if run_dir is not None:
@@ -52,38 +72,33 @@ def train_local(
         log = run_dir.episodes_writer()
     bar = _progress(spec) if progress else None
     records: list[dict] = []
-    steps = 0
     t0 = time.perf_counter()
+
+    def on_episode(summary: EpisodeSummary) -> None:
+        rec = summary.to_dict()
+        done = summary.episode + 1
+        if every_eval and done % every_eval == 0:
+            roll = greedy_rollout(eval_env, robots)
+            rec["greedy_delivered"] = roll.delivered
+            rec["greedy_steps"] = roll.steps if roll.delivered else None
+        records.append(rec)
+        if run_dir is not None:
+            log.append(rec)
+            if done % every_snap == 0:
+                for r in robots:
+                    run_dir.write_snapshot(r.agent_id, r.snapshot(), done)
+        if bar is not None:
+            _tick(bar, records, time.perf_counter() - t0)
+
     try:
-        while not loop.finished:
-            views = loop.views()
-            actions = [
-                r.observe(v.observation, v.reward, v.terminated, v.truncated)
-                for r, v in zip(robots, views, strict=True)
-            ]
-            summary = loop.advance(actions)
-            if summary is None:
-                continue
-            steps += summary.steps
-            rec = summary.to_dict()
-            if every_eval and (summary.episode + 1) % every_eval == 0:
-                roll = greedy_rollout(eval_env, robots)
-                rec["greedy_delivered"] = roll.delivered
-                rec["greedy_steps"] = roll.steps if roll.delivered else None
-            records.append(rec)
-            if run_dir is not None:
-                log.append(rec)
-                if (summary.episode + 1) % every_snap == 0:
-                    for r in robots:
-                        run_dir.write_snapshot(r.agent_id, r.snapshot(), summary.episode + 1)
-            if bar is not None:
-                _tick(bar, records, steps, time.perf_counter() - t0)
+        run_episodes(env, robots, spec.run.episodes, on_episode)
     finally:
         if bar is not None:
             bar.close()
         if run_dir is not None:
             log.close()
     seconds = time.perf_counter() - t0
+    steps = sum(r["steps"] for r in records)
     report = build_report(spec, robots, records, steps, seconds, mode="local")
     if run_dir is not None:
         for r in robots:
@@ -130,7 +145,8 @@ def _progress(spec: RunSpec):
     return tqdm(total=spec.run.episodes, unit="ep", desc=spec.run.name, dynamic_ncols=True)
 
 
-def _tick(bar, records: list[dict], steps: int, seconds: float) -> None:
+def _tick(bar, records: list[dict], seconds: float) -> None:
+    steps = sum(r["steps"] for r in records)
     last = records[-1]
     recent = records[-20:]
     bar.update(1)

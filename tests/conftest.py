@@ -1,0 +1,108 @@
+"""Helpers for tests that start real processes talking over Zenoh."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "deploy" / "specs" / "grid-paper.toml"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wolfpack_argv(*args: str) -> list[str]:
+    return [sys.executable, "-m", "deploy.cli", *args]
+
+
+def child_env() -> dict:
+    return dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+
+
+def run_wolfpack(*args: str, cwd: Path, timeout: float = 180) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        wolfpack_argv(*args), cwd=cwd, capture_output=True, text=True, timeout=timeout,
+        env=child_env(),
+    )  # fmt: skip
+
+
+class Procs:
+    """Background processes of one test; every one is stopped at the end, whatever happens."""
+
+    def __init__(self, cwd: Path) -> None:
+        self.cwd = cwd
+        self.procs: list[tuple[str, subprocess.Popen]] = []
+
+    def start(self, name: str, *args: str, argv: list[str] | None = None) -> subprocess.Popen:
+        log = open(self.cwd / f"{name}.log", "w")  # noqa: SIM115 (closed with the process)
+        p = subprocess.Popen(
+            argv or wolfpack_argv(*args), cwd=self.cwd, stdout=log, stderr=subprocess.STDOUT,
+            env=child_env(), start_new_session=True,
+        )  # fmt: skip
+        self.procs.append((name, p))
+        return p
+
+    def log(self, name: str) -> str:
+        return (self.cwd / f"{name}.log").read_text()
+
+    def wait(self, name: str, timeout: float) -> int:
+        p = dict(self.procs)[name]
+        try:
+            return p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(
+                f"{name} did not exit within {timeout}s:\n{self.log(name)}"
+            ) from None
+
+    def stop_all(self) -> None:
+        for _, p in self.procs:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGTERM)
+        deadline = time.monotonic() + 10
+        for _, p in self.procs:
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+@pytest.fixture
+def procs(tmp_path):
+    p = Procs(tmp_path)
+    yield p
+    p.stop_all()
+
+
+def wait_for_port(port: int, timeout: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.1)
+    raise AssertionError(f"nothing listens on port {port} after {timeout}s")
+
+
+@pytest.fixture
+def router(procs):
+    """A real `wolfpack router` on a free port; yields its endpoint."""
+    port = free_port()
+    procs.start("router", "router", "--listen", f"tcp/127.0.0.1:{port}")
+    wait_for_port(port)
+    return f"tcp/127.0.0.1:{port}"

@@ -1,0 +1,1 @@
+"""PettingZoo modules for the wolfpack worlds (``world.pettingzoo.grid_transport``)."""
