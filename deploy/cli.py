@@ -107,7 +107,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     if not args.listen:
         args.listen = ["tcp/0.0.0.0:7447"]
-    run_router(config_from_args(args), args.run)
+    run_router(config_from_args(args), args.run, args.runs_dir)
     return 0
 
 
@@ -226,6 +226,11 @@ def build_parser() -> argparse.ArgumentParser:
         "agents and viewers connect to it. Stops on Ctrl-C or SIGTERM.",
     )
     p.add_argument("--run", metavar="NAME", help="also announce alive/router/0 for this run")
+    p.add_argument(
+        "--runs-dir",
+        type=Path,
+        help="with --run: write router-0.stats.json into RUNS_DIR/NAME/ on exit",
+    )
     add_session_args(p, default_mode="router")
     p.set_defaults(func=cmd_router)
 

@@ -162,7 +162,17 @@ def up(
     t0 = time.perf_counter()
     try:
         router = sup.start(
-            "router", child_argv("router", "--listen", listen, "--run", run, log_level=log_level)
+            "router",
+            child_argv(
+                "router",
+                "--listen",
+                listen,
+                "--run",
+                run,
+                "--runs-dir",
+                str(runs_dir),
+                log_level=log_level,
+            ),
         )
         _wait_for_port(connect, 15.0, router)
         sup.start("world", child_argv("world", "--spec", spec_file, *common, log_level=log_level))

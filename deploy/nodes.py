@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from pathlib import Path
 
 import zenoh
@@ -32,20 +33,46 @@ class JoinError(RuntimeError):
     """An agent cannot take part in the run it was pointed at."""
 
 
-def run_router(conf: zenoh.Config, run: str | None = None, stop: threading.Event | None = None):
-    """A Zenoh router in this process, until ``stop`` is set (or the process is signalled)."""
+def peak_rss_kib() -> int:
+    """This process's peak resident set size (VmHWM), in KiB."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
+def run_router(
+    conf: zenoh.Config,
+    run: str | None = None,
+    runs_dir: Path | None = None,
+    stop: threading.Event | None = None,
+) -> None:
+    """A Zenoh router in this process, until ``stop`` is set or the process is signalled.
+    With ``run`` it announces ``alive/router/0`` of that run, and with ``runs_dir`` too it
+    leaves ``router-0.stats.json`` in the run directory when it stops."""
     stop = stop or threading.Event()
-    with open_session(conf) as session:
-        token = None
-        if run is not None:
-            token = session.liveliness().declare_token(Keys(run).alive("router", 0))
-        log.info("router %s is up", session.zid())
-        try:
-            while not stop.wait(1.0):
-                pass
-        finally:
-            if token is not None:
-                token.undeclare()
+    t0 = time.monotonic()
+    try:
+        with open_session(conf) as session:
+            token = None
+            if run is not None:
+                token = session.liveliness().declare_token(Keys(run).alive("router", 0))
+            log.info("router %s is up", session.zid())
+            try:
+                while not stop.wait(1.0):
+                    pass
+            finally:
+                if token is not None:
+                    token.undeclare()
+    finally:
+        if run is not None and runs_dir is not None:
+            stats = {"seconds": round(time.monotonic() - t0, 3), "peak_rss_kib": peak_rss_kib()}
+            RunDir(runs_dir / run).write_stats("router", 0, stats)
 
 
 def world_info(spec: RunSpec, env) -> WorldInfo:
@@ -89,7 +116,9 @@ def run_world(
         try:
             stats = server.run()
         finally:
-            run_dir.write_stats("world", 0, server.stats.to_dict())
+            run_dir.write_stats(
+                "world", 0, {**server.stats.to_dict(), "peak_rss_kib": peak_rss_kib()}
+            )
     s = stats.to_dict()
     log.info(
         "run %s done: %d episodes, %d ticks, %.0f ticks/s, tick p50 %s us p99 %s us, "
@@ -149,7 +178,7 @@ def run_agent(
         try:
             stats = proc.run()
         finally:
-            run_dir.write_stats("agent", agent_id, proc.stats())
+            run_dir.write_stats("agent", agent_id, {**proc.stats(), "peak_rss_kib": peak_rss_kib()})
     log.info(
         "agent %d done: %d episodes, %d states, %d snapshots, drops %s",
         agent_id, stats["episodes"], stats["states"], stats["snapshots"], stats["drops"] or 0,
