@@ -18,9 +18,10 @@ import numpy as np
 import psutil
 import pytest
 import zenoh
-from conftest import PAPER, free_port, run_wolfpack, wait_for_port, wolfpack_argv
 
 from deploy.rundir import RunDir
+
+from conftest import PAPER, free_port, run_wolfpack, wait_for_port, wolfpack_argv
 
 pytestmark = pytest.mark.multiprocess
 
