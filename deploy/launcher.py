@@ -25,7 +25,7 @@ from agents.robot import Robot
 from bus.keys import Keys
 from bus.messages import EpisodeEnd, MessageError
 from bus.session import make_config, open_session, payload_bytes
-from deploy.local import build_report
+from deploy.local import build_report, write_learning_plot
 from deploy.report import format_report
 from deploy.rundir import RunDir
 from deploy.spec import RunSpec
@@ -202,6 +202,7 @@ def up(
     seconds = time.perf_counter() - t0
     report = report_from_run(spec, run_dir, seconds)
     run_dir.write_json("report.json", report)
+    write_learning_plot(run_dir, run_dir.read_episodes(), report)
     return report
 
 

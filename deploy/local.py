@@ -7,6 +7,7 @@ distributed run of one spec and seed leave byte-identical snapshots.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -21,11 +22,14 @@ from world.episodes import EpisodeSummary, Lockstep
 from world.grid import GridTransport
 from world.spaces import MultiDiscrete
 
+log = logging.getLogger("wolfpack.train")
+
 
 @dataclass
 class LocalRun:
     report: dict
     robots: list[Robot]
+    records: list[dict]  # one per episode, as in episodes.jsonl
 
 
 def make_robot(spec: RunSpec, agent_id: int, n_actions: int, space: MultiDiscrete) -> Robot:
@@ -104,7 +108,25 @@ def train_local(
         for r in robots:
             run_dir.write_snapshot(r.agent_id, r.snapshot())
         run_dir.write_json("report.json", report)
-    return LocalRun(report, robots)
+        write_learning_plot(run_dir, records, report)
+    return LocalRun(report, robots, records)
+
+
+def write_learning_plot(run_dir: RunDir, records: list[dict], report: dict) -> None:
+    """``learning.png`` in the run directory, if matplotlib is installed."""
+    try:
+        from viewer.plots import learning_curves
+    except ImportError:
+        return
+    try:
+        learning_curves(
+            records,
+            run_dir.path / "learning.png",
+            title=f"{report['run']} ({report['mode']}, seed {report['seed']})",
+            optimum=report["greedy"]["optimal_steps"],
+        )
+    except ImportError:
+        log.info("matplotlib is not installed; no learning.png (pip install wolfpack[viewer])")
 
 
 def build_report(

@@ -100,6 +100,7 @@ class WorldServer:
         self._alive: set[int] = set()
         self._lost_since: dict[int, float] = {}
         self._alive_changed = threading.Event()
+        self._finished = False
 
     # -- callbacks (zenoh threads) -----------------------------------------------------------
     def _on_act(self, sample: zenoh.Sample) -> None:
@@ -143,7 +144,10 @@ class WorldServer:
             else:
                 self._alive.discard(aid)
                 self._lost_since[aid] = time.monotonic()
-                log.warning("agent %d left", aid)
+                if self._finished:
+                    log.info("agent %d left after the end of the run", aid)
+                else:
+                    log.warning("agent %d left", aid)
         self._alive_changed.set()
 
     def _on_info(self, query: zenoh.Query) -> None:
@@ -244,6 +248,7 @@ class WorldServer:
                 if self.on_episode is not None:
                     self.on_episode(summary)
         stats.seconds = time.perf_counter() - t_run
+        self._finished = True
 
     def _put_state(self, pub, views) -> None:
         v = views[0]

@@ -1,0 +1,69 @@
+"""PNG plots of runs and studies (matplotlib, headless).
+
+``learning_curves`` draws one run's ``episodes.jsonl``: steps per episode (with the exact
+optimum), deliveries, and, for in-process runs, when the greedy joint policy delivers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def learning_curves(records: Sequence[dict], out: Path, *, title: str, optimum: int | None):
+    """Steps per training episode, deliveries, and greedy-policy checks, as one PNG."""
+    plt = _pyplot()
+    ep = [r["episode"] + 1 for r in records]
+    fig, ax = plt.subplots(figsize=(8, 4.2), dpi=110)
+    ax.plot(ep, [r["steps"] for r in records], color="0.6", lw=1, label="training episode steps")
+    delivered = [(e, r["steps"]) for e, r in zip(ep, records, strict=True) if r["delivered"]]
+    if delivered:
+        ax.scatter(
+            *zip(*delivered, strict=True), s=10, color="tab:blue", label="delivered", zorder=3
+        )
+    greedy = [(e, r["greedy_steps"]) for e, r in zip(ep, records, strict=True)
+              if r.get("greedy_steps")]  # fmt: skip
+    if greedy:
+        ax.plot(*zip(*greedy, strict=True), color="tab:green", lw=1.5, marker=".",
+                label="greedy policy path")  # fmt: skip
+    if optimum:
+        ax.axhline(optimum, color="tab:red", ls="--", lw=1, label=f"exact optimum ({optimum})")
+    ax.set_yscale("log")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("steps")
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def study_curves(curves: dict[str, list[float]], out: Path, *, title: str, paper: int | None):
+    """Per reading, the fraction of seeds whose greedy policy delivers after each episode."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.2), dpi=110)
+    for label, ys in curves.items():
+        ax.plot(range(1, len(ys) + 1), ys, lw=1.8, label=label)
+    if paper:
+        ax.axvline(paper, color="0.3", ls=":", lw=1, label=f"paper: converged after {paper}")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("seeds whose greedy policy delivers")
+    ax.set_title(title)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
