@@ -22,6 +22,7 @@ purpose, so it tracks the real learner's arithmetic; it is not part of the libra
 
 from __future__ import annotations
 
+import abc
 from dataclasses import asdict
 
 import numpy as np
@@ -29,18 +30,23 @@ import numpy as np
 from learner.wolf_phc import WoLFPHC, WoLFPHCConfig
 
 
-class _DenseBase(WoLFPHC):
+class DenseVariantLimit(RuntimeError):
+    """What the benchmark-only dense variants deliberately leave out (they only train)."""
+
+
+class _DenseBase(WoLFPHC, abc.ABC):
     def __init__(self, n_actions: int, *, n_states: int, **kwargs) -> None:
         super().__init__(n_actions, **kwargs)
         if self.config.trace_lambda > 0.0:
-            raise NotImplementedError("the dense benchmark variants do not support traces")
+            raise DenseVariantLimit("the dense benchmark variants do not support traces")
         if n_states < 1:
             raise ValueError(f"n_states must be >= 1, got {n_states}")
         self.size = n_states
         self._allocate(n_states)
 
+    @abc.abstractmethod
     def _allocate(self, n_states: int) -> None:
-        raise NotImplementedError
+        """Preallocate the tables for ``n_states`` rows."""
 
     @classmethod
     def from_config(  # type: ignore[override]
@@ -66,15 +72,15 @@ class _DenseBase(WoLFPHC):
         q, pi = self._q[state], self._pi[state]
         return max(self._actions, key=lambda a: (q[a], pi[a], -a))
 
-    # -- not supported ------------------------------------------------------------------------
+    # -- left out: the benchmark only trains ------------------------------------------------
     def states(self):
-        raise NotImplementedError("dense benchmark variant")
+        raise DenseVariantLimit("dense benchmark variant: no state listing")
 
     def tables(self):
-        raise NotImplementedError("dense benchmark variant")
+        raise DenseVariantLimit("dense benchmark variant: no table export")
 
     def to_snapshot(self) -> bytes:
-        raise NotImplementedError("dense benchmark variant")
+        raise DenseVariantLimit("dense benchmark variant: no snapshots")
 
 
 class DenseListWoLFPHC(_DenseBase):

@@ -57,12 +57,15 @@ def spec_from_args(args: argparse.Namespace, *, dated: bool) -> RunSpec:
     return spec.with_overrides(seed=args.seed, episodes=args.episodes, name=name)
 
 
-def _add_spec_args(p: argparse.ArgumentParser, *, dated: bool) -> None:
-    p.add_argument(
-        "--spec",
-        default=DEFAULT_SPEC,
-        help=f"run spec: a TOML path or a built-in name (default {DEFAULT_SPEC})",
-    )
+def _add_spec_args(
+    p: argparse.ArgumentParser, *, dated: bool, spec_default: str | None = DEFAULT_SPEC
+) -> None:
+    if spec_default is None:
+        spec_help = "run spec (TOML path or built-in name), checked against the world's "
+        spec_help += "(default: take the world's)"
+    else:
+        spec_help = f"run spec: a TOML path or a built-in name (default {spec_default})"
+    p.add_argument("--spec", default=spec_default, help=spec_help)
     p.add_argument("--seed", type=int, help="override the spec's run.seed")
     p.add_argument("--episodes", type=int, help="override the spec's run.episodes")
     p.add_argument(
@@ -74,6 +77,11 @@ def _add_spec_args(p: argparse.ArgumentParser, *, dated: bool) -> None:
     p.add_argument(
         "--runs-dir", default="runs", type=Path, help="where run directories go (default ./runs)"
     )
+
+
+def _seconds(p: argparse.ArgumentParser, flag: str, default: float, what: str) -> None:
+    p.add_argument(flag, type=float, default=float(default), metavar="SECONDS",
+                   help=f"seconds {what} (default {default:g})")  # fmt: skip
 
 
 # -- commands --------------------------------------------------------------------------------
@@ -243,24 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_spec_args(p, dated=False)
     add_session_args(p)
-    p.add_argument(
-        "--join-timeout",
-        type=float,
-        default=120.0,
-        help="seconds to wait for every agent to join (default 120)",
-    )
-    p.add_argument(
-        "--agent-timeout",
-        type=float,
-        default=30.0,
-        help="seconds an agent may be gone mid-run before the run fails (default 30)",
-    )
-    p.add_argument(
-        "--resend-after",
-        type=float,
-        default=0.25,
-        help="seconds before an unanswered observation is sent again (default 0.25)",
-    )
+    _seconds(p, "--join-timeout", 120, "to wait for every agent to join")
+    _seconds(p, "--agent-timeout", 30, "an agent may be gone mid-run before the run fails")
+    _seconds(p, "--resend-after", 0.25, "before an unanswered observation is sent again")
     p.set_defaults(func=cmd_world)
 
     p = sub.add_parser(
@@ -271,28 +264,10 @@ def build_parser() -> argparse.ArgumentParser:
         "world's spec (then --run is required).",
     )
     p.add_argument("--id", type=int, required=True, help="agent id, 0..agents-1")
-    p.add_argument(
-        "--spec", default=None, help="run spec (TOML path or built-in name); must match the world's"
-    )
-    p.add_argument("--seed", type=int, help="override the spec's run.seed")
-    p.add_argument("--episodes", type=int, help="override the spec's run.episodes")
-    p.add_argument("--run", metavar="NAME", help="run name (default: the spec's name)")
-    p.add_argument(
-        "--runs-dir", default="runs", type=Path, help="where run directories go (default ./runs)"
-    )
+    _add_spec_args(p, dated=False, spec_default=None)
     add_session_args(p)
-    p.add_argument(
-        "--join-timeout",
-        type=float,
-        default=120.0,
-        help="seconds to wait for the world to answer (default 120)",
-    )
-    p.add_argument(
-        "--world-timeout",
-        type=float,
-        default=30.0,
-        help="seconds the world may be gone mid-run before giving up (default 30)",
-    )
+    _seconds(p, "--join-timeout", 120, "to wait for the world to answer")
+    _seconds(p, "--world-timeout", 30, "the world may be gone mid-run before giving up")
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser(
