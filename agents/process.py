@@ -53,7 +53,7 @@ class AgentProcess:
         self.keys = keys
         self.robot = robot
         self.agent_id = robot.agent_id
-        self.space = robot.space
+        self._space = robot.space
         self.save_snapshot = save_snapshot
         self.world_timeout = world_timeout
         self._final_episode = episodes - 1
@@ -65,6 +65,7 @@ class AgentProcess:
         self._expected_tick = 0
         self._last_tick = -1
         self._last_reply: bytes | None = None
+        self._last_obs: bytes | None = None
         self._episode = 0
         self._final_acked = False
         self._latest_snapshot: bytes | None = None
@@ -87,11 +88,18 @@ class AgentProcess:
         except MessageError as exc:
             self.drops.drop("obs", exc.reason, exc)
             return
-        if not self.space.contains(msg.observation):
-            self.drops.drop("obs", "range", f"observation {msg.observation} outside the space")
+        try:
+            state = self._space.index(msg.observation)
+        except ValueError as exc:
+            self.drops.drop("obs", "range", exc)
             return
         with self._lock:
             if msg.tick == self._last_tick and self._last_reply is not None:
+                if payload != self._last_obs:  # not the world's resend of what we answered
+                    self.drops.drop(
+                        "obs", "conflict", f"a different observation for tick {msg.tick}"
+                    )
+                    return
                 self.duplicates += 1
                 self._act_pub.put(self._last_reply)
                 return
@@ -104,13 +112,14 @@ class AgentProcess:
                     f"tick {self._expected_tick} episode {self._episode}",
                 )
                 return
-            action = self.robot.observe(msg.observation, msg.reward, msg.terminated, msg.truncated)
+            action = self.robot.decide(state, msg.reward, msg.terminated, msg.truncated)
             if msg.done:
                 self._episode_finished(msg.episode)
             reply = Act(msg.tick, action).encode()
-            self._last_tick, self._last_reply = msg.tick, reply
+            self._last_tick, self._last_reply, self._last_obs = msg.tick, reply, payload
             self._expected_tick = msg.tick + 1
             self._act_pub.put(reply)
+            self.robot.learn()  # after the answer is on its way (see Robot.decide)
 
     def _episode_finished(self, episode: int) -> None:
         self._episode = episode + 1

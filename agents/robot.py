@@ -35,6 +35,7 @@ class Robot:
         self.space = space
         self.fallback = fallback
         self._prev: tuple[int, int] | None = None  # (state, action) awaiting its outcome
+        self._deferred: tuple[int, int, float, int] | None = None  # an update decide() left
 
     def observe(
         self,
@@ -48,12 +49,37 @@ class Robot:
         limit, bootstrap from the last state).
 
         ``reward`` is the reward of the step into ``observation`` (ignored on the first
-        observation of an episode).
+        observation of an episode).  ValueError, before anything is learned, if
+        ``observation`` lies outside the robot's observation space.
         """
-        state = self.space.index(observation)
-        if self._prev is not None:
-            s, a = self._prev
-            self.learner.update(s, a, reward, state, terminated)
+        return self.observe_state(self.space.index(observation), reward, terminated, truncated)
+
+    def observe_state(
+        self, state: int, reward: float, terminated: bool, truncated: bool
+    ) -> int | None:
+        """:meth:`observe` for an observation already turned into its state index."""
+        action = self.decide(state, reward, terminated, truncated)
+        self.learn()
+        return action
+
+    def decide(self, state: int, reward: float, terminated: bool, truncated: bool) -> int | None:
+        """The first half of :meth:`observe_state`: the next action.  The learning update for
+        the step into ``state`` is left for :meth:`learn` when it cannot change that action,
+        so an agent process can send its action first and learn while the world steps.
+
+        The update at (s, a, r, s') moves Q(s, a), pi(s) and pi_bar(s) (eqs. 11-15) and, with a
+        trace, other Q values; acting at s' reads only pi(s') and epsilon.  So the update
+        waits unless s' == s, or the episode ended (then it must precede ``end_episode``).
+        In-process and distributed runs both call decide then learn, so the learner draws
+        its random numbers in the same order in both.
+        """
+        prev = self._prev
+        if prev is not None:
+            s, a = prev
+            if terminated or truncated or s == state:
+                self.learner.update(s, a, reward, state, terminated)
+            else:
+                self._deferred = (s, a, reward, state)
         if terminated or truncated:
             self._prev = None
             self.learner.end_episode()
@@ -61,6 +87,13 @@ class Robot:
         action = self.learner.act(state)
         self._prev = (state, action)
         return action
+
+    def learn(self) -> None:
+        """Apply the update :meth:`decide` left for later, if any."""
+        d = self._deferred
+        if d is not None:
+            self._deferred = None
+            self.learner.update(d[0], d[1], d[2], d[3], False)
 
     @property
     def in_episode(self) -> bool:

@@ -49,13 +49,14 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from _dense_variant import DenseListWoLFPHC, DenseNumpyWoLFPHC
 
 from agents.robot import Robot
 from deploy.local import make_robots, run_episodes, train_local
 from deploy.spec import RunSpec, load_spec
 from world.episodes import Lockstep
 from world.grid import GridTransport
+
+from _dense_variant import DenseListWoLFPHC, DenseNumpyWoLFPHC
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SPEC = ROOT / "deploy" / "specs" / "grid-paper.toml"

@@ -73,13 +73,15 @@ def _map(name: str, v: Any) -> dict:
 
 
 def _ints(name: str, v: Any) -> tuple[int, ...]:
-    if not isinstance(v, list | tuple) or len(v) > MAX_VECTOR:
+    if (v.__class__ is not list and v.__class__ is not tuple) or len(v) > MAX_VECTOR:
         raise MessageError("field", f"{name} must be a list of at most {MAX_VECTOR} ints")
-    for x in v:
-        if x.__class__ is not int:
-            raise MessageError("field", f"{name} must hold ints, got {type(x).__name__}")
-        if not -_I31 <= x < _I31:
-            raise MessageError("range", f"{name} element {x} outside 32-bit range")
+    if not v:
+        return ()
+    if not all(x.__class__ is int for x in v):
+        bad = next(x for x in v if x.__class__ is not int)
+        raise MessageError("field", f"{name} must hold ints, got {type(bad).__name__}")
+    if min(v) < -_I31 or max(v) >= _I31:
+        raise MessageError("range", f"{name} has an element outside the 32-bit range")
     return tuple(v)
 
 
@@ -122,11 +124,10 @@ class Message:
     max_bytes: ClassVar[int]
 
     def encode(self) -> bytes:
-        body = {"v": SCHEMA_VERSION, "kind": self.kind}
-        for name, _ in _schema(type(self)):
-            v = getattr(self, name)
-            body[name] = list(v) if isinstance(v, tuple) else v
-        data = msgpack.packb(body, use_bin_type=True)
+        # the instance dict holds exactly the fields, in order; msgpack packs tuples as arrays
+        data = msgpack.packb(
+            {"v": SCHEMA_VERSION, "kind": self.kind, **self.__dict__}, use_bin_type=True
+        )
         if len(data) > self.max_bytes:
             raise MessageError(
                 "oversized", f"{self.kind} message of {len(data)} bytes > {self.max_bytes}"
@@ -135,6 +136,11 @@ class Message:
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview):
+        return cls._from_body(cls._body(payload))
+
+    @classmethod
+    def _body(cls, payload: bytes | bytearray | memoryview) -> dict:
+        """Size, msgpack, map, version and kind checks; the map itself."""
         if len(payload) > cls.max_bytes:
             raise MessageError(
                 "oversized", f"{cls.kind} payload of {len(payload)} bytes > {cls.max_bytes}"
@@ -151,23 +157,36 @@ class Message:
             )
         except Exception as exc:  # msgpack raises many ValueError subclasses and more
             raise MessageError("malformed", f"{cls.kind}: not msgpack ({exc})") from None
-        if not isinstance(body, dict):
+        if body.__class__ is not dict:
             raise MessageError(
                 "malformed", f"{cls.kind}: expected a map, got {type(body).__name__}"
             )
         v = body.get("v")
-        if v != SCHEMA_VERSION:
+        if v.__class__ is not int or v != SCHEMA_VERSION:
             raise MessageError(
                 "version", f"{cls.kind}: schema version {v!r}, this build speaks {SCHEMA_VERSION}"
             )
         if body.get("kind") != cls.kind:
             raise MessageError("kind", f"expected a {cls.kind} message, got {body.get('kind')!r}")
-        values = []
+        return body
+
+    @classmethod
+    def _from_body(cls, body: dict):
+        """Validate every field with its validator (the reference path; the hot messages
+        have an inline fast path that accepts exactly the same maps)."""
+        values = {}
         for name, check in _schema(cls):
             if name not in body:
                 raise MessageError("field", f"{cls.kind}: missing field {name!r}")
-            values.append(check(name, body[name]))
-        return cls(*values)
+            values[name] = check(name, body[name])
+        return cls._fill(values)
+
+    @classmethod
+    def _fill(cls, values: dict):
+        """A message from validated values, without re-running the frozen __init__."""
+        msg = object.__new__(cls)
+        msg.__dict__.update(values)
+        return msg
 
 
 @dataclass(frozen=True)
@@ -188,6 +207,43 @@ class Obs(Message):
     def done(self) -> bool:
         return self.terminated or self.truncated
 
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> Obs:
+        body = cls._body(payload)
+        get = body.get
+        tick, episode, step, obs = get("tick"), get("episode"), get("step"), get("observation")
+        reward, terminated, truncated = get("reward"), get("terminated"), get("truncated")
+        # the validators' checks, inline: this message arrives every tick
+        if (
+            tick.__class__ is int
+            and episode.__class__ is int
+            and step.__class__ is int
+            and 0 <= tick < _I63
+            and 0 <= episode < _I63
+            and 0 <= step < _I63
+            and obs.__class__ is list
+            and 0 < len(obs) <= MAX_VECTOR
+            and all(x.__class__ is int for x in obs)
+            and min(obs) >= -_I31
+            and max(obs) < _I31
+            and (reward.__class__ is float or reward.__class__ is int)
+            and math.isfinite(reward)
+            and terminated.__class__ is bool
+            and truncated.__class__ is bool
+        ):
+            return cls._fill(
+                {
+                    "tick": tick,
+                    "episode": episode,
+                    "step": step,
+                    "observation": tuple(obs),
+                    "reward": float(reward),
+                    "terminated": terminated,
+                    "truncated": truncated,
+                }
+            )
+        return cls._from_body(body)  # raises with the precise reason
+
 
 @dataclass(frozen=True)
 class Act(Message):
@@ -197,6 +253,18 @@ class Act(Message):
     max_bytes: ClassVar[int] = 1024
     tick: int = _f(_uint, "the tick of the observation this answers")
     action: int | None = _f(_optional_action, "action index; nil acknowledges an episode end")
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> Act:
+        body = cls._body(payload)
+        tick, action = body.get("tick"), body.get("action", 0.5)
+        if (
+            tick.__class__ is int
+            and 0 <= tick < _I63
+            and (action is None or (action.__class__ is int and 0 <= action < 65536))
+        ):
+            return cls._fill({"tick": tick, "action": action})
+        return cls._from_body(body)  # raises with the precise reason
 
     @classmethod
     def decode_for(cls, payload: bytes, n_actions: int) -> Act:

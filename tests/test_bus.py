@@ -210,3 +210,40 @@ def test_session_config_from_flags_and_files(tmp_path):
         make_config(f)
     with pytest.raises(ValueError, match="mode"):
         make_config(mode="server")
+
+
+@settings(max_examples=500, deadline=None)
+@given(
+    st.fixed_dictionaries(
+        {"v": st.just(1)},
+        optional={
+            "tick": json_like,
+            "episode": json_like,
+            "step": json_like,
+            "reward": json_like,
+            "observation": st.lists(json_like, max_size=4) | json_like,
+            "terminated": json_like,
+            "truncated": json_like,
+            "action": json_like,
+        },
+    ),
+    st.sampled_from([Obs, Act]),
+)
+def test_fast_paths_accept_exactly_what_the_validators_accept(d, cls):
+    """Obs and Act decode on an inline fast path; the generic validators are the reference."""
+    d["kind"] = cls.kind
+    try:
+        expected = cls._from_body(dict(d))
+    except MessageError as exc:
+        with pytest.raises(MessageError) as got:
+            cls.decode(msgpack.packb(d))
+        assert got.value.reason == exc.reason
+    else:
+        assert cls.decode(msgpack.packb(d)) == expected
+
+
+@pytest.mark.parametrize("msg", [OBS, Act(3, 1), Act(3, None)], ids=str)
+def test_fast_paths_on_valid_messages(msg):
+    assert (
+        type(msg).decode(msg.encode()) == msg == type(msg)._from_body(msgpack.unpackb(msg.encode()))
+    )

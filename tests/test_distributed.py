@@ -194,6 +194,7 @@ def fuzz_payloads(rng: random.Random, tick: int) -> dict[str, list[bytes]]:
             pack(obs),  # a stale tick
             pack({**obs, "v": 2, "tick": tick + 1}),  # a future schema version
             pack({**obs, "tick": tick, "observation": [99, 1, 0, 7, 1, 0]}),  # out of range
+            pack({**obs, "tick": tick}),  # not what the world sent for this tick
             pack({**obs, "tick": 10**12}),  # far future
             pack({**obs, "tick": "soon"}),  # wrong type
             pack({"v": 1, "kind": "act", "tick": tick, "action": 1}),  # wrong kind
@@ -280,7 +281,7 @@ def test_bad_input_on_every_key_is_dropped_counted_and_changes_nothing(tmp_path)
     for i in range(2):
         agent = json.loads((fuzzed.path / f"agent-{i}.stats.json").read_text())["drops"]
         for reason in ("malformed", "stale-tick", "unexpected-tick", "range", "version",
-                       "oversized", "field", "kind"):  # fmt: skip
+                       "oversized", "field", "kind", "conflict"):  # fmt: skip
             assert agent.get(f"obs/{reason}", 0) > 0, agent
     assert "dropped act" in out and "dropped obs" in out
 

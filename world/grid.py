@@ -28,9 +28,10 @@ from __future__ import annotations
 import random
 import tomllib
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import NamedTuple
 
 from world.spaces import MultiDiscrete
 
@@ -197,13 +198,11 @@ class GridState:
     steps: int = 0
 
 
-@dataclass(frozen=True)
-class StepResult:
+class StepResult(NamedTuple):
     observation: tuple[int, ...]
     rewards: tuple[float, ...]
     terminated: bool
     truncated: bool
-    info: dict = field(default_factory=dict)
 
 
 class GridTransport:

@@ -2,7 +2,10 @@
 
 One tick: publish each agent's observation on ``agent/<id>/obs`` (and the full state on
 ``world/state``, never waiting for anyone), collect every agent's ``act`` for that tick, step.
-Observations that get no answer within ``resend_after`` seconds are sent again; agents
+The callback that receives a tick's last answer steps the world and publishes the next tick
+itself, so a tick costs no thread hand-off inside this process.
+``world/state`` is encoded only while something subscribes to it.  Observations that get
+no answer within ``resend_after`` seconds are sent again; agents
 answer a repeated tick with the same action, so loss or a slow start never changes a run.
 Messages that fail validation, answer another tick, or come from unknown agents are dropped,
 logged and counted.  The session is given (I/O injected); this module never opens one.
@@ -90,9 +93,9 @@ class WorldServer:
         self.drops = DropCounter(log)
         self.stats = WorldStats()
         self._n_actions = info.action_space["n"]
+        self._act_keys = {keys.act(i): i for i in self.agent_ids}
         self._info_bytes = info.encode()
         self._lock = threading.Lock()
-        self._answered = threading.Event()
         self._tick = -1
         self._tick_done = False
         self._pending: set[int] = set()
@@ -104,9 +107,10 @@ class WorldServer:
 
     # -- callbacks (zenoh threads) -----------------------------------------------------------
     def _on_act(self, sample: zenoh.Sample) -> None:
-        aid = self.keys.agent_of(str(sample.key_expr))
-        if aid is None or aid not in self.agent_ids:
-            self.drops.drop("act", "unknown-agent", sample.key_expr)
+        key = str(sample.key_expr)
+        aid = self._act_keys.get(key)
+        if aid is None:
+            self.drops.drop("act", "unknown-agent", key)
             return
         try:
             msg = Act.decode_for(payload_bytes(sample), self._n_actions)
@@ -126,7 +130,7 @@ class WorldServer:
                 self._actions[aid] = msg.action
                 self._pending.discard(aid)
                 if not self._pending:
-                    self._answered.set()
+                    self._complete_tick()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         parts = Keys.alive_parts(str(sample.key_expr))
@@ -150,6 +154,10 @@ class WorldServer:
                     log.warning("agent %d left", aid)
         self._alive_changed.set()
 
+    def _on_state_matching(self, status: zenoh.MatchingStatus) -> None:
+        self._state_watched = status.matching
+        log.info("world/state %s", "has subscribers" if status.matching else "has no subscribers")
+
     def _on_info(self, query: zenoh.Query) -> None:
         query.reply(self.keys.world_info, self._info_bytes)
 
@@ -164,6 +172,9 @@ class WorldServer:
         state_pub = s.declare_publisher(
             k.world_state, congestion_control=zenoh.CongestionControl.DROP
         )
+        # Encode world/state only while someone subscribes (a viewer may attach at any time).
+        self._state_watched = state_pub.matching_status.matching
+        state_pub.declare_matching_listener(self._on_state_matching)
         episode_pub = s.declare_publisher(k.world_episode, congestion_control=block)
         s.declare_subscriber(k.all_acts, self._on_act)
         s.declare_queryable(k.world_info, self._on_info)
@@ -196,59 +207,87 @@ class WorldServer:
             self._alive_changed.clear()
 
     def _serve(self, obs_pubs, state_pub, episode_pub) -> None:
-        loop = Lockstep(self.env, self.info.episodes)
-        ids = self.agent_ids
-        stats = self.stats
-        latencies = stats.tick_seconds
+        """Publish tick 0, then let the act callback that completes a tick step the world
+        and publish the next one (no hand-off to this thread on the hot path).  This thread
+        only resends what got no answer, watches the agents and waits for the end."""
+        self._loop = Lockstep(self.env, self.info.episodes)
+        self._pubs = (obs_pubs, state_pub, episode_pub)
+        self._fatal: BaseException | None = None
+        self._done = threading.Event()
         t_run = time.perf_counter()
-        while not loop.finished:
-            views = loop.views()
-            v0 = views[0]
+        with self._lock:
+            self._publish_tick()
+        seen = -1
+        while not self._done.wait(self.resend_after):
+            self._check_agents()
             with self._lock:
-                self._tick = v0.tick
-                self._tick_done = v0.done
-                self._pending = set(ids)
-                self._actions = {}
-                self._answered.clear()
-            payloads = {
-                i: Obs(
-                    v.tick, v.episode, v.step, v.observation, v.reward, v.terminated, v.truncated
-                ).encode()
-                for i, v in zip(ids, views, strict=True)
-            }
-            t0 = time.perf_counter()
-            for i in ids:
-                obs_pubs[i].put(payloads[i])
-            if self.publish_state:
-                self._put_state(state_pub, views)
-            while not self._answered.wait(self.resend_after):
-                self._check_agents()
-                with self._lock:
-                    late = sorted(self._pending)
-                stats.resends += len(late)
-                if stats.resends <= 3 or stats.resends % 100 == 0:
-                    log.info("tick %d: no answer yet from %s; sending again", v0.tick, late)
+                if self._tick != seen:  # progress since the last look
+                    seen = self._tick
+                    continue
+                late = sorted(self._pending)
+                self.stats.resends += len(late)
+                if self.stats.resends <= 3 or self.stats.resends % 100 == 0:
+                    log.info("tick %d: no answer yet from %s; sending again", self._tick, late)
                 for i in late:
-                    obs_pubs[i].put(payloads[i])
-            latencies.append(time.perf_counter() - t0)
+                    obs_pubs[i].put(self._payloads[i])
+        if self._fatal is not None:
+            raise self._fatal
+        self.stats.seconds = time.perf_counter() - t_run
+        self._finished = True
+
+    def _publish_tick(self) -> None:
+        """Send the current tick's observations (caller holds the lock)."""
+        views = self._loop.views()
+        v0 = views[0]
+        self._tick = v0.tick
+        self._tick_done = v0.done
+        self._pending = set(self.agent_ids)
+        self._actions = {}
+        self._payloads = {
+            i: Obs(
+                v.tick, v.episode, v.step, v.observation, v.reward, v.terminated, v.truncated
+            ).encode()
+            for i, v in zip(self.agent_ids, views, strict=True)
+        }
+        obs_pubs, state_pub, _ = self._pubs
+        self._t_tick = time.perf_counter()
+        for i in self.agent_ids:
+            obs_pubs[i].put(self._payloads[i])
+        if self.publish_state and self._state_watched:
+            self._put_state(state_pub, views)
+
+    def _complete_tick(self) -> None:
+        """Every answer is in: step, report a finished episode, publish the next tick (caller
+        holds the lock; runs on the act callback's thread)."""
+        try:
+            stats = self.stats
+            stats.tick_seconds.append(time.perf_counter() - self._t_tick)
             stats.ticks += 1
-            summary = loop.advance([self._actions[i] for i in ids])
+            loop = self._loop
+            summary = loop.advance([self._actions[i] for i in self.agent_ids])
             if summary is not None:
                 stats.episodes += 1
-                episode_pub.put(
+                self._pubs[2].put(
                     EpisodeEnd(
                         summary.episode,
                         summary.steps,
                         summary.returns,
                         summary.delivered,
-                        v0.tick,
+                        self._tick,
                         loop.finished,
                     ).encode()
                 )
                 if self.on_episode is not None:
                     self.on_episode(summary)
-        stats.seconds = time.perf_counter() - t_run
-        self._finished = True
+            if loop.finished:
+                self._pending = set()
+                self._done.set()
+            else:
+                self._publish_tick()
+        except Exception as exc:  # a bug or a full disk: end the run loudly, not silently
+            log.exception("the world failed while stepping tick %d", self._tick)
+            self._fatal = exc
+            self._done.set()
 
     def _put_state(self, pub, views) -> None:
         v = views[0]

@@ -1,0 +1,562 @@
+"""Benchmark: lockstep tick rate of the distributed runtime against a bare Zenoh probe.
+
+Run from the project root, in the project's virtualenv::
+
+    python bench/lockstep_bus.py             # 3 rounds, about 3 minutes
+    python bench/lockstep_bus.py --quick     # 1 short round (about 30 s)
+
+What is measured, in one invocation (machines here are noisy, so only ratios measured in
+the same round are compared):
+
+* ``probe n``: ``bench/_lockstep_probe.py``, bare zenoh-python with the topology of
+  ``wolfpack up`` (a router process, the world and n agents as peers connected to it,
+  multicast scouting off) and the callback style of ``world/server.py`` and
+  ``agents/process.py``.  Per tick the world puts an obs-sized payload on each agent's key
+  (BLOCK, express) and a state-sized one on the state key (DROP), then waits on a
+  ``threading.Event`` until every agent answered with an act-sized payload, put from inside
+  the agent's subscriber callback.  Payload sizes are those of our encoded ``Obs``, ``Act``
+  and ``WorldState`` for n agents; no learning, no msgpack.  For n = 2, 4 and 8.
+* ``real n``: ``wolfpack up`` with ``deploy/specs/grid-paper.toml`` (n = 2) and a temporary
+  copy with ``[world] agents = 4`` (n = 4); the numbers come from the run directory's
+  ``world-0.stats.json`` (ticks/s, tick latency, resends, drops) and every process's
+  ``peak_rss_kib``.  Its ticks include the episode-end acknowledgement ticks; both sides
+  count lockstep rounds per second.  Both measure tick latency from the first obs put to the
+  last act received.
+
+Probe and real runs are interleaved in every round (the order of each probe/real pair
+alternates between rounds); the ratio real/probe is taken per round and its median
+reported.  Targets (from the issue): real ticks/s >= 0.7 x the probe's with 2 agents, and
+every agent process's peak RSS < 150 MB (10^6 bytes).  The table goes to stdout, the data
+to ``bench/out/lockstep_bus.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import re
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from importlib import metadata
+from pathlib import Path
+
+from bus.messages import Act, Obs, WorldState
+
+ROOT = Path(__file__).resolve().parent.parent
+PROBE = Path(__file__).resolve().with_name("_lockstep_probe.py")
+DEFAULT_SPEC = ROOT / "deploy" / "specs" / "grid-paper.toml"
+DEFAULT_OUT = ROOT / "bench" / "out" / "lockstep_bus.json"
+
+PROBE_AGENTS = (2, 4, 8)
+REAL_AGENTS = (2, 4)
+# Episodes of the real runs: 2 agents learn to ~15-step episodes (~240 ticks/episode over
+# the first 100); 4 agents keep hitting the 500-step limit.  About 10-15 s of ticks each.
+DEFAULT_EPISODES = {2: 100, 4: 30}
+QUICK_EPISODES = {2: 20, 4: 4}
+RATIO_TARGET = 0.7
+AGENT_RSS_TARGET_BYTES = 150 * 10**6
+
+
+# -- machine -----------------------------------------------------------------------------------
+def machine_info() -> dict:
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count()
+    try:
+        zenoh_version = metadata.version("eclipse-zenoh")
+    except metadata.PackageNotFoundError:
+        zenoh_version = "unknown"
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "usable_cores": usable,
+        "python": platform.python_version(),
+        "zenoh": zenoh_version,
+        "platform": platform.platform(),
+        "loadavg": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    }
+
+
+def payload_sizes(n: int) -> dict:
+    """Bytes of our encoded messages for n agents, with values typical mid-run."""
+    obs_vec = (5, 3, 1) * n  # x, y, grasp of every agent, as the grid observes
+    obs = Obs(20_000, 50, 250, obs_vec, 0.0, False, False).encode()
+    act = Act(20_000, 3).encode()
+    state = WorldState(20_000, 50, 250, obs_vec, (4, 4), (0.0,) * n, False, False).encode()
+    return {"obs": len(obs), "act": len(act), "state": len(state)}
+
+
+# -- processes ---------------------------------------------------------------------------------
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_port(port: int, proc: subprocess.Popen, timeout: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the router exited with code {proc.returncode} before listening")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise RuntimeError(f"nothing listens on 127.0.0.1:{port} after {timeout}s")
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 5.0, *, group: bool = False) -> None:
+    """SIGTERM ``proc``, SIGKILL it (and with ``group`` its process group) after timeout."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
+            proc.wait()
+    if group:  # children of `wolfpack up` left behind if it was killed: our own group only
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+class Spawner:
+    """Child processes whose stdout/stderr go to files; always stopped by :meth:`stop_all`."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.procs: list[tuple[str, subprocess.Popen]] = []
+
+    def start(self, name: str, argv: list[str], **kw) -> subprocess.Popen:
+        out = (self.log_dir / f"{name}.out").open("w")
+        err = (self.log_dir / f"{name}.err").open("w")
+        with out, err:
+            proc = subprocess.Popen(
+                argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, cwd=ROOT, **kw
+            )
+        self.procs.append((name, proc))
+        return proc
+
+    def record(self, name: str) -> dict:
+        """The last JSON line a child printed."""
+        lines = (self.log_dir / f"{name}.out").read_text().strip().splitlines()
+        for line in reversed(lines):
+            if line.startswith("{"):
+                return json.loads(line)
+        raise RuntimeError(f"{name} printed no result; stderr:\n{self.tail(name)}")
+
+    def tail(self, name: str, n: int = 15) -> str:
+        p = self.log_dir / f"{name}.err"
+        lines = p.read_text(errors="replace").splitlines() if p.is_file() else []
+        return "\n".join(f"  {line}" for line in lines[-n:])
+
+    def stop_all(self, timeout: float = 5.0, *, group: bool = False) -> None:
+        for _, proc in reversed(self.procs):
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    proc.send_signal(signal.SIGTERM)
+        for _, proc in self.procs:
+            stop_process(proc, timeout, group=group)
+
+
+def wait_or_fail(sp: Spawner, name: str, proc: subprocess.Popen, timeout: float) -> None:
+    try:
+        rc = proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        raise RuntimeError(f"{name} did not finish within {timeout:.0f}s") from None
+    if rc != 0:
+        raise RuntimeError(f"{name} exited with code {rc}; stderr:\n{sp.tail(name)}")
+
+
+# -- one probe run -----------------------------------------------------------------------------
+def run_probe(n: int, seconds: float, warmup: int, work: Path) -> dict:
+    sizes = payload_sizes(n)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    log_dir = Path(tempfile.mkdtemp(prefix=f"probe{n}-", dir=work))
+    sp = Spawner(log_dir)
+    py = [sys.executable, str(PROBE)]
+    t0 = time.perf_counter()
+    try:
+        router = sp.start("router", [*py, "router", "--listen", endpoint])
+        wait_for_port(port, router)
+        common = ["--connect", endpoint, "--prefix", f"probe{n}"]
+        limit = str(seconds + 120)
+        agent_args = [*common, "--act-bytes", str(sizes["act"]), "--max-seconds", limit]
+        agents = [
+            sp.start(f"agent-{i}", [*py, "agent", "--id", str(i), *agent_args]) for i in range(n)
+        ]
+        world_args = [
+            *common, "--agents", str(n), "--obs-bytes", str(sizes["obs"]),
+            "--state-bytes", str(sizes["state"]), "--seconds", str(seconds),
+            "--warmup", str(warmup),
+        ]  # fmt: skip
+        world = sp.start("world", [*py, "world", *world_args])
+        wait_or_fail(sp, "world", world, seconds + 120)
+        for i, proc in enumerate(agents):
+            wait_or_fail(sp, f"agent-{i}", proc, 15)
+        stop_process(router)
+        wall = time.perf_counter() - t0
+        w = sp.record("world")
+        agent_recs = [sp.record(f"agent-{i}") for i in range(n)]
+        router_rec = sp.record("router")
+    finally:
+        sp.stop_all()
+    lat = w["tick_latency_us"]
+    return {
+        "kind": "probe",
+        "agents": n,
+        "payload_bytes": sizes,
+        "ticks": w["ticks"],
+        "seconds": w["seconds"],
+        "wall_seconds": round(wall, 2),
+        "ticks_per_second": w["ticks_per_second"],
+        "p50_us": lat["p50"],
+        "p99_us": lat["p99"],
+        "max_us": lat["max"],
+        "mean_us": lat["mean"],
+        "resends": w["resends"],
+        "drops": w["stale_acts"],
+        "rss_kib": {
+            "world": w["peak_rss_kib"],
+            "agents": [a["peak_rss_kib"] for a in agent_recs],
+            "router": router_rec["peak_rss_kib"],
+        },
+        "world": w,
+    }
+
+
+# -- one real run ------------------------------------------------------------------------------
+def spec_with_agents(spec: Path, n: int, work: Path) -> Path:
+    """``spec`` itself for its own agent count, else a temporary copy with ``agents = n``."""
+    text = spec.read_text()
+    if tomllib.loads(text)["world"]["agents"] == n:
+        return spec
+    new, count = re.subn(r"(?m)^(\s*agents\s*=\s*)\d+", rf"\g<1>{n}", text, count=1)
+    if count != 1 or tomllib.loads(new)["world"]["agents"] != n:
+        raise RuntimeError(f"could not set [world] agents = {n} in a copy of {spec}")
+    out = work / f"{spec.stem}-{n}agents.toml"
+    out.write_text(new)
+    return out
+
+
+def wolfpack_argv() -> list[str]:
+    exe = Path(sys.executable).with_name("wolfpack")
+    if exe.is_file():
+        return [str(exe)]
+    found = shutil.which("wolfpack")
+    return [found] if found else [sys.executable, "-m", "deploy.cli"]
+
+
+def run_real(n: int, episodes: int, spec: Path, work: Path, tag: str, timeout: float) -> dict:
+    spec_path = spec_with_agents(spec, n, work)
+    runs_dir = work / "runs"
+    run = f"bench-lockstep-{tag}-{os.getpid()}"
+    log_dir = Path(tempfile.mkdtemp(prefix=f"real{n}-", dir=work))
+    sp = Spawner(log_dir)
+    port = free_port()
+    argv = [
+        *wolfpack_argv(), "up", "--spec", str(spec_path), "--episodes", str(episodes),
+        "--seed", "0", "--run", run, "--runs-dir", str(runs_dir),
+        "--listen", f"tcp/127.0.0.1:{port}", "--no-progress",
+    ]  # fmt: skip
+    t0 = time.perf_counter()
+    try:
+        proc = sp.start("up", argv, start_new_session=True)
+        try:
+            rc = proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError(f"wolfpack up with {n} agents took over {timeout:.0f}s") from None
+        wall = time.perf_counter() - t0
+        if rc != 0:
+            out = (log_dir / "up.out").read_text(errors="replace").splitlines()[-20:]
+            raise RuntimeError(
+                f"wolfpack up with {n} agents exited with code {rc}:\n"
+                + "\n".join(out)
+                + "\n"
+                + sp.tail("up")
+            )
+    finally:
+        sp.stop_all(15.0, group=True)
+    run_dir = runs_dir / run
+
+    def stats(name: str) -> dict:
+        return json.loads((run_dir / f"{name}.stats.json").read_text())
+
+    w = stats("world-0")
+    lat = w["tick_latency_us"]
+    return {
+        "kind": "real",
+        "agents": n,
+        "episodes": w["episodes"],
+        "ticks": w["ticks"],
+        "seconds": w["seconds"],
+        "wall_seconds": round(wall, 2),
+        "ticks_per_second": w["ticks_per_second"],
+        "p50_us": lat["p50"],
+        "p99_us": lat["p99"],
+        "max_us": lat["max"],
+        "resends": w["resends"],
+        "drops": sum(w["drops"].values()),
+        "drops_by_reason": w["drops"],
+        "rss_kib": {
+            "world": w.get("peak_rss_kib"),
+            "agents": [stats(f"agent-{i}").get("peak_rss_kib") for i in range(n)],
+            "router": stats("router-0").get("peak_rss_kib"),
+        },
+        "spec": str(spec_path),
+    }
+
+
+# -- report ------------------------------------------------------------------------------------
+def median(xs):
+    xs = [x for x in xs if x is not None]
+    return statistics.median(xs) if xs else None
+
+
+def mib(kib: int | None) -> str:
+    return "-" if kib is None else f"{kib / 1024:.1f}"
+
+
+def summarise(rounds: list[dict]) -> dict:
+    """Medians per configuration over rounds, and the median of per-round ratios."""
+    configs: dict[str, list[dict]] = {}
+    for rnd in rounds:
+        for key, res in rnd["results"].items():
+            configs.setdefault(key, []).append(res)
+    summary = {}
+    for key, runs in configs.items():
+        agent_rss = [a for r in runs for a in r["rss_kib"]["agents"] if a is not None]
+        summary[key] = {
+            "kind": runs[0]["kind"],
+            "agents": runs[0]["agents"],
+            "runs": len(runs),
+            "ticks_per_second": median(r["ticks_per_second"] for r in runs),
+            "p50_us": median(r["p50_us"] for r in runs),
+            "p99_us": median(r["p99_us"] for r in runs),
+            "resends": sum(r["resends"] for r in runs),
+            "drops": sum(r["drops"] for r in runs),
+            "peak_rss_kib": {
+                "world": max((r["rss_kib"]["world"] or 0) for r in runs) or None,
+                "agent": max(agent_rss) if agent_rss else None,
+                "router": max((r["rss_kib"]["router"] or 0) for r in runs) or None,
+            },
+        }
+    ratios = {}
+    for n in REAL_AGENTS:
+        per_round = [rnd["ratios"].get(n) for rnd in rounds]
+        per_round = [r for r in per_round if r is not None]
+        if per_round:
+            ratios[n] = {"median": round(median(per_round), 3), "rounds": per_round}
+    return {"configs": summary, "ratios": ratios}
+
+
+def format_table(summary: dict) -> str:
+    head = (
+        "| run | agents | ticks/s | period us | p50 us | p99 us | real/probe | resends | drops "
+        "| RSS world MiB | RSS agent MiB | RSS router MiB |"
+    )
+    lines = [head, "|" + "---|" * 12]
+    configs = summary["configs"]
+    order = sorted(configs, key=lambda k: (configs[k]["agents"], configs[k]["kind"] != "probe"))
+    for key in order:
+        c = configs[key]
+        tps = c["ticks_per_second"]
+        ratio = "-"
+        if c["kind"] == "real" and c["agents"] in summary["ratios"]:
+            ratio = f"{summary['ratios'][c['agents']]['median']:.2f}"
+        rss = c["peak_rss_kib"]
+        lines.append(
+            f"| {c['kind']} | {c['agents']} | {tps:,.0f} | {1e6 / tps:,.0f} | {c['p50_us']:,.0f} "
+            f"| {c['p99_us']:,.0f} | {ratio} | {c['resends']} | {c['drops']} "
+            f"| {mib(rss['world'])} | {mib(rss['agent'])} | {mib(rss['router'])} |"
+        )
+    return "\n".join(lines)
+
+
+def check_targets(summary: dict) -> dict:
+    r2 = summary["ratios"].get(2)
+    agent_rss = [
+        c["peak_rss_kib"]["agent"]
+        for c in summary["configs"].values()
+        if c["kind"] == "real" and c["peak_rss_kib"]["agent"] is not None
+    ]
+    worst = max(agent_rss) if agent_rss else None
+    return {
+        "ratio_2_agents": {
+            "target": f">= {RATIO_TARGET}",
+            "value": r2["median"] if r2 else None,
+            "met": bool(r2 and r2["median"] >= RATIO_TARGET),
+        },
+        "agent_peak_rss": {
+            "target": f"< {AGENT_RSS_TARGET_BYTES / 1e6:.0f} MB",
+            "value_mb": round(worst * 1024 / 1e6, 1) if worst else None,
+            "met": bool(worst and worst * 1024 < AGENT_RSS_TARGET_BYTES),
+        },
+    }
+
+
+# -- main --------------------------------------------------------------------------------------
+def round_plan(rnd: int, probe_agents: tuple[int, ...]) -> list[tuple[str, int]]:
+    """Interleaved runs of one round; each probe/real pair swaps order every other round."""
+    plan: list[tuple[str, int]] = []
+    for n in sorted(set(probe_agents) | set(REAL_AGENTS)):
+        pair = [("probe", n)] if n in probe_agents else []
+        if n in REAL_AGENTS:
+            pair.append(("real", n))
+        plan.extend(reversed(pair) if rnd % 2 else pair)
+    return plan
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        description="Lockstep ticks/s of `wolfpack up` against a bare zenoh-python probe "
+        "(same topology, same callback style), measured interleaved in one run.",
+        epilog="Run from the project root inside its virtualenv. Writes the JSON to --out.",
+    )
+    p.add_argument("--repeats", type=int, default=None, help="rounds (default 3; 1 with --quick)")
+    p.add_argument("--quick", action="store_true", help="1 round of short runs (smoke test)")
+    p.add_argument(
+        "--probe-seconds", type=float, default=None, help="timed phase of each probe (default 5)"
+    )
+    p.add_argument("--probe-warmup", type=int, default=200, help="untimed probe ticks first")
+    p.add_argument(
+        "--probe-agents",
+        type=int,
+        nargs="+",
+        default=list(PROBE_AGENTS),
+        help="agent counts of the probe (default 2 4 8)",
+    )
+    p.add_argument("--episodes-2", type=int, default=None, help="episodes of the 2-agent run")
+    p.add_argument("--episodes-4", type=int, default=None, help="episodes of the 4-agent run")
+    p.add_argument("--spec", type=Path, default=DEFAULT_SPEC, help="spec of the real runs")
+    p.add_argument("--timeout", type=float, default=300.0, help="seconds allowed per real run")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output path")
+    p.add_argument("--keep", action="store_true", help="keep the run directories and logs")
+    return p
+
+
+def _terminated(signum, frame) -> None:
+    raise SystemExit(128 + signum)  # unwind through the finally blocks that stop children
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, _terminated)
+    repeats = args.repeats or (1 if args.quick else 3)
+    probe_s = args.probe_seconds or (1.5 if args.quick else 5.0)
+    eps = dict(QUICK_EPISODES if args.quick else DEFAULT_EPISODES)
+    eps[2] = args.episodes_2 or eps[2]
+    eps[4] = args.episodes_4 or eps[4]
+    probe_agents = tuple(args.probe_agents)
+
+    machine = machine_info()
+    print(
+        f"machine: {machine['cpu']}, {machine['cores']} cores ({machine['usable_cores']} usable), "
+        f"Python {machine['python']}, zenoh {machine['zenoh']}, "
+        f"load {' '.join(f'{x:.2f}' for x in machine['loadavg'] or [])}",
+        flush=True,
+    )
+    print(
+        f"rounds {repeats}; probe {probe_s:g} s per run after {args.probe_warmup} warm-up ticks; "
+        f"real runs {eps[2]} episodes (2 agents), {eps[4]} episodes (4 agents)",
+        flush=True,
+    )
+    work = Path(tempfile.mkdtemp(prefix="lockstep-bus-"))
+    rounds: list[dict] = []
+    t_start = time.perf_counter()
+    try:
+        for rnd in range(repeats):
+            results: dict[str, dict] = {}
+            for kind, n in round_plan(rnd, probe_agents):
+                if kind == "probe":
+                    res = run_probe(n, probe_s, args.probe_warmup, work)
+                else:
+                    res = run_real(n, eps[n], args.spec, work, f"r{rnd}n{n}", args.timeout)
+                results[f"{kind}-{n}"] = res
+                print(
+                    f"  round {rnd + 1}/{repeats} {kind:5s} n={n}: "
+                    f"{res['ticks_per_second']:8,.0f} ticks/s, p50 {res['p50_us']:6,.0f} us, "
+                    f"p99 {res['p99_us']:7,.0f} us, {res['ticks']} ticks, "
+                    f"{res['resends']} resends, {res['drops']} drops "
+                    f"({res['wall_seconds']:.1f} s wall)",
+                    flush=True,
+                )
+            ratios = {
+                n: round(results[f"real-{n}"]["ticks_per_second"]
+                         / results[f"probe-{n}"]["ticks_per_second"], 3)
+                for n in REAL_AGENTS
+                if f"real-{n}" in results and f"probe-{n}" in results
+            }  # fmt: skip
+            rounds.append({"round": rnd, "results": results, "ratios": ratios})
+    finally:
+        if args.keep:
+            print(f"kept run directories and logs in {work}")
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+    elapsed = time.perf_counter() - t_start
+
+    summary = summarise(rounds)
+    targets = check_targets(summary)
+    print()
+    print(f"Lockstep bus, medians of {repeats} round(s) ({elapsed:.0f} s); ratio = median of "
+          "per-round real/probe ticks/s; RSS = peak (VmHWM) max over rounds")  # fmt: skip
+    print()
+    print(format_table(summary))
+    print()
+    t = targets["ratio_2_agents"]
+    print(
+        f"target real/probe ticks/s with 2 agents {t['target']}: "
+        f"{t['value'] if t['value'] is not None else '-'} -> "
+        f"{'MET' if t['met'] else 'NOT MET'}"
+    )
+    t = targets["agent_peak_rss"]
+    print(
+        f"target agent peak RSS {t['target']}: max {t['value_mb']} MB -> "
+        f"{'MET' if t['met'] else 'NOT MET'}"
+    )
+
+    out = {
+        "machine": machine,
+        "settings": {
+            "repeats": repeats,
+            "quick": args.quick,
+            "probe_seconds": probe_s,
+            "probe_warmup": args.probe_warmup,
+            "probe_agents": list(probe_agents),
+            "episodes": eps,
+            "spec": str(args.spec),
+        },
+        "payload_bytes": {n: payload_sizes(n) for n in sorted(set(probe_agents))},
+        "rounds": rounds,
+        "summary": summary,
+        "targets": targets,
+        "elapsed_seconds": round(elapsed, 1),
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
