@@ -95,10 +95,6 @@ class Robot:
             self._deferred = None
             self.learner.update(d[0], d[1], d[2], d[3], False)
 
-    @property
-    def in_episode(self) -> bool:
-        return self._prev is not None
-
     def greedy_action(self, observation: Sequence[int]) -> int:
         """The learned action for ``observation`` (eq. 26); the fallback answers states the
         Q-table never visited, if one is set and it has an answer."""

@@ -20,7 +20,6 @@ from dataclasses import dataclass
 PREFIX = "wolfpack"
 ROLES = ("router", "world", "agent", "approximator", "viewer", "client")
 _RUN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
-_AGENT_KEY = re.compile(r"/agent/(\d{1,6})/(obs|act|snapshot)$")
 
 
 def check_run(run: str) -> str:
@@ -57,10 +56,6 @@ class Keys:
     @property
     def all_acts(self) -> str:
         return f"{self.root}/agent/*/act"
-
-    @property
-    def all_snapshots(self) -> str:
-        return f"{self.root}/agent/*/snapshot"
 
     # world
     @property
@@ -100,14 +95,6 @@ class Keys:
         return f"{self.root}/**"
 
     # parsing
-    def agent_of(self, key: str) -> int | None:
-        """The agent id in an ``agent/<id>/...`` key of this run, or None."""
-        key = str(key)
-        if not key.startswith(self.root + "/"):
-            return None
-        m = _AGENT_KEY.search(key[len(self.root) :])
-        return int(m.group(1)) if m else None
-
     @staticmethod
     def alive_parts(key: str) -> tuple[str, str] | None:
         """(role, id) of a liveliness key, or None."""

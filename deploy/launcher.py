@@ -26,6 +26,7 @@ from bus.keys import Keys
 from bus.messages import EpisodeEnd, MessageError
 from bus.session import make_config, open_session, payload_bytes
 from deploy.local import build_report, write_learning_plot
+from deploy.progress import TrainingProgress
 from deploy.report import format_report
 from deploy.rundir import RunDir
 from deploy.spec import RunSpec
@@ -156,7 +157,7 @@ def up(
     connect = _connect_endpoint(listen)
     common = ["--run", run, "--runs-dir", str(runs_dir), "--connect", connect]
 
-    bar = _progress_bar(spec) if progress else None
+    bar = TrainingProgress(spec.run.episodes, spec.run.name) if progress else None
     write = bar.write if bar is not None else print
     sup = Supervisor(write)
     t0 = time.perf_counter()
@@ -227,12 +228,9 @@ def report_from_run(spec: RunSpec, run_dir: RunDir, seconds: float) -> dict:
 class _Progress:
     """Follows ``world/episode`` on the bus to drive the progress bar."""
 
-    def __init__(self, connect: str, keys: Keys, bar) -> None:
+    def __init__(self, connect: str, keys: Keys, bar: TrainingProgress | None) -> None:
         self.connect, self.keys, self.bar = connect, keys, bar
         self._session = None
-        self._recent: deque = deque(maxlen=20)
-        self._steps = 0
-        self._t0 = time.perf_counter()
 
     def __enter__(self) -> _Progress:
         if self.bar is None:
@@ -247,27 +245,11 @@ class _Progress:
             msg = EpisodeEnd.decode(payload_bytes(sample))
         except MessageError:
             return
-        self._recent.append(msg.delivered)
-        self._steps += msg.steps
-        dt = time.perf_counter() - self._t0
-        self.bar.update(1)
-        self.bar.set_postfix(
-            ret=f"{sum(msg.returns):.0f}",
-            steps=msg.steps,
-            success=f"{sum(self._recent) / len(self._recent):.0%}",
-            sps=f"{self._steps / dt:,.0f}",
-            refresh=False,
-        )
+        self.bar.episode(msg.steps, msg.returns, msg.delivered)
 
     def __exit__(self, *exc: object) -> None:
         if self._session is not None:
             self._session.close()
-
-
-def _progress_bar(spec: RunSpec):
-    from tqdm import tqdm
-
-    return tqdm(total=spec.run.episodes, unit="ep", desc=spec.run.name, dynamic_ncols=True)
 
 
 def up_from_args(args: argparse.Namespace) -> int:
@@ -286,7 +268,7 @@ def up_from_args(args: argparse.Namespace) -> int:
     except ChildFailed as exc:
         print(f"wolfpack up: {exc}", file=sys.stderr)
         return 1
-    print(format_report(report))
+    print(format_report(report, spec.world.build(spec.world_seed()).layout))
     bus = report.get("bus", {})
     if bus:
         lat = bus["tick_latency_us"]

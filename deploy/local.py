@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 from agents.evaluate import greedy_rollout
 from agents.robot import Robot
+from deploy.progress import TrainingProgress
 from deploy.report import convergence, greedy_check
 from deploy.rundir import RunDir
 from deploy.spec import RunSpec
@@ -74,7 +75,7 @@ def train_local(
     if run_dir is not None:
         run_dir.write_spec(spec.to_toml())
         log = run_dir.episodes_writer()
-    bar = _progress(spec) if progress else None
+    bar = TrainingProgress(spec.run.episodes, spec.run.name) if progress else None
     records: list[dict] = []
     t0 = time.perf_counter()
 
@@ -92,7 +93,7 @@ def train_local(
                 for r in robots:
                     run_dir.write_snapshot(r.agent_id, r.snapshot(), done)
         if bar is not None:
-            _tick(bar, records, time.perf_counter() - t0)
+            bar.episode(summary.steps, summary.returns, summary.delivered)
 
     try:
         run_episodes(env, robots, spec.run.episodes, on_episode)
@@ -159,23 +160,3 @@ def build_report(
             for r in robots
         ],
     }
-
-
-def _progress(spec: RunSpec):
-    from tqdm import tqdm
-
-    return tqdm(total=spec.run.episodes, unit="ep", desc=spec.run.name, dynamic_ncols=True)
-
-
-def _tick(bar, records: list[dict], seconds: float) -> None:
-    steps = sum(r["steps"] for r in records)
-    last = records[-1]
-    recent = records[-20:]
-    bar.update(1)
-    bar.set_postfix(
-        ret=f"{sum(last['returns']):.0f}",
-        steps=last["steps"],
-        success=f"{sum(r['delivered'] for r in recent) / len(recent):.0%}",
-        sps=f"{steps / seconds:,.0f}" if seconds > 0 else "-",
-        refresh=False,
-    )

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 from agents.evaluate import greedy_rollout
 from agents.robot import Robot
-from world.grid import GridTransport
+from world.grid import GridTransport, Layout
 from world.solver import optimal_steps
 
 
@@ -36,7 +36,40 @@ def convergence(episodes: list[dict]) -> dict:
     return {"episodes_to_first_greedy_delivery": first, "episodes_to_stable_greedy": stable}
 
 
-def format_report(report: dict) -> str:
+def draw_path(layout: Layout, path: list[list[int]]) -> str:
+    """The greedy joint path on the map (the paper's Figure 4): each agent's cells as its
+    letter (a, b, ...; '+' where two paths cross), the target's carried route as 't'."""
+    n = len(path[0]) // 3
+    marks: dict[tuple[int, int], str] = {}
+    for obs in path:
+        for i in range(n):
+            x, y = obs[3 * i], obs[3 * i + 1]
+            letter = "abcd"[i]
+            old = marks.get((x, y))
+            marks[(x, y)] = letter if old in (None, letter) else "+"
+    # the target moves with its holders once they all hold: follow agent 0's offset
+    offsets = {1: (1, 0), 2: (-1, 0), 3: (0, 1), 4: (0, -1)}
+    for obs in path:
+        if all(obs[3 * i + 2] for i in range(n)):
+            dx, dy = offsets[obs[2]]
+            marks[(obs[0] + dx, obs[1] + dy)] = "t"
+    rows = []
+    for y in range(layout.height, 0, -1):
+        row = []
+        for x in range(1, layout.width + 1):
+            if (x, y) in layout.obstacles:
+                row.append("#")
+            elif (x, y) in marks:
+                row.append(marks[(x, y)])
+            elif (x, y) == layout.target:
+                row.append("T")
+            else:
+                row.append("=" if y == layout.home_row else ".")
+        rows.append(" ".join(row))
+    return "\n".join(rows)
+
+
+def format_report(report: dict, layout: Layout | None = None) -> str:
     g = report["greedy"]
     t = report["training"]
     conv = report.get("convergence", {})
@@ -64,4 +97,7 @@ def format_report(report: dict) -> str:
         )
     states = "  ".join(f"agent {a['id']}: {a['states']:,}" for a in report["learners"])
     lines.append(f"  states visited           {states}")
+    if layout is not None and g["delivered"]:
+        lines.append("  greedy path (a, b: the agents; t: the carried target; # obstacles):")
+        lines += ["      " + row for row in draw_path(layout, g["path"]).splitlines()]
     return "\n".join(lines)

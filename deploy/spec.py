@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 import tomllib
 import zlib
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -24,10 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from bus.keys import check_run
 from learner.wolf_phc import WoLFPHCConfig
 from world.config import WorldConfig
-
-RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
 class SpecError(ValueError):
@@ -113,12 +111,11 @@ def _clean(d: dict) -> dict:
 
 
 def check_run_name(name: str) -> str:
-    if not isinstance(name, str) or not RUN_NAME.match(name):
-        raise ValueError(
-            f"run name {name!r} must be 1-64 characters of letters, digits, '_', '.', '-' "
-            "(it becomes a Zenoh key segment and a directory name)"
-        )
-    return name
+    """A run name must work as a Zenoh key segment and a directory name (bus.keys rules)."""
+    try:
+        return check_run(name)
+    except ValueError as exc:
+        raise ValueError(f"{exc} (it becomes a Zenoh key segment and a directory name)") from None
 
 
 def derive_seed(seed: int, role: str, index: int) -> int:

@@ -56,9 +56,6 @@ def test_keys_are_exactly_the_contract():
     assert k.alive("agent", 2) == "wolfpack/demo/alive/agent/2"
     assert k.approximator == "wolfpack/demo/approximator/**"
     assert k.all_acts == "wolfpack/demo/agent/*/act"
-    assert k.agent_of("wolfpack/demo/agent/7/act") == 7
-    assert k.agent_of("wolfpack/other/agent/7/act") is None
-    assert k.agent_of("wolfpack/demo/agent/x/act") is None
     assert Keys.alive_parts("wolfpack/demo/alive/world/0") == ("world", "0")
 
 

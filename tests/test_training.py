@@ -9,9 +9,11 @@ from pathlib import Path
 import pytest
 
 from deploy.local import train_local
+from deploy.report import draw_path
 from deploy.rundir import RunDir
 from deploy.spec import SpecError, load_spec, spec_from_dict
 from learner import WoLFPHC
+from world.grid import load_layout
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "specs" / "grid-paper.toml"
@@ -63,6 +65,11 @@ def test_wolf_phc_learns_to_deliver_on_the_paper_grid(seed):
     assert report["training"]["deliveries"] >= 40
     conv = report["convergence"]
     assert 1 <= conv["episodes_to_first_greedy_delivery"] <= conv["episodes_to_stable_greedy"]
+    # the path drawn on the map (the paper's Figure 4) ends with the target in the home row
+    rows = draw_path(load_layout("paper"), g["path"]).splitlines()
+    assert len(rows) == 7 and all(len(r.split()) == 8 for r in rows)
+    assert "t" in rows[0].split() and rows[1].split()[1:4] == ["#", "#", "#"]
+    assert rows[6].split()[1] in ("a", "+") and rows[6].split()[6] in ("b", "+")
 
 
 def test_eligibility_trace_reading_learns_faster_on_average():

@@ -78,7 +78,6 @@ class WorldServer:
         resend_after: float = 0.25,
         join_timeout: float = 120.0,
         agent_timeout: float = 30.0,
-        publish_state: bool = True,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -89,7 +88,6 @@ class WorldServer:
         self.resend_after = resend_after
         self.join_timeout = join_timeout
         self.agent_timeout = agent_timeout
-        self.publish_state = publish_state
         self.drops = DropCounter(log)
         self.stats = WorldStats()
         self._n_actions = info.action_space["n"]
@@ -253,7 +251,7 @@ class WorldServer:
         self._t_tick = time.perf_counter()
         for i in self.agent_ids:
             obs_pubs[i].put(self._payloads[i])
-        if self.publish_state and self._state_watched:
+        if self._state_watched:
             self._put_state(state_pub, views)
 
     def _complete_tick(self) -> None:

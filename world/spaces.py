@@ -29,10 +29,6 @@ class MultiDiscrete:
         object.__setattr__(self, "_radix", radix)
 
     @property
-    def shape(self) -> int:
-        return len(self.low)
-
-    @property
     def nvec(self) -> tuple[int, ...]:
         """Number of values of each element."""
         return self._radix  # type: ignore[attr-defined]
@@ -44,14 +40,6 @@ class MultiDiscrete:
         for r in self.nvec:
             n *= r
         return n
-
-    def contains(self, obs: Sequence[int]) -> bool:
-        if len(obs) != len(self.low):
-            return False
-        for o, lo, hi in zip(obs, self.low, self.high, strict=True):
-            if type(o) is not int or not lo <= o <= hi:
-                return False
-        return True
 
     def index(self, obs: Sequence[int]) -> int:
         """Bijective state index of ``obs`` in ``[0, size)``; ValueError if out of the space."""
