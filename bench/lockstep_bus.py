@@ -36,7 +36,6 @@ import argparse
 import contextlib
 import json
 import os
-import platform
 import re
 import shutil
 import signal
@@ -47,8 +46,9 @@ import sys
 import tempfile
 import time
 import tomllib
-from importlib import metadata
 from pathlib import Path
+
+from _machine import machine_info, machine_line
 
 from bus.messages import Act, Obs, WorldState
 
@@ -68,30 +68,6 @@ AGENT_RSS_TARGET_BYTES = 150 * 10**6
 
 
 # -- machine -----------------------------------------------------------------------------------
-def machine_info() -> dict:
-    cpu = platform.processor() or platform.machine()
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    try:
-        zenoh_version = metadata.version("eclipse-zenoh")
-    except metadata.PackageNotFoundError:
-        zenoh_version = "unknown"
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "usable_cores": usable,
-        "python": platform.python_version(),
-        "zenoh": zenoh_version,
-        "platform": platform.platform(),
-        "loadavg": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-    }
 
 
 def payload_sizes(n: int) -> dict:
@@ -471,9 +447,7 @@ def main(argv: list[str] | None = None) -> int:
 
     machine = machine_info()
     print(
-        f"machine: {machine['cpu']}, {machine['cores']} cores ({machine['usable_cores']} usable), "
-        f"Python {machine['python']}, zenoh {machine['zenoh']}, "
-        f"load {' '.join(f'{x:.2f}' for x in machine['loadavg'] or [])}",
+        f"machine: {machine_line(machine)}",
         flush=True,
     )
     print(

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import sys
 import time
@@ -29,6 +28,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _machine import machine_info, machine_line  # noqa: E402
 
 from deploy.local import train_local  # noqa: E402
 from deploy.spec import load_spec  # noqa: E402
@@ -131,16 +132,6 @@ def table(summary: dict, episodes: int) -> str:
     return "\n".join(rows)
 
 
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.machine()
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, default=10, help="seeds per reading (default 10)")
@@ -157,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarise(runs, args.episodes)
     print(
         f"grid-paper, 2 agents, Table 1 parameters, {args.seeds} seeds x {args.episodes} "
-        f"episodes per reading; {time.perf_counter() - t0:.0f} s on {cpu_name()}"
+        f"episodes per reading; {time.perf_counter() - t0:.0f} s on {machine_line(machine_info())}"
     )
     print(table(summary, args.episodes))
     args.out.parent.mkdir(parents=True, exist_ok=True)

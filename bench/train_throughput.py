@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import random
 import resource
 import statistics
@@ -48,7 +47,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
+from _machine import machine_info, machine_line
 
 from agents.robot import Robot
 from deploy.local import make_robots, run_episodes, train_local
@@ -330,28 +329,6 @@ def summarise(results: dict[str, list[dict]]) -> dict[str, dict]:
     return out
 
 
-def machine_info() -> dict:
-    model = None
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-    return {
-        "cpu": model or platform.processor() or "unknown",
-        "cores": os.cpu_count(),
-        "usable_cores": usable,
-        "python": f"{platform.python_implementation()} {platform.python_version()}",
-        "platform": platform.platform(),
-        "numpy": np.__version__,
-        "loadavg_at_start": [round(x, 2) for x in os.getloadavg()],
-    }
-
-
 def _mib(kib: float) -> str:
     return f"{kib / 1024:.1f}"
 
@@ -519,9 +496,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     machine = machine_info()
     print(
-        f"Machine: {machine['cpu']} | {machine['cores']} cores ({machine['usable_cores']} usable)"
-        f" | {machine['python']} | {machine['platform']} | numpy {machine['numpy']}"
-        f" | load avg {' '.join(map(str, machine['loadavg_at_start']))}",
+        f"Machine: {machine_line(machine)}",
         flush=True,
     )
     spec = load_spec(args.spec)
