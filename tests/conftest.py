@@ -12,6 +12,13 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# Property tests search the same examples on every run (CI included), so a failure is
+# reproducible; HYPOTHESIS_PROFILE=explore searches new ones.
+settings.register_profile("ci", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "specs" / "grid-paper.toml"

@@ -19,7 +19,7 @@ from bus import (
     WorldInfo,
     WorldState,
 )
-from bus.messages import ALL_MESSAGES
+from bus.messages import ALL_MESSAGES, Message
 from bus.session import make_config
 
 OBS = Obs(12, 1, 3, (2, 1, 0, 7, 1, 0), 1.0, False, False)
@@ -227,16 +227,18 @@ def test_session_config_from_flags_and_files(tmp_path):
     st.sampled_from([Obs, Act]),
 )
 def test_fast_paths_accept_exactly_what_the_validators_accept(d, cls):
-    """Obs and Act decode on an inline fast path; the generic validators are the reference."""
+    """Obs and Act decode on an inline fast path; the generic decoder (size, msgpack, map,
+    version, kind, then every field's validator) is the reference."""
     d["kind"] = cls.kind
+    payload = msgpack.packb(d)
     try:
-        expected = cls._from_body(dict(d))
+        expected = Message.decode.__func__(cls, payload)
     except MessageError as exc:
         with pytest.raises(MessageError) as got:
-            cls.decode(msgpack.packb(d))
+            cls.decode(payload)
         assert got.value.reason == exc.reason
     else:
-        assert cls.decode(msgpack.packb(d)) == expected
+        assert cls.decode(payload) == expected
 
 
 @pytest.mark.parametrize("msg", [OBS, Act(3, 1), Act(3, None)], ids=str)
