@@ -216,7 +216,7 @@ def report_from_run(spec: RunSpec, run_dir: RunDir, seconds: float) -> dict:
     ]
     records = run_dir.read_episodes()
     steps = sum(r["steps"] for r in records)
-    report = build_report(spec, robots, records, steps, seconds, mode="distributed")
+    report = build_report(spec, env, robots, records, steps, seconds, mode="distributed")
     world_stats = run_dir.path / "world-0.stats.json"
     if world_stats.is_file():
         import json

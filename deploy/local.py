@@ -104,7 +104,7 @@ def train_local(
             log.close()
     seconds = time.perf_counter() - t0
     steps = sum(r["steps"] for r in records)
-    report = build_report(spec, robots, records, steps, seconds, mode="local")
+    report = build_report(spec, eval_env, robots, records, steps, seconds, mode="local")
     if run_dir is not None:
         for r in robots:
             run_dir.write_snapshot(r.agent_id, r.snapshot())
@@ -132,6 +132,7 @@ def write_learning_plot(run_dir: RunDir, records: list[dict], report: dict) -> N
 
 def build_report(
     spec: RunSpec,
+    env: GridTransport,
     robots: list[Robot],
     records: list[dict],
     steps: int,
@@ -139,7 +140,7 @@ def build_report(
     *,
     mode: str,
 ) -> dict:
-    env = spec.world.build(spec.world_seed())
+    """``env`` is the run's world, used for the final greedy check (it gets reset)."""
     return {
         "run": spec.run.name,
         "mode": mode,

@@ -19,6 +19,14 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, out: Path) -> Path:
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
 def learning_curves(records: Sequence[dict], out: Path, *, title: str, optimum: int | None):
     """Steps per training episode, deliveries, and greedy-policy checks, as one PNG."""
     plt = _pyplot()
@@ -42,11 +50,7 @@ def learning_curves(records: Sequence[dict], out: Path, *, title: str, optimum: 
     ax.set_ylabel("steps")
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, out)
 
 
 def study_curves(curves: dict[str, list[float]], out: Path, *, title: str, paper: int | None):
@@ -62,8 +66,4 @@ def study_curves(curves: dict[str, list[float]], out: Path, *, title: str, paper
     ax.set_ylabel("seeds whose greedy policy delivers")
     ax.set_title(title)
     ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, out)
