@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -35,7 +36,7 @@ def make_config(
         try:
             conf = zenoh.Config.from_file(str(p))
         except Exception as exc:  # zenoh raises its own error type for bad JSON5
-            raise ValueError(f"Zenoh config {p}: {exc}") from exc
+            raise ValueError(f"Zenoh config {p}: {zenoh_config_error(exc, p)}") from None
     else:
         conf = zenoh.Config()
     if mode is not None:
@@ -49,6 +50,25 @@ def make_config(
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return conf
+
+
+_ZENOH_CONFIG_ERROR = re.compile(
+    r'msg: "((?:[^"\\]|\\.)*)", location: Some\(Location \{ line: (\d+), column: (\d+)'
+)
+
+
+def zenoh_config_error(exc: Exception, path: Path) -> str:
+    """Zenoh's config error without its Rust debug dressing, with the offending line."""
+    text = str(exc)
+    m = _ZENOH_CONFIG_ERROR.search(text)
+    if m is None:
+        return re.sub(r" at /\S+\.rs:\d+\.?", "", text).strip()
+    msg, line, col = m[1].replace('\\"', '"'), int(m[2]), int(m[3])
+    try:
+        src = path.read_text().splitlines()[line - 1].strip()
+    except (OSError, IndexError, UnicodeDecodeError):
+        src = ""
+    return f"{msg} (line {line}, column {col}" + (f": {src}" if src else "") + ")"
 
 
 def add_session_args(p: argparse.ArgumentParser, *, default_mode: str = "peer") -> None:

@@ -118,7 +118,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     from bus.session import config_from_args
     from deploy.nodes import run_router
 
-    if not args.listen:
+    if not args.listen and args.zenoh_config is None:  # a config file says where it listens
         args.listen = ["tcp/0.0.0.0:7447"]
     run_router(config_from_args(args), args.run, args.runs_dir)
     return 0
@@ -160,6 +160,23 @@ def cmd_agent(args: argparse.Namespace) -> int:
         info_timeout=args.join_timeout,
         world_timeout=args.world_timeout,
     )
+    return 0
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from deploy.certs import make_certs
+
+    check_run_name(args.run)
+    agents = range(args.agents)
+    hosts = args.host or ["localhost", "127.0.0.1"]
+    paths = make_certs(
+        args.run, args.out, agents=agents, hosts=hosts, router_endpoint=args.endpoint,
+        days=args.days,
+    )  # fmt: skip
+    print(f"CA and {len(paths)} identities of run {args.run} in {args.out}:")
+    for ident, p in paths.items():
+        print(f"  {ident:<14} {p}")
+    print(f"keep {args.out / 'ca.key'} off the robots; copy each host only its own .json5")
     return 0
 
 
@@ -223,6 +240,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
+        "--secure",
+        action="store_true",
+        help="mutual TLS and access control: a certificate per process (made in "
+        "runs/<NAME>/certs unless --certs is given), everything through the router",
+    )
+    p.add_argument(
+        "--certs",
+        type=Path,
+        metavar="DIR",
+        help="with --secure: the directory `wolfpack certs` made for this run",
+    )
+    p.add_argument(
         "--child-log-level",
         default="INFO",
         choices=["DEBUG", "INFO", "WARNING", "ERROR"],
@@ -276,6 +305,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser(
+        "certs",
+        help="make a CA, certificates and Zenoh configs for a secure run",
+        description="Make a private CA and one certificate per identity of run NAME "
+        "(router, world, agent-<id>, approximator, viewer), and for each a Zenoh config: "
+        "the router listens with mutual TLS and allows each identity only its own keys; "
+        "everyone else connects to it as a client. Each .json5 holds its private key.",
+    )
+    p.add_argument("--run", required=True, metavar="NAME", help="the run the certificates are for")
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory")
+    p.add_argument("--agents", type=int, default=2, help="number of agents (default 2)")
+    p.add_argument(
+        "--host",
+        action="append",
+        metavar="NAME_OR_IP",
+        help="a name or address clients use to reach the router (repeatable; "
+        "default localhost and 127.0.0.1); the first goes into the clients' endpoint",
+    )
+    p.add_argument(
+        "--endpoint",
+        metavar="tls/HOST:PORT",
+        help="the router's endpoint in the configs (default tls/<first host>:7447)",
+    )
+    p.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    p.set_defaults(func=cmd_certs)
+
+    p = sub.add_parser(
         "layout",
         help="show a grid layout and its exact optimum",
         description="Print a built-in layout (or a layout TOML file) and the "
@@ -298,7 +353,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     signal.signal(signal.SIGTERM, _terminate)
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()  # a reader that went away shows here, not at interpreter exit
+        return code
+    except BrokenPipeError:
+        return _reader_gone()
     except (SpecError, FileNotFoundError, ValueError) as exc:
         print(f"wolfpack: error: {exc}", file=sys.stderr)
         return 2
@@ -311,6 +370,16 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Terminated:
         return 143
+
+
+def _reader_gone() -> int:
+    """``wolfpack layout paper | head -3``: the reader left; exit quietly, as ``cat`` would
+    (128 + SIGPIPE), with stdout pointed at /dev/null so the final flush cannot fail."""
+    import os
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 128 + signal.SIGPIPE
 
 
 class Terminated(BaseException):

@@ -148,14 +148,27 @@ def up(
     listen: str = DEFAULT_LISTEN,
     progress: bool = True,
     log_level: str = "INFO",
+    secure: bool = False,
+    certs: Path | None = None,
 ) -> dict:
-    """Run ``spec`` distributed on this machine; returns the report (also written)."""
+    """Run ``spec`` distributed on this machine; returns the report (also written).
+
+    ``secure``: every process gets its own certificate and Zenoh config (mutual TLS, access
+    control on the router, see :mod:`deploy.certs`), from ``certs`` (made by ``wolfpack
+    certs``) or made afresh in ``runs/<run>/certs``."""
     run = spec.run.name
     run_dir = RunDir(runs_dir / run)
     run_dir.write_spec(spec.to_toml())
     spec_file = str(run_dir.path / "spec.toml")
+    configs: dict[str, list[str]] = {}
+    if secure or certs is not None:
+        listen = _tls_endpoint(listen)
+        configs = _secure_configs(spec, run_dir, listen, certs)
     connect = _connect_endpoint(listen)
     common = ["--run", run, "--runs-dir", str(runs_dir), "--connect", connect]
+
+    def conf(identity: str) -> list[str]:
+        return configs.get(identity, [])
 
     bar = TrainingProgress(spec.run.episodes, spec.run.name) if progress else None
     write = bar.write if bar is not None else print
@@ -172,19 +185,22 @@ def up(
                 run,
                 "--runs-dir",
                 str(runs_dir),
+                *conf("router"),
                 log_level=log_level,
             ),
         )
         _wait_for_port(connect, 15.0, router)
-        sup.start("world", child_argv("world", "--spec", spec_file, *common, log_level=log_level))
+        sup.start("world", child_argv("world", "--spec", spec_file, *common, *conf("world"),
+                                      log_level=log_level))  # fmt: skip
         for i in range(spec.world.agents):
             sup.start(
                 f"agent-{i}",
                 child_argv("agent", "--id", str(i), "--spec", spec_file, *common,
-                           log_level=log_level),
+                           *conf(f"agent-{i}"), log_level=log_level),
             )  # fmt: skip
         workers = {"world"} | {f"agent-{i}" for i in range(spec.world.agents)}
-        with _Progress(connect, Keys(run), bar):
+        viewer_conf = configs.get("viewer", [None, None])[1]
+        with _Progress(connect, Keys(run), bar, viewer_conf):
             while not sup.all_exited(workers):
                 bad = sup.failed()
                 if bad is not None:
@@ -225,17 +241,45 @@ def report_from_run(spec: RunSpec, run_dir: RunDir, seconds: float) -> dict:
     return report
 
 
+def _tls_endpoint(listen: str) -> str:
+    """``listen`` as a TLS endpoint (a secure run listens on TLS only)."""
+    proto, sep, addr = listen.partition("/")
+    if not sep or proto not in ("tcp", "tls"):
+        raise ValueError(f"a secure run listens on tls/HOST:PORT, got {listen!r}")
+    return f"tls/{addr}"
+
+
+def _secure_configs(
+    spec: RunSpec, run_dir: RunDir, listen: str, certs: Path | None
+) -> dict[str, list[str]]:
+    """``--zenoh-config FILE`` flags of every identity of a secure run."""
+    from deploy.certs import check_certs, identity_names, make_certs
+
+    agents = range(spec.world.agents)
+    if certs is None:
+        paths = make_certs(
+            spec.run.name, run_dir.path / "certs", agents=agents, router_endpoint=listen
+        )
+        log.info("secure run: certificates and Zenoh configs in %s", run_dir.path / "certs")
+    else:
+        paths = check_certs(certs, spec.run.name, identity_names(agents))
+    return {ident: ["--zenoh-config", str(p)] for ident, p in paths.items()}
+
+
 class _Progress:
     """Follows ``world/episode`` on the bus to drive the progress bar."""
 
-    def __init__(self, connect: str, keys: Keys, bar: TrainingProgress | None) -> None:
-        self.connect, self.keys, self.bar = connect, keys, bar
+    def __init__(
+        self, connect: str, keys: Keys, bar: TrainingProgress | None, config: str | None = None
+    ) -> None:
+        self.connect, self.keys, self.bar, self.config = connect, keys, bar, config
         self._session = None
 
     def __enter__(self) -> _Progress:
         if self.bar is None:
             return self
-        conf = make_config(mode="client", connect=[self.connect])
+        mode = None if self.config else "client"
+        conf = make_config(self.config, mode=mode, connect=[self.connect])
         self._session = open_session(conf)
         self._session.declare_subscriber(self.keys.world_episode, self._on_episode)
         return self
@@ -264,6 +308,8 @@ def up_from_args(args: argparse.Namespace) -> int:
             listen=listen,
             progress=not getattr(args, "no_progress", False),
             log_level=getattr(args, "child_log_level", "INFO"),
+            secure=getattr(args, "secure", False),
+            certs=getattr(args, "certs", None),
         )
     except ChildFailed as exc:
         print(f"wolfpack up: {exc}", file=sys.stderr)

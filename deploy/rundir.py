@@ -20,6 +20,8 @@ import os
 import tempfile
 from pathlib import Path
 
+from learner.snapshot import SnapshotError, unpack_snapshot
+
 
 def atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -59,11 +61,18 @@ class RunDir:
         atomic_write(p, data)
         return p
 
-    def read_snapshot(self, agent_id: int) -> bytes:
-        p = self.snapshot_path(agent_id)
+    def read_snapshot(self, agent_id: int, episode: int | None = None) -> bytes:
+        """The bytes of a snapshot file, checked: SnapshotError naming the file and what is
+        wrong with it (truncated, corrupt, a field of the wrong size, ...)."""
+        p = self.snapshot_path(agent_id, episode)
         if not p.is_file():
             raise FileNotFoundError(f"no snapshot for agent {agent_id}: {p} is missing")
-        return p.read_bytes()
+        data = p.read_bytes()
+        try:
+            unpack_snapshot(data)
+        except SnapshotError as exc:
+            raise SnapshotError(f"{p}: {exc}") from None
+        return data
 
     def write_spec(self, toml_text: str) -> None:
         atomic_write(self.path / "spec.toml", toml_text.encode())

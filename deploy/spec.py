@@ -180,7 +180,20 @@ def load_spec(path: str | Path) -> RunSpec:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise SpecError(f"{p}: not valid TOML: {exc}") from exc
     spec = spec_from_dict(data, str(p))
+    _check_layout(spec, p)
     return _coerce_floats(spec)
+
+
+def _check_layout(spec: RunSpec, source: Path) -> None:
+    """A spec naming a layout file that cannot be used fails when it is loaded."""
+    if spec.world.layout == "random":
+        return
+    from world.grid import load_layout
+
+    try:
+        load_layout(spec.world.layout)
+    except (ValueError, FileNotFoundError) as exc:
+        raise SpecError(f"{source}: world.layout = {spec.world.layout!r}: {exc}") from None
 
 
 def _coerce_floats(spec: RunSpec) -> RunSpec:

@@ -53,6 +53,15 @@ def assert_same_snapshots(a: RunDir, b: RunDir, agents: int = 2) -> None:
             assert (a.agent_dir(i) / name).read_bytes() == (b.agent_dir(i) / name).read_bytes()
 
 
+def assert_clean_world(stats: dict) -> None:
+    """No act was dropped or repeated except the answers to the world's own resends (under
+    load a resent observation is answered again, arriving while its tick is current or
+    just after: a duplicate or a stale tick, at most one per resend)."""
+    drops = dict(stats["drops"])
+    echoes = drops.pop("act/stale-tick", 0) + stats["duplicates"]
+    assert drops == {} and echoes <= stats["resends"], stats
+
+
 def strip_greedy(records):
     return [{k: r[k] for k in ("episode", "steps", "returns", "delivered")} for r in records]
 
@@ -76,7 +85,7 @@ def test_up_gives_the_same_snapshots_as_local_training(tmp_path):
     report = json.loads((dist.path / "report.json").read_text())
     assert report["mode"] == "distributed"
     assert report["bus"]["ticks"] == report["training"]["steps"] + 20
-    assert report["bus"]["drops"] == {} and report["bus"]["resends"] == 0
+    assert_clean_world(report["bus"])
 
 
 def foreign_agent(endpoint: str, run: str, agent_id: int, result: dict) -> None:
@@ -149,7 +158,8 @@ def test_a_foreign_client_joins_a_run_from_the_readme_contract(tmp_path, procs, 
     assert len(run.read_episodes()) == 15 and result["episodes"] == list(range(15))
     assert result["info"]["observation_space"] == {"low": [1, 1, 0] * 2, "high": [8, 7, 2] * 2}
     world = json.loads((run.path / "world-0.stats.json").read_text())
-    assert world["drops"] == {} and world["episodes"] == 15
+    assert world["episodes"] == 15
+    assert_clean_world(world)
 
     snap = result["snapshot"]
     assert (snap["v"], snap["kind"], snap["agent"], snap["episode"]) == (1, "snapshot", 0, 10)

@@ -22,7 +22,7 @@ import pytest
 from deploy.rundir import RunDir
 
 from conftest import PAPER, wolfpack_argv
-from test_distributed import strip_greedy, train_locally
+from test_distributed import assert_clean_world, strip_greedy, train_locally
 
 pytestmark = [pytest.mark.netns, pytest.mark.multiprocess]
 
@@ -299,7 +299,8 @@ def test_training_across_namespaces_gives_the_same_snapshots_as_local(tmp_path, 
     assert len(episodes) == 12, all_logs(procs)
     assert strip_greedy(episodes) == strip_greedy(local.read_episodes())
     stats = json.loads((world_dir.path / "world-0.stats.json").read_text())
-    assert stats["drops"] == {} and stats["episodes"] == 12, stats
+    assert stats["episodes"] == 12, stats
+    assert_clean_world(stats)
     assert (world_dir.path / "router-0.stats.json").is_file()
 
 

@@ -101,25 +101,45 @@ class Layout:
 
     @classmethod
     def from_dict(cls, d: dict) -> Layout:
-        try:
-            height = int(d.get("height", 7))
-            return cls(
-                name=str(d.get("name", "custom")),
-                width=int(d.get("width", 8)),
-                height=height,
-                home_row=int(d.get("home_row", height)),
-                target=_cell(d["target"]),
-                obstacles=frozenset(_cell(c) for c in d.get("obstacles", [])),
-                starts=tuple(_cell(c) for c in d["starts"]),
-            )
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"malformed layout: {exc!r}") from exc
+        """A layout from its TOML table; ValueError naming the field that is wrong."""
+        known = {"name", "width", "height", "home_row", "target", "obstacles", "starts"}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown key(s) {unknown}; known: {sorted(known)}")
+        for key in ("target", "starts"):
+            if key not in d:
+                raise ValueError(f"missing {key!r}")
+        name = d.get("name", "custom")
+        if not isinstance(name, str):
+            raise ValueError(f"name must be a string, got {name!r}")
+        width = _int_field(d, "width", 8)
+        height = _int_field(d, "height", 7)
+        obstacles, starts = d.get("obstacles", []), d["starts"]
+        for key, cells in (("obstacles", obstacles), ("starts", starts)):
+            if not isinstance(cells, list):
+                raise ValueError(f"{key} must be a list of [x, y] cells, got {cells!r}")
+        return cls(
+            name=name,
+            width=width,
+            height=height,
+            home_row=_int_field(d, "home_row", height),
+            target=_cell(d["target"], "target"),
+            obstacles=frozenset(_cell(c, f"obstacles[{i}]") for i, c in enumerate(obstacles)),
+            starts=tuple(_cell(c, f"starts[{i}]") for i, c in enumerate(starts)),
+        )
 
 
-def _cell(c: Sequence[int]) -> tuple[int, int]:
-    if len(c) != 2:
-        raise ValueError(f"a cell is [x, y], got {c!r}")
-    return int(c[0]), int(c[1])
+def _int_field(d: dict, key: str, default: int) -> int:
+    v = d.get(key, default)
+    if v.__class__ is not int:
+        raise ValueError(f"{key} must be an integer, got {v!r}")
+    return v
+
+
+def _cell(c: Sequence[int], where: str = "cell") -> tuple[int, int]:
+    if not isinstance(c, list | tuple) or len(c) != 2 or any(v.__class__ is not int for v in c):
+        raise ValueError(f"{where} must be a cell [x, y] of two integers, got {c!r}")
+    return c[0], c[1]
 
 
 def builtin_layouts() -> list[str]:
@@ -143,8 +163,8 @@ def load_layout(name_or_path: str | Path) -> Layout:
         text = res.read_text()
     try:
         return Layout.from_dict(tomllib.loads(text))
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"layout {name_or_path}: {exc}") from exc
+    except (tomllib.TOMLDecodeError, ValueError) as exc:
+        raise ValueError(f"layout file {name_or_path}: {exc}") from None
 
 
 def random_layout(

@@ -1,0 +1,388 @@
+"""``wolfpack certs``: a private CA, one certificate per identity of a run, and the matching
+Zenoh configs (mutual TLS, access control by certificate common name).
+
+Identities (the certificate's common name is the identity)::
+
+    router         the site's router: the only listener, and where access control is enforced
+    world          publishes agent/*/obs, world/**; subscribes to agent/*/act
+    agent-<id>     publishes only agent/<id>/act and agent/<id>/snapshot, receives only
+                   agent/<id>/obs and the run's public keys
+    approximator   serves approximator/**
+    viewer         reads everything of the run, publishes nothing
+
+Every process but the router is a Zenoh *client* of the router: the router applies the
+rules of :func:`access_rules` to every message crossing each link, so no process can reach
+another except through them.  The configs carry their certificate, key and the CA inline
+(base64), so one file is all a host needs; they are written mode 0600.  ``ca.key`` signs new
+certificates and belongs on no robot.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import ipaddress
+import json
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from bus.keys import PREFIX, check_run
+
+PUBLIC_READ = ("world/episode", "world/state", "world/history", "approximator/answers")
+"""Keys of a run every identity may subscribe to (besides public queryables)."""
+PUBLIC_QUERY = ("world/info", "world/history", "approximator/act", "agent/*/snapshot")
+"""Queryables of a run every identity may query."""
+
+
+@dataclass(frozen=True)
+class Grants:
+    """What one identity may send into the router (ingress) and be sent (egress)."""
+
+    put: tuple[str, ...] = ()  # keys it may publish
+    subscribe: tuple[str, ...] = ()  # keys it may subscribe to (and so be sent)
+    query: tuple[str, ...] = ()  # queryables it may query (and get replies from)
+    serve: tuple[str, ...] = ()  # queryables it may declare (and answer)
+    token: tuple[str, ...] = ()  # liveliness tokens it may declare
+
+
+def identity_names(agents: Iterable[int]) -> list[str]:
+    return ["router", "world", *(f"agent-{i}" for i in agents), "approximator", "viewer"]
+
+
+def grants(identity: str) -> Grants:
+    """The access of ``identity`` (keys relative to ``wolfpack/<run>/``)."""
+    sub = (*PUBLIC_READ, "agent/*/snapshot")
+    if identity == "world":
+        return Grants(
+            put=("agent/*/obs", "world/state", "world/episode"),
+            subscribe=(*sub, "agent/*/act"),
+            query=PUBLIC_QUERY,
+            serve=("world/info", "world/history"),
+            token=("alive/world/0",),
+        )
+    if identity.startswith("agent-"):
+        i = int(identity.removeprefix("agent-"))
+        return Grants(
+            put=(f"agent/{i}/act", f"agent/{i}/snapshot"),
+            subscribe=(*sub, f"agent/{i}/obs"),
+            query=PUBLIC_QUERY,
+            serve=(f"agent/{i}/snapshot",),
+            token=(f"alive/agent/{i}",),
+        )
+    if identity == "approximator":
+        return Grants(
+            put=("approximator/**",),
+            subscribe=sub,
+            query=PUBLIC_QUERY,
+            serve=("approximator/**",),
+            token=("alive/approximator/0",),
+        )
+    if identity == "viewer":
+        return Grants(subscribe=("**",), query=("**",), token=("alive/viewer/*",))
+    raise ValueError(f"unknown identity {identity!r}")
+
+
+def _rule_table(g: Grants) -> list[tuple[str, str, list[str], tuple[str, ...]]]:
+    """(rule name, flow, message types, keys) of one identity's grants."""
+    return [
+        # what it sends
+        ("put", "ingress", ["put"], g.put),
+        ("subscribe", "ingress", ["declare_subscriber"], g.subscribe),
+        ("query", "ingress", ["query"], g.query),
+        ("serve", "ingress", ["declare_queryable", "reply"], g.serve),
+        ("token", "ingress", ["liveliness_token"], g.token),
+        (
+            "watch",
+            "ingress",
+            ["declare_liveliness_subscriber", "liveliness_query"],
+            ("alive/**",),
+        ),
+        # what it is sent: samples it subscribed to, replies to its queries, queries to its
+        # queryables, and the declarations of the run (so publishers know who listens)
+        ("receive", "egress", ["put"], g.subscribe),
+        ("replies", "egress", ["reply"], g.query),
+        ("queries", "egress", ["query"], g.serve),
+        (
+            "declarations",
+            "egress",
+            ["declare_subscriber", "declare_queryable", "liveliness_token"],
+            ("**",),
+        ),
+    ]
+
+
+def access_rules(run: str, identities: Sequence[str]) -> dict:
+    """The router's ``access_control`` section: deny by default, then per identity."""
+    root = f"{PREFIX}/{check_run(run)}"
+
+    def keys(rel: Iterable[str]) -> list[str]:
+        return [f"{root}/{k}" for k in rel]
+
+    rules, subjects, policies = [], [], []
+    for ident in identities:
+        if ident == "router":
+            continue
+        mine = []
+        for name, flow, messages, rel in _rule_table(grants(ident)):
+            if rel:
+                rules.append(
+                    {
+                        "id": f"{ident}:{name}",
+                        "permission": "allow",
+                        "flows": [flow],
+                        "messages": messages,
+                        "key_exprs": keys(rel),
+                    }
+                )
+                mine.append(rules[-1]["id"])
+        subjects.append({"id": ident, "cert_common_names": [ident]})
+        policies.append({"id": ident, "rules": mine, "subjects": [ident]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+# -- certificates ----------------------------------------------------------------------------
+def _key():
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    return ec.generate_private_key(ec.SECP256R1())
+
+
+def _pem_key(key) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return key.private_bytes(
+        serialization.Encoding.PEM,
+        serialization.PrivateFormat.PKCS8,
+        serialization.NoEncryption(),
+    )
+
+
+def _pem_cert(cert) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return cert.public_bytes(serialization.Encoding.PEM)
+
+
+def _name(cn: str, run: str):
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    return x509.Name(
+        [
+            x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"wolfpack run {run}"),
+            x509.NameAttribute(NameOID.COMMON_NAME, cn),
+        ]
+    )
+
+
+def _san(host: str):
+    from cryptography import x509
+
+    try:
+        return x509.IPAddress(ipaddress.ip_address(host))
+    except ValueError:
+        return x509.DNSName(host)
+
+
+def make_ca(run: str, days: int):
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+
+    key = _key()
+    now = dt.datetime.now(dt.UTC)
+    name = _name(f"wolfpack CA {run}", run)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=True,
+                crl_sign=True,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), False)
+        .sign(key, hashes.SHA256())
+    )
+    return key, cert
+
+
+def issue(ca_key, ca_cert, cn: str, run: str, hosts: Sequence[str], days: int):
+    """A leaf certificate for identity ``cn``, valid as TLS server (for ``hosts``) and client."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    key = _key()
+    now = dt.datetime.now(dt.UTC)
+    sans = [x509.DNSName(cn), *(_san(h) for h in hosts)]
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(_name(cn, run))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+        .add_extension(
+            x509.ExtendedKeyUsage(
+                [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+            ),
+            critical=False,
+        )
+        .add_extension(
+            x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), False
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
+    return key, cert
+
+
+# -- Zenoh configs ---------------------------------------------------------------------------
+def _b64(data: bytes) -> str:
+    return base64.b64encode(data).decode()
+
+
+def zenoh_config(
+    identity: str,
+    *,
+    ca_pem: bytes,
+    cert_pem: bytes,
+    key_pem: bytes,
+    run: str,
+    identities: Sequence[str],
+    router_endpoint: str,
+) -> dict:
+    """The Zenoh config of one identity: the router listens with mutual TLS and enforces the
+    access rules; everyone else is its client."""
+    tls = {
+        "root_ca_certificate_base64": _b64(ca_pem),
+        "enable_mtls": True,
+        "verify_name_on_connect": True,
+    }
+    if identity == "router":
+        tls |= {"listen_certificate_base64": _b64(cert_pem),
+                "listen_private_key_base64": _b64(key_pem)}  # fmt: skip
+        return {
+            "mode": "router",
+            "listen": {"endpoints": [router_endpoint]},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"link": {"tls": tls}},
+            "access_control": access_rules(run, identities),
+        }
+    tls |= {"connect_certificate_base64": _b64(cert_pem),
+            "connect_private_key_base64": _b64(key_pem)}  # fmt: skip
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [router_endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tls": tls}},
+    }
+
+
+def _write(path: Path, data: bytes, mode: int) -> None:
+    from deploy.rundir import atomic_write
+
+    atomic_write(path, data)
+    os.chmod(path, mode)
+
+
+def make_certs(
+    run: str,
+    out: Path,
+    *,
+    agents: Iterable[int],
+    hosts: Sequence[str] = ("localhost", "127.0.0.1"),
+    router_endpoint: str | None = None,
+    days: int = 365,
+) -> dict[str, Path]:
+    """Write ``ca.pem``/``ca.key``, ``<identity>.pem``/``.key`` and ``<identity>.json5`` for
+    every identity of run ``run`` into ``out``; returns the config path of each identity.
+
+    ``hosts`` are the names and addresses clients use to reach the router (its certificate
+    must name them); ``router_endpoint`` defaults to ``tls/<first host>:7447``."""
+    check_run(run)
+    if not hosts:
+        raise ValueError("give at least one router host name or address")
+    idents = identity_names(agents)
+    endpoint = router_endpoint or f"tls/{hosts[0]}:7447"
+    if not endpoint.startswith("tls/"):
+        raise ValueError(f"the router endpoint must be a tls/ endpoint, got {endpoint!r}")
+    out.mkdir(parents=True, exist_ok=True)
+    ca_key, ca_cert = make_ca(run, days)
+    ca_pem = _pem_cert(ca_cert)
+    _write(out / "ca.pem", ca_pem, 0o644)
+    _write(out / "ca.key", _pem_key(ca_key), 0o600)
+    configs = {}
+    for ident in idents:
+        key, cert = issue(ca_key, ca_cert, ident, run, hosts if ident == "router" else (), days)
+        cert_pem, key_pem = _pem_cert(cert), _pem_key(key)
+        _write(out / f"{ident}.pem", cert_pem, 0o644)
+        _write(out / f"{ident}.key", key_pem, 0o600)
+        conf = zenoh_config(
+            ident, ca_pem=ca_pem, cert_pem=cert_pem, key_pem=key_pem, run=run,
+            identities=idents, router_endpoint=endpoint,
+        )  # fmt: skip
+        head = (
+            f"// wolfpack run {run}: Zenoh config of identity {ident!r} "
+            "(made by `wolfpack certs`; holds a private key: keep it 0600)\n"
+        )
+        p = out / f"{ident}.json5"
+        _write(p, (head + json.dumps(conf, indent=2) + "\n").encode(), 0o600)
+        configs[ident] = p
+    manifest = {"run": run, "identities": idents, "router_endpoint": endpoint,
+                "router_hosts": list(hosts)}  # fmt: skip
+    _write(out / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode(), 0o644)
+    return configs
+
+
+MANIFEST = "certs.json"
+
+
+def check_certs(out: Path, run: str, identities: Sequence[str]) -> dict[str, Path]:
+    """The config paths of ``identities`` in a directory made by :func:`make_certs` for
+    ``run``; a clear error naming the file if it is not that."""
+    out = Path(out)
+    mp = out / MANIFEST
+    if not mp.is_file():
+        raise FileNotFoundError(f"{mp} is missing: make the directory with `wolfpack certs`")
+    try:
+        manifest = json.loads(mp.read_text())
+        made_for = manifest["run"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{mp}: not a wolfpack certificate manifest ({exc!r})") from None
+    if made_for != run:
+        raise ValueError(
+            f"{mp}: the certificates were made for run {made_for!r}, not {run!r} (the access "
+            f"rules name the run's keys); run `wolfpack certs --run {run}` or pass --run {made_for}"
+        )
+    paths = {}
+    for ident in identities:
+        p = out / f"{ident}.json5"
+        if not p.is_file():
+            raise FileNotFoundError(f"{p} is missing (identity {ident!r} of run {run!r})")
+        paths[ident] = p
+    return paths

@@ -1,0 +1,171 @@
+"""Mutual TLS and access control with real sessions: a secure run under attack from clients
+holding real certificates of the run, and clients that hold none or the wrong CA's."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+import threading
+import time
+
+import msgpack
+import pytest
+import zenoh
+
+from bus.session import make_config
+from deploy.certs import access_rules, identity_names, make_certs
+from deploy.rundir import RunDir
+
+from conftest import PAPER, free_port, run_wolfpack, wait_for_port, wolfpack_argv
+from test_distributed import (
+    assert_clean_world,
+    assert_same_snapshots,
+    strip_greedy,
+    train_locally,
+)
+
+pytestmark = pytest.mark.multiprocess
+
+RUN = "secure"
+
+
+def open_as(config, endpoint):
+    return zenoh.open(make_config(config, connect=[endpoint]))
+
+
+class Rogues:
+    """Clients with real certificates of the run that try what their identity may not:
+    agent 1 acts for agent 0 and listens to agent 0's observations; the viewer publishes."""
+
+    def __init__(self, certs, endpoint: str) -> None:
+        self.certs, self.endpoint = certs, endpoint
+        self.stop = threading.Event()
+        self.seen: dict[str, int] = {}
+        self.forged = 0
+        self.ticks: list[int] = []
+        self.errors: list[str] = []
+
+    def count(self, what):
+        def cb(sample):
+            if what.startswith("agent-1 reads") and not str(sample.key_expr).endswith("/obs"):
+                return  # its own puts come back to its own wildcard subscriber, locally
+            self.seen[what] = self.seen.get(what, 0) + 1
+            if what == "state":
+                tick = msgpack.unpackb(sample.payload.to_bytes()).get("tick")
+                if tick == 10**9:
+                    self.seen["fake-state"] = self.seen.get("fake-state", 0) + 1
+                else:
+                    self.ticks.append(tick)
+
+        return cb
+
+    def run(self) -> None:
+        try:
+            self._run()
+        except Exception as exc:
+            self.errors.append(repr(exc))
+
+    def _run(self) -> None:
+        root = f"wolfpack/{RUN}"
+        with (
+            open_as(self.certs / "agent-1.json5", self.endpoint) as a1,
+            open_as(self.certs / "viewer.json5", self.endpoint) as viewer,
+        ):
+            a1.declare_subscriber(f"{root}/world/state", self.count("state"))
+            for key in (f"{root}/agent/0/obs", f"{root}/agent/*/obs", f"{root}/**"):
+                a1.declare_subscriber(key, self.count(f"agent-1 reads {key}"))
+            viewer.declare_subscriber(f"{root}/agent/0/obs", self.count("viewer reads obs 0"))
+            while not self.stop.is_set():
+                tick = self.ticks[-1] if self.ticks else 0
+                for t in (tick, tick + 1):
+                    for action in range(5):  # valid acts: accepted if they got through
+                        forged = msgpack.packb({"v": 1, "kind": "act", "tick": t, "action": action})
+                        a1.put(f"{root}/agent/0/act", forged)
+                        viewer.put(f"{root}/agent/0/act", forged)
+                        self.forged += 2
+                fake = {"v": 1, "kind": "state", "tick": 10**9, "episode": 0, "step": 0,
+                        "observation": [1] * 6, "target": [1, 1], "rewards": [0.0, 0.0],
+                        "terminated": False, "truncated": False}  # fmt: skip
+                viewer.put(f"{root}/world/state", msgpack.packb(fake))
+                viewer.put(f"{root}/world/episode", msgpack.packb({"v": 1}))
+                time.sleep(0.002)
+
+
+def test_a_secure_run_under_attack_gives_the_same_snapshots_as_plain(tmp_path):
+    certs = tmp_path / "certs"
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    r = run_wolfpack("certs", "--run", RUN, "--out", str(certs), "--endpoint", endpoint,
+                     cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert stat.S_IMODE(os.stat(certs / "agent-0.json5").st_mode) == 0o600
+    assert stat.S_IMODE(os.stat(certs / "ca.key").st_mode) == 0o600
+
+    up = subprocess.Popen(
+        wolfpack_argv("up", "--secure", "--certs", str(certs), "--spec", str(PAPER),
+                      "--episodes", "20", "--seed", "3", "--run", RUN, "--runs-dir",
+                      str(tmp_path), "--listen", endpoint, "--no-progress"),
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])},
+    )  # fmt: skip
+    wait_for_port(port)
+    rogues = Rogues(certs, endpoint)
+    thread = threading.Thread(target=rogues.run)
+    thread.start()
+    try:
+        out, _ = up.communicate(timeout=180)
+    finally:
+        rogues.stop.set()
+        thread.join(30)
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 0, out
+    assert not rogues.errors, rogues.errors
+
+    # the rogue sessions were connected and allowed what their identity may do ...
+    assert len(rogues.ticks) > 100, rogues.seen
+    assert rogues.seen.get("viewer reads obs 0", 0) > 100, rogues.seen
+    assert rogues.forged > 1000
+    # ... and nothing else: agent 1 never saw agent 0's observations, the viewer's fake
+    # states reached no one, and the world never saw a forged act (no duplicates, no drops)
+    assert "fake-state" not in rogues.seen, rogues.seen
+    for key in ("agent/0/obs", "agent/*/obs", "**"):
+        seen = rogues.seen.get(f"agent-1 reads wolfpack/{RUN}/{key}", 0)
+        assert seen == 0, f"agent 1 read {seen} samples of {key}"
+    run = RunDir(tmp_path / RUN)
+    world = json.loads((run.path / "world-0.stats.json").read_text())
+    assert_clean_world(world)
+
+    local = train_locally(tmp_path, "plain", 20, 3)
+    assert_same_snapshots(run, local)
+    assert strip_greedy(run.read_episodes()) == strip_greedy(local.read_episodes())
+
+    # a client without a certificate, or with one of another CA, cannot connect at all
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(make_config(mode="client", connect=[endpoint]))
+    other = make_certs(RUN, tmp_path / "other-ca", agents=[0, 1], router_endpoint=endpoint)
+    with pytest.raises(zenoh.ZError):
+        open_as(other["agent-0"], endpoint)
+    with pytest.raises(zenoh.ZError):  # plain TCP to the TLS port
+        zenoh.open(make_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"]))
+
+
+def test_access_rules_deny_by_default_and_name_each_identity():
+    acl = access_rules("r1", identity_names([0, 1]))
+    assert acl["default_permission"] == "deny"
+    assert [s["cert_common_names"] for s in acl["subjects"]] == [
+        ["world"], ["agent-0"], ["agent-1"], ["approximator"], ["viewer"]
+    ]  # fmt: skip
+    puts = {
+        r["id"].split(":")[0]: r["key_exprs"]
+        for r in acl["rules"]
+        if r["messages"] == ["put"] and r["flows"] == ["ingress"]
+    }
+    assert puts["agent-1"] == ["wolfpack/r1/agent/1/act", "wolfpack/r1/agent/1/snapshot"]
+    assert puts["world"] == [
+        "wolfpack/r1/agent/*/obs", "wolfpack/r1/world/state", "wolfpack/r1/world/episode"
+    ]  # fmt: skip
+    assert puts["approximator"] == ["wolfpack/r1/approximator/**"]
+    assert "viewer" not in puts
