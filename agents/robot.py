@@ -6,7 +6,9 @@ tabular state with the world's observation space (a bijective index), feeds the 
 transition to its learner and picks the next action.
 
 When a robot acts greedily (evaluation, deployment) on a state its Q-table never visited it
-asks its ``fallback`` policy, the seam where the approximator service plugs in.
+asks its ``fallback`` policy, the seam where the approximator service plugs in.  With
+``ask="uninformed"`` it also asks where the state was visited but its Q row is still
+constant (no reward has reached it, so the greedy action would only break a tie).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from learner.wolf_phc import WoLFPHC
 from world.spaces import MultiDiscrete
 
 Fallback = Callable[[Sequence[int]], int | None]
+ASK = ("unvisited", "uninformed")
 
 
 class Robot:
@@ -29,8 +32,12 @@ class Robot:
         space: MultiDiscrete,
         *,
         fallback: Fallback | None = None,
+        ask: str = "unvisited",
     ) -> None:
+        if ask not in ASK:
+            raise ValueError(f"ask must be one of {ASK}, got {ask!r}")
         self.agent_id = agent_id
+        self.ask = ask
         self.learner = learner
         self.space = space
         self.fallback = fallback
@@ -95,11 +102,20 @@ class Robot:
             self._deferred = None
             self.learner.update(d[0], d[1], d[2], d[3], False)
 
+    def knows(self, state: int) -> bool:
+        """Whether the Q-table has learned anything at ``state`` (see ``ask``)."""
+        if not self.learner.has_state(state):
+            return False
+        if self.ask == "unvisited":
+            return True
+        q = self.learner.q_values(state)
+        return bool((q != q[0]).any())
+
     def greedy_action(self, observation: Sequence[int]) -> int:
         """The learned action for ``observation`` (eq. 26); the fallback answers states the
-        Q-table never visited, if one is set and it has an answer."""
+        Q-table does not know (:meth:`knows`), if one is set and it has an answer."""
         state = self.space.index(observation)
-        if not self.learner.has_state(state) and self.fallback is not None:
+        if self.fallback is not None and not self.knows(state):
             action = self.fallback(observation)
             if action is not None:
                 return action

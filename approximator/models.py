@@ -1,0 +1,258 @@
+"""Action approximators: models fitted on :class:`approximator.data.TrainingData` that give
+one action per agent for any state, visited or not (section 3.4, step 8).
+
+Every approximator has ``fit(data, space)``, ``act(observations) -> (actions, distance)``
+(actions (M, n_agents), distance (M,) from each query to its nearest training state, in
+observation units), ``summary()`` and ``to_bytes()``; :func:`load_model` reads the bytes
+back.  Two methods: ``kernel`` (Nadaraya-Watson, eq. 18, here) and ``mlp`` (eq. 22,
+:mod:`approximator.mlp`, needs torch).  The bytes are versioned msgpack with arrays as raw
+little-endian buffers, like the learner's snapshots.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+
+from approximator import actions
+from approximator.data import FEATURES, TrainingData, agent_groups, features, informed
+from approximator.kernel import NadarayaWatson, nearest_distance
+from world.spaces import MultiDiscrete
+
+FORMAT = "wolfpack.approximator"
+VERSION = 1
+METHODS = ("kernel", "mlp")
+SAMPLES = ("visited", "informed")
+
+
+class ModelError(ValueError):
+    """Bytes that are not a model this build can read, or options that make no model."""
+
+
+def pack_array(a: np.ndarray) -> dict:
+    a = np.ascontiguousarray(a)
+    dt = a.dtype.newbyteorder("<") if a.dtype.byteorder == ">" else a.dtype
+    return {"dtype": dt.str, "shape": list(a.shape), "data": a.astype(dt).tobytes()}
+
+
+def unpack_array(d: dict) -> np.ndarray:
+    try:
+        return np.frombuffer(d["data"], dtype=np.dtype(d["dtype"])).reshape(d["shape"]).copy()
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ModelError(f"a model array is malformed: {exc}") from exc
+
+
+def training_accuracy(model, data: TrainingData) -> float:
+    """Share of (visited state, agent) pairs whose greedy action the model reproduces."""
+    if data.n_samples == 0:
+        return 0.0
+    pred, _ = model.act(data.observations)
+    ok = data.visited
+    return float((pred[ok] == data.actions[ok]).mean()) if ok.any() else 0.0
+
+
+@dataclass
+class FitReport:
+    samples: int
+    accuracy: float
+    seconds: float
+    extra: dict = field(default_factory=dict)
+
+
+class KernelApproximator:
+    """Nadaraya-Watson on the visited states, one regression per group of agents that
+    visited the same states, decoded with an action mode (:mod:`approximator.actions`)."""
+
+    method = "kernel"
+
+    def __init__(
+        self,
+        mode: str = "q",
+        bandwidth: str | float = 0.5,
+        estimator: str = "nw",
+        features: str = "raw",
+        other_weight: float = 1.0,
+        element_weights: list[float] | None = None,
+        samples: str = "visited",
+        seed: int = 0,
+    ) -> None:
+        if mode not in actions.MODES:
+            raise ModelError(f"kernel mode {mode!r} is not known; known: {actions.MODES}")
+        self.options = {
+            "mode": mode,
+            "bandwidth": bandwidth,
+            "estimator": estimator,
+            "features": features,
+            "other_weight": float(other_weight),
+            "element_weights": None
+            if element_weights is None
+            else [float(w) for w in element_weights],
+            "samples": samples,
+            "seed": int(seed),
+        }
+        if not 0.0 < self.options["other_weight"] <= 1.0:
+            raise ModelError(f"other_weight must be in (0, 1], got {other_weight}")
+        ew = self.options["element_weights"]
+        if ew is not None and (not ew or any(not 0 < w < 1e6 for w in ew)):
+            raise ModelError("element_weights must be positive, one per element of an agent")
+        if samples not in SAMPLES:
+            raise ModelError(f"samples {samples!r} is not known; known: {SAMPLES}")
+        if features not in FEATURES:
+            raise ModelError(f"feature scheme {features!r} is not known; known: {FEATURES}")
+        try:  # check the options before any data arrives
+            NadarayaWatson(bandwidth, estimator=estimator)
+        except ValueError as exc:
+            raise ModelError(str(exc)) from exc
+        self.mode = mode
+        self.space: MultiDiscrete | None = None
+        self._groups: list[tuple[list[int], np.ndarray, NadarayaWatson]] = []
+        self._n_agents = 0
+        self._n_actions = 0
+        self._train_obs: np.ndarray | None = None
+
+    def _weights(self, col: int, d: int) -> np.ndarray:
+        """Feature weights of agent ``col``: the observation is read as equal per-agent
+        blocks in agent order (the paper's s = [x1, y1, g1, x2, y2, g2]); ``element_weights``
+        scales the elements of every block, ``other_weight`` the other agents' blocks."""
+        w = np.ones(d)
+        n = self._n_agents
+        ew, ow = self.options["element_weights"], self.options["other_weight"]
+        if ew is None and ow == 1.0:
+            return w
+        if d % n:
+            raise ModelError(f"an observation of {d} elements is not {n} equal agent blocks")
+        block = d // n
+        if ew is not None:
+            if len(ew) != block:
+                raise ModelError(f"element_weights needs {block} values (one agent's block)")
+            w *= np.tile(ew, n)
+        for j in range(n):
+            if j != col:
+                w[j * block : (j + 1) * block] *= ow
+        return w
+
+    def fit(self, data: TrainingData, space: MultiDiscrete) -> FitReport:
+        t0 = time.perf_counter()
+        o = self.options
+        self.space = space
+        self._n_agents, self._n_actions = data.n_agents, data.n_actions
+        if o["samples"] == "informed":
+            data = informed(data)
+        d = data.observations.shape[1]
+        shared = o["other_weight"] == 1.0
+        groups = agent_groups(data.visited) if shared else [[c] for c in range(data.n_agents)]
+        self._groups = []
+        for cols in groups:
+            rows = data.visited[:, cols[0]]
+            if not rows.any():
+                raise ModelError(f"agents {[data.agents[c] for c in cols]} have no samples")
+            w = self._weights(cols[0], d)
+            x = features(data.observations[rows], space, o["features"]) * w
+            y = actions.targets(data, self.mode, cols)[rows]
+            nw = NadarayaWatson(o["bandwidth"], estimator=o["estimator"], seed=o["seed"])
+            self._groups.append((cols, w, nw.fit(x, y)))
+        self._train_obs = data.observations.astype(np.float64)
+        seconds = time.perf_counter() - t0
+        return FitReport(
+            data.n_samples,
+            training_accuracy(self, data),
+            seconds,
+            {"bandwidth": [nw.bandwidth_ for _, _, nw in self._groups]},
+        )
+
+    def act(self, observations) -> tuple[np.ndarray, np.ndarray]:
+        if self.space is None:
+            raise RuntimeError("fit() first")
+        obs = np.asarray(observations, dtype=np.float64)
+        x = features(obs, self.space, self.options["features"])
+        out = np.empty((len(x), self._n_agents), dtype=np.int64)
+        for cols, w, nw in self._groups:
+            y = nw.predict(x * w)
+            out[:, cols] = actions.decode(y, self.mode, len(cols), self._n_actions)
+        return out, nearest_distance(self._train_obs, obs)
+
+    def summary(self) -> dict:
+        return {"method": self.method, **self.options}
+
+    # -- persistence ----------------------------------------------------------------------
+    def to_bytes(self) -> bytes:
+        body = {
+            "options": self.options,
+            "space": self.space.to_dict() if self.space else None,
+            "n_agents": self._n_agents,
+            "n_actions": self._n_actions,
+            "train_obs": pack_array(self._train_obs),
+            "groups": [
+                {
+                    "cols": cols,
+                    "weights": pack_array(w),
+                    "bandwidth_": nw.bandwidth_,
+                    "X": pack_array(nw.X_),
+                    "Y": pack_array(nw.Y_),
+                }
+                for cols, w, nw in self._groups
+            ],
+        }
+        return _pack(self.method, body)
+
+    @classmethod
+    def from_body(cls, body: dict) -> KernelApproximator:
+        m = cls(**body["options"])
+        m.space = MultiDiscrete.from_dict(body["space"])
+        m._n_agents, m._n_actions = int(body["n_agents"]), int(body["n_actions"])
+        m._train_obs = unpack_array(body["train_obs"])
+        for g in body["groups"]:
+            nw = NadarayaWatson(float(g["bandwidth_"]), estimator=m.options["estimator"])
+            nw.fit(unpack_array(g["X"]), unpack_array(g["Y"]))
+            nw.bandwidth = m.options["bandwidth"]
+            m._groups.append((list(g["cols"]), unpack_array(g["weights"]), nw))
+        return m
+
+
+def _pack(method: str, body: dict) -> bytes:
+    return msgpack.packb(
+        {"format": FORMAT, "version": VERSION, "method": method, "body": body}, use_bin_type=True
+    )
+
+
+def build_model(method: str, options: dict | None = None):
+    """A fresh approximator of ``method`` with ``options`` (ModelError if they are wrong)."""
+    options = dict(options or {})
+    if method == "kernel":
+        cls = KernelApproximator
+    elif method == "mlp":
+        from approximator.mlp import MLPApproximator
+
+        cls = MLPApproximator
+    else:
+        raise ModelError(f"method {method!r} is not known; known: {METHODS}")
+    try:
+        return cls(**options)
+    except TypeError as exc:
+        raise ModelError(f"bad options for {method}: {exc}") from exc
+
+
+def load_model(data: bytes):
+    """The approximator :meth:`to_bytes` wrote; ModelError if the bytes are not one."""
+    try:
+        outer = msgpack.unpackb(data, raw=False)
+    except Exception as exc:
+        raise ModelError(f"not a model file (not msgpack: {exc})") from exc
+    if not isinstance(outer, dict) or outer.get("format") != FORMAT:
+        raise ModelError("not a wolfpack approximator model")
+    if outer.get("version") != VERSION:
+        raise ModelError(f"model version {outer.get('version')!r}; this build reads {VERSION}")
+    method = outer.get("method")
+    try:
+        if method == "kernel":
+            return KernelApproximator.from_body(outer["body"])
+        if method == "mlp":
+            from approximator.mlp import MLPApproximator
+
+            return MLPApproximator.from_body(outer["body"])
+    except (KeyError, TypeError) as exc:
+        raise ModelError(f"{method} model is malformed: {exc!r}") from exc
+    raise ModelError(f"model method {method!r} is not known")
