@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     res = {
         "dense": bench_dense(args.repeats, 50_000, 1_000, 16),
-        "statsmodels": bench_statsmodels(args.repeats, 2_000, 200, 16),
+        "statsmodels": bench_statsmodels(args.repeats, 10_000, 500, 16),
         "mlp": bench_mlp(0),
     }
     res["machine"] = machine_info()

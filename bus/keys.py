@@ -9,7 +9,9 @@ Everything of run ``<run>`` lives under ``wolfpack/<run>/``::
     world/episode         one summary per finished episode
     world/info            queryable: spec, agent ids, observation and action spaces
     alive/<role>/<id>     liveliness token of every process (role: world, agent, ...)
-    approximator/**       reserved for the approximator service
+    approximator/fit      queryable of the approximator service: fit models on the snapshots
+    approximator/act      queryable: actions for a batch of states
+    approximator/answers  the service publishes every answered act query (for viewers)
 """
 
 from __future__ import annotations
@@ -89,6 +91,22 @@ class Keys:
     @property
     def approximator(self) -> str:
         return f"{self.root}/approximator/**"
+
+    @property
+    def approximator_fit(self) -> str:
+        return f"{self.root}/approximator/fit"
+
+    @property
+    def approximator_act(self) -> str:
+        return f"{self.root}/approximator/act"
+
+    @property
+    def approximator_answers(self) -> str:
+        return f"{self.root}/approximator/answers"
+
+    @property
+    def all_snapshots(self) -> str:
+        return f"{self.root}/agent/*/snapshot"
 
     @property
     def everything(self) -> str:

@@ -361,4 +361,139 @@ class WorldInfo(Message):
     max_steps: int = _f(_uint, "step limit of an episode")
 
 
-ALL_MESSAGES: tuple[type[Message], ...] = (Obs, Act, WorldState, EpisodeEnd, SnapshotMsg, WorldInfo)
+# -- the approximator service ------------------------------------------------------------------
+MAX_BATCH = 1024  # states in one approximator/act query
+APPROX_METHODS = ("kernel", "mlp")
+
+
+def _method(name: str, v: Any) -> str:
+    s = _str(name, v)
+    if s not in APPROX_METHODS:
+        raise MessageError("range", f"{name} {s!r} is not one of {list(APPROX_METHODS)}")
+    return s
+
+
+def _methods(name: str, v: Any) -> tuple[str, ...]:
+    if v.__class__ is not list or not 1 <= len(v) <= len(APPROX_METHODS):
+        raise MessageError("field", f"{name} must be a list of 1-{len(APPROX_METHODS)} methods")
+    out = tuple(_method(name, m) for m in v)
+    if len(set(out)) != len(out):
+        raise MessageError("range", f"{name} names a method twice")
+    return out
+
+
+def _options(name: str, v: Any) -> dict:
+    d = _map(name, v)
+    for k, o in d.items():
+        _method(f"{name} key", k)
+        _map(f"{name}.{k}", o)
+    return d
+
+
+def _states(name: str, v: Any) -> tuple[tuple[int, ...], ...]:
+    if v.__class__ is not list or not v:
+        raise MessageError("field", f"{name} must be a non-empty list of states")
+    if len(v) > MAX_BATCH:
+        raise MessageError("oversized", f"{name}: {len(v)} states, at most {MAX_BATCH} a query")
+    rows = tuple(_ints(f"{name}[{i}]", row) for i, row in enumerate(v))
+    if len({len(r) for r in rows}) != 1 or not rows[0]:
+        raise MessageError("field", f"{name}: every state must have the same non-zero width")
+    return rows
+
+
+def _int_rows(name: str, v: Any) -> tuple[tuple[int, ...], ...]:
+    if v.__class__ is not list or len(v) > MAX_BATCH:
+        raise MessageError("field", f"{name} must be a list of at most {MAX_BATCH} rows")
+    return tuple(_ints(f"{name}[{i}]", row) for i, row in enumerate(v))
+
+
+def _maps(name: str, v: Any) -> tuple[dict, ...]:
+    if v.__class__ is not list or len(v) > 64:
+        raise MessageError("field", f"{name} must be a list of at most 64 maps")
+    return tuple(_map(name, m) for m in v)
+
+
+@dataclass(frozen=True)
+class FitRequest(Message):
+    """client -> ``approximator/fit``: fit these methods on the latest snapshots."""
+
+    kind: ClassVar[str] = "fit"
+    max_bytes: ClassVar[int] = 64 * 1024
+    methods: tuple[str, ...] = _f(_methods, "methods to fit: kernel, mlp")
+    options: dict = _f(_options, "per method, its options (README); {} for the defaults")
+
+
+@dataclass(frozen=True)
+class FitResult(Message):
+    """Reply of ``approximator/fit``: one entry per fitted method."""
+
+    kind: ClassVar[str] = "fitted"
+    max_bytes: ClassVar[int] = 1024 * 1024
+    models: tuple[dict, ...] = _f(
+        _maps, "per method: method, version, samples, accuracy, seconds, options"
+    )
+    snapshots: dict = _f(_map, "agent id (as a string) -> episodes of the snapshot used")
+
+
+@dataclass(frozen=True)
+class ActRequest(Message):
+    """client -> ``approximator/act``: a batch of states (observation vectors) and a method."""
+
+    kind: ClassVar[str] = "act_query"
+    max_bytes: ClassVar[int] = 512 * 1024
+    states: tuple[tuple[int, ...], ...] = _f(_states, f"1-{MAX_BATCH} observation vectors")
+    method: str = _f(_method, "kernel or mlp")
+
+
+@dataclass(frozen=True)
+class ActResult(Message):
+    """Reply of ``approximator/act``: one action per agent per state."""
+
+    kind: ClassVar[str] = "act_result"
+    max_bytes: ClassVar[int] = 1024 * 1024
+    method: str = _f(_method)
+    version: int = _f(_uint, "version of the model that answered (1, 2, ... per method)")
+    agents: tuple[int, ...] = _f(_agent_ids, "agent ids, the order of each row of actions")
+    actions: tuple[tuple[int, ...], ...] = _f(_int_rows, "per state, one action per agent")
+    distance: tuple[float, ...] = _f(_numbers, "per state, distance to the nearest training state")
+
+
+@dataclass(frozen=True)
+class Answer(Message):
+    """service -> ``approximator/answers`` after each answered act query (for viewers)."""
+
+    kind: ClassVar[str] = "answer"
+    max_bytes: ClassVar[int] = 1024 * 1024
+    method: str = _f(_method)
+    version: int = _f(_uint)
+    states: tuple[tuple[int, ...], ...] = _f(_int_rows)
+    actions: tuple[tuple[int, ...], ...] = _f(_int_rows)
+    latency_us: float = _f(_number, "from the query's arrival to its reply")
+
+
+@dataclass(frozen=True)
+class ErrorReply(Message):
+    """An error reply (``reply_err``) of a queryable: why the request was refused."""
+
+    kind: ClassVar[str] = "error"
+    max_bytes: ClassVar[int] = 16 * 1024
+    reason: str = _f(
+        _str, "malformed, oversized, version, kind, field, range, width, no-model, ..."
+    )
+    message: str = _f(_str, "what is wrong, for people")
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    Obs,
+    Act,
+    WorldState,
+    EpisodeEnd,
+    SnapshotMsg,
+    WorldInfo,
+    FitRequest,
+    FitResult,
+    ActRequest,
+    ActResult,
+    Answer,
+    ErrorReply,
+)

@@ -180,6 +180,77 @@ def cmd_certs(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_approximator(args: argparse.Namespace) -> int:
+    from bus.session import config_from_args
+    from deploy.nodes import run_approximator
+
+    check_run_name(args.run)
+    run_approximator(args.run, config_from_args(args), args.runs_dir)
+    return 0
+
+
+def _client(args: argparse.Namespace):
+    from approximator.client import ApproximatorClient
+    from bus.keys import Keys
+    from bus.session import config_from_args, open_session
+
+    check_run_name(args.run)
+    session = open_session(config_from_args(args))
+    return session, ApproximatorClient(session, Keys(args.run))
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    import json
+
+    from approximator.client import ServiceError
+
+    methods = ["kernel", "mlp"] if args.method == "all" else [args.method]
+    try:
+        options = json.loads(args.options) if args.options else {}
+    except ValueError as exc:
+        raise ValueError(f"--options is not JSON: {exc}") from None
+    session, client = _client(args)
+    with session:
+        try:
+            res = client.fit(methods, options, timeout=args.timeout)
+        except ServiceError as exc:
+            print(f"wolfpack fit: refused ({exc.reason}): {exc}", file=sys.stderr)
+            return 1
+    snaps = ", ".join(f"agent {a}: episode {e}" for a, e in sorted(res.snapshots.items()))
+    print(f"fitted on snapshots of {snaps}")
+    for m in res.models:
+        print(
+            f"  {m['method']:6s} version {m['version']:3d}  {m['samples']:,} samples  "
+            f"training accuracy {m['accuracy']:.3f}  {m['seconds']:.2f} s"
+        )
+    return 0
+
+
+def cmd_query(args: argparse.Namespace) -> int:
+    from approximator.client import ServiceError
+    from world.grid import ACTION_NAMES
+
+    try:
+        states = [[int(x) for x in s.split(",")] for s in args.state]
+    except ValueError:
+        raise ValueError("--state takes comma-separated integers, e.g. 3,1,0,6,1,0") from None
+    session, client = _client(args)
+    with session:
+        try:
+            res = client.act(states, args.method, timeout=args.timeout)
+        except ServiceError as exc:
+            print(f"wolfpack query: refused ({exc.reason}): {exc}", file=sys.stderr)
+            return 1
+    print(f"{res.method} model version {res.version}")
+    for state, acts, dist in zip(states, res.actions, res.distance, strict=True):
+        named = "  ".join(
+            f"agent {a}: {ACTION_NAMES[x] if x < len(ACTION_NAMES) else x}"
+            for a, x in zip(res.agents, acts, strict=True)
+        )
+        print(f"  {','.join(map(str, state))}  ->  {named}  (nearest training state {dist:.2f})")
+    return 0
+
+
 def cmd_layout(args: argparse.Namespace) -> int:
     from world.grid import GridTransport, builtin_layouts, load_layout
     from world.solver import optimal_steps
@@ -329,6 +400,53 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
     p.set_defaults(func=cmd_certs)
+
+    p = sub.add_parser(
+        "approximator",
+        help="run the approximator service of a run",
+        description="Kernel smoothing and MLP models fitted on demand from the agents' "
+        "Q-table snapshots (queryable approximator/fit), answering actions for any state "
+        "(queryable approximator/act). Caches snapshots as agents publish them, so it can fit "
+        "after they left; models, cached snapshots and stats live in "
+        "runs/<NAME>/approximator/ and are reloaded on restart. Stops on Ctrl-C or SIGTERM.",
+    )
+    p.add_argument("--run", metavar="NAME", required=True, help="the run to serve")
+    p.add_argument("--runs-dir", default="runs", type=Path, help="run directories (default ./runs)")
+    add_session_args(p)
+    p.set_defaults(func=cmd_approximator)
+
+    p = sub.add_parser(
+        "fit",
+        help="ask the approximator service to fit its models",
+        description="Fit kernel and/or MLP models on the run's latest snapshots "
+        "(approximator/fit) and print version, samples, training accuracy and seconds.",
+    )
+    p.add_argument("--run", metavar="NAME", required=True)
+    p.add_argument("--method", choices=["kernel", "mlp", "all"], default="all")
+    p.add_argument(
+        "--options",
+        metavar="JSON",
+        help='per-method options, e.g. \'{"kernel": {"mode": "vote", "bandwidth": 0.5}}\'',
+    )
+    _seconds(p, "--timeout", 300, "to wait for the fit")
+    add_session_args(p, default_mode="client")
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser(
+        "query",
+        help="ask the approximator service for actions",
+        description="Actions of every agent for one or more states (approximator/act), "
+        "with the model version and the distance to the nearest training state.",
+    )
+    p.add_argument("--run", metavar="NAME", required=True)
+    p.add_argument(
+        "--state", action="append", required=True, metavar="X1,Y1,G1,...",
+        help="an observation vector, e.g. 3,1,0,6,1,0 (repeatable)",
+    )  # fmt: skip
+    p.add_argument("--method", choices=["kernel", "mlp"], default="kernel")
+    _seconds(p, "--timeout", 5, "to wait for the answer")
+    add_session_args(p, default_mode="client")
+    p.set_defaults(func=cmd_query)
 
     p = sub.add_parser(
         "layout",

@@ -184,3 +184,25 @@ def run_agent(
         agent_id, stats["episodes"], stats["states"], stats["snapshots"], stats["drops"] or 0,
     )  # fmt: skip
     return stats
+
+
+def run_approximator(
+    run: str, conf: zenoh.Config, runs_dir: Path, stop: threading.Event | None = None
+) -> dict:
+    """The approximator service of ``run`` until ``stop`` is set or the process is signalled;
+    its models, cached snapshots and stats live in ``runs_dir/run/approximator/``."""
+    from approximator.service import ApproximatorService
+    from approximator.store import ModelStore
+
+    stop = stop or threading.Event()
+    run_dir = RunDir(runs_dir / run)
+    with open_session(conf) as session:
+        service = ApproximatorService(session, Keys(run), ModelStore(run_dir.path / "approximator"))
+        try:
+            stats = service.run(stop)
+        finally:
+            run_dir.write_stats(
+                "approximator", 0, {**service.stats(), "peak_rss_kib": peak_rss_kib()}
+            )
+    log.info("approximator done: %s", stats)
+    return stats

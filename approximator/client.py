@@ -1,0 +1,89 @@
+"""A client of the approximator service over a given Zenoh session: fit, act, and the
+fallback an agent uses for states its Q-table does not know (with a timeout, counting what
+fails)."""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Sequence
+
+import zenoh
+
+from bus.keys import Keys
+from bus.messages import ActRequest, ActResult, ErrorReply, FitRequest, FitResult, MessageError
+from bus.session import payload_bytes
+
+log = logging.getLogger("wolfpack.approximator")
+
+
+class ServiceError(RuntimeError):
+    """The service refused a request (``reason`` as in its error reply) or did not answer."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+class ApproximatorClient:
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.session = session
+        self.keys = keys
+
+    def _get(self, key: str, payload: bytes, decode, timeout: float):
+        last = ServiceError("timeout", f"no reply on {key} within {timeout:g}s")
+        for reply in self.session.get(key, payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                try:
+                    return decode(payload_bytes(reply.ok))
+                except MessageError as exc:
+                    last = ServiceError("malformed", f"bad reply on {key}: {exc}")
+                    continue
+            try:
+                err = ErrorReply.decode(payload_bytes(reply.err))
+                last = ServiceError(err.reason, err.message)
+            except MessageError:
+                last = ServiceError("error", payload_bytes(reply.err).decode(errors="replace"))
+        raise last
+
+    def fit(
+        self, methods: Sequence[str], options: dict | None = None, *, timeout: float = 300.0
+    ) -> FitResult:
+        req = FitRequest(tuple(methods), dict(options or {})).encode()
+        return self._get(self.keys.approximator_fit, req, FitResult.decode, timeout)
+
+    def act(self, states, method: str, *, timeout: float = 1.0) -> ActResult:
+        req = ActRequest(tuple(tuple(int(x) for x in s) for s in states), method).encode()
+        return self._get(self.keys.approximator_act, req, ActResult.decode, timeout)
+
+
+class BusFallback:
+    """``Robot.fallback`` over the bus: asks ``approximator/act`` for one state and returns
+    this agent's action, or None (the robot then uses its own greedy action) on a timeout or
+    an error, counting each by reason.  ``answered`` counts states the service answered."""
+
+    def __init__(
+        self, client: ApproximatorClient, agent_id: int, method: str, *, timeout: float = 0.1
+    ) -> None:
+        self.client = client
+        self.agent_id = agent_id
+        self.method = method
+        self.timeout = timeout
+        self.answered = 0
+        self.failures: Counter[str] = Counter()
+
+    def __call__(self, observation: Sequence[int]) -> int | None:
+        try:
+            res = self.client.act([observation], self.method, timeout=self.timeout)
+            action = res.actions[0][res.agents.index(self.agent_id)]
+        except ServiceError as exc:
+            self.failures[exc.reason] += 1
+            n = sum(self.failures.values())
+            if n <= 3 or n % 1000 == 0:
+                log.warning("agent %d: approximator did not answer (%s #%d)", self.agent_id, exc, n)
+            return None
+        except ValueError:
+            self.failures["unknown-agent"] += 1
+            return None
+        self.answered += 1
+        return int(action)

@@ -1,0 +1,318 @@
+"""The approximator service: kernel and MLP models fitted on demand from the agents'
+Q-table snapshots, answering actions for states the Q-tables never visited (section 3.4).
+
+Given a session (I/O injected; this module never opens one) it:
+
+* subscribes to ``agent/*/snapshot`` and keeps the newest snapshot of every agent (by
+  episodes learned, then snapshot version), in memory and in the :class:`ModelStore`, so it
+  can fit after the agents have left; before a fit it also queries ``agent/*/snapshot``
+  for anything newer;
+* learns the observation and action spaces from ``world/info`` (cached too);
+* ``approximator/fit`` (queryable): fits the requested methods on the cached snapshots.
+  Fits are serialised (one at a time, on the fit queryable's own thread); act queries go on
+  being answered by the previous model until the new one is ready, then it is swapped in
+  and saved;
+* ``approximator/act`` (queryable): one action per agent per state, the model version, and
+  the distance to the nearest training state; each answer is also published on
+  ``approximator/answers`` (congestion control DROP, for viewers);
+* declares ``alive/approximator/0``.
+
+A bad request gets an ``error`` reply (reason and message), is logged and counted like
+every other drop, and the service carries on.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import zenoh
+
+from approximator.data import from_snapshots
+from approximator.models import ModelError, build_model
+from approximator.store import ModelStore
+from bus.drops import DropCounter
+from bus.keys import Keys
+from bus.messages import (
+    ActRequest,
+    ActResult,
+    Answer,
+    ErrorReply,
+    FitRequest,
+    FitResult,
+    MessageError,
+    SnapshotMsg,
+    WorldInfo,
+)
+from bus.session import payload_bytes
+from learner.snapshot import SnapshotError, unpack_snapshot
+from world.spaces import MultiDiscrete
+
+log = logging.getLogger("wolfpack.approximator")
+
+
+class RequestError(Exception):
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+class ApproximatorService:
+    """Serve the approximator of run ``keys`` until ``stop`` is set."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        store: ModelStore,
+        *,
+        query_timeout: float = 2.0,
+        on_fit: Callable[[dict], None] | None = None,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.store = store
+        self.query_timeout = query_timeout
+        self.on_fit = on_fit
+        self.drops = DropCounter(log)
+        self.counts = {"fits": 0, "act_queries": 0, "states_answered": 0, "snapshots": 0}
+        self._lock = threading.Lock()  # guards snapshots, info, models
+        self._fit_lock = threading.Lock()  # one fit at a time
+        self._snapshots: dict[int, SnapshotMsg] = store.load_snapshots()
+        self._info: WorldInfo | None = store.load_info()
+        self._models: dict[str, tuple[object, dict]] = store.load_models()
+        self._answers = None
+        if self._models:
+            log.info(
+                "reloaded models %s from %s",
+                {m: r["version"] for m, (_, r) in self._models.items()},
+                store.path,
+            )
+
+    # -- snapshots and info -----------------------------------------------------------------
+    def _on_snapshot(self, sample: zenoh.Sample) -> None:
+        self._take_snapshot(payload_bytes(sample))
+
+    def _take_snapshot(self, payload: bytes) -> bool:
+        try:
+            msg = SnapshotMsg.decode(payload)
+            unpack_snapshot(msg.data)
+        except MessageError as exc:
+            self.drops.drop("snapshot", exc.reason, exc)
+            return False
+        except SnapshotError as exc:
+            self.drops.drop("snapshot", "malformed", exc)
+            return False
+        info = self._info
+        if info is not None and msg.agent not in info.agents:
+            self.drops.drop("snapshot", "unknown-agent", f"agent {msg.agent}")
+            return False
+        with self._lock:
+            old = self._snapshots.get(msg.agent)
+            if old is not None and (old.episode, old.snapshot_version) >= (
+                msg.episode,
+                msg.snapshot_version,
+            ):
+                return False
+            self._snapshots[msg.agent] = msg
+            self.counts["snapshots"] += 1
+        self.store.save_snapshot(payload, msg.agent)
+        return True
+
+    def _fetch_info(self) -> None:
+        """Ask ``world/info``; a world with a different spec than the cached one starts a
+        new run under the same name, so the snapshots cached from the old one are dropped."""
+        for reply in self.session.get(self.keys.world_info, timeout=self.query_timeout):
+            if reply.ok is None:
+                continue
+            raw = payload_bytes(reply.ok)
+            try:
+                info = WorldInfo.decode(raw)
+            except MessageError as exc:
+                self.drops.drop("info", exc.reason, exc)
+                continue
+            with self._lock:
+                old = self._info
+                if old is not None and old.spec_digest != info.spec_digest:
+                    log.warning("a new run %s (spec %s): dropping the cached snapshots",
+                                self.keys.root, info.spec_digest)  # fmt: skip
+                    self._snapshots.clear()
+                    self.store.clear_snapshots()
+                self._info = info
+            self.store.save_info(raw)
+            return
+
+    def _on_world_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            threading.Thread(target=self._fetch_info, daemon=True).start()
+
+    def _refresh(self) -> None:
+        """Ask the world for its info (if not known) and the agents for newer snapshots;
+        whoever has left simply does not answer."""
+        if self._info is None:
+            self._fetch_info()
+        for reply in self.session.get(self.keys.all_snapshots, timeout=self.query_timeout):
+            if reply.ok is not None:
+                self._take_snapshot(payload_bytes(reply.ok))
+
+    @property
+    def space(self) -> MultiDiscrete | None:
+        info = self._info
+        return None if info is None else MultiDiscrete.from_dict(info.observation_space)
+
+    # -- fit --------------------------------------------------------------------------------
+    def _on_fit(self, query: zenoh.Query) -> None:
+        try:
+            req = FitRequest.decode(payload_bytes(query))
+        except MessageError as exc:
+            self._refuse(query, "fit", exc.reason, str(exc))
+            return
+        try:
+            with self._fit_lock:
+                result = self.fit(req.methods, req.options)
+        except RequestError as exc:
+            self._refuse(query, "fit", exc.reason, str(exc))
+            return
+        query.reply(self.keys.approximator_fit, result.encode())
+
+    def fit(self, methods, options: dict | None = None) -> FitResult:
+        """Fit ``methods`` on the newest snapshots; RequestError says why not."""
+        options = options or {}
+        models = {}
+        for m in methods:  # all options are checked before anything is fitted
+            try:
+                models[m] = build_model(m, options.get(m, {}))
+            except ModelError as exc:
+                raise RequestError("options", f"{m}: {exc}") from None
+        self._refresh()
+        space, info = self.space, self._info
+        if info is None:
+            raise RequestError("no-world", f"no world/info from {self.keys.root} yet")
+        with self._lock:
+            snaps = {a: s for a, s in self._snapshots.items() if a in info.agents}
+        if not snaps:
+            raise RequestError("no-snapshots", f"no agent of {self.keys.root} sent a snapshot yet")
+        try:
+            data = from_snapshots({a: s.data for a, s in snaps.items()}, space)
+        except (SnapshotError, ValueError) as exc:
+            raise RequestError("snapshots", f"the snapshots cannot be used: {exc}") from None
+        records = []
+        for m, model in models.items():
+            try:
+                report = model.fit(data, space)
+            except (ModelError, ValueError) as exc:
+                raise RequestError("fit", f"{m}: {exc}") from None
+            with self._lock:
+                old = self._models.get(m)
+                version = (
+                    old[1]["version"]
+                    if old
+                    else self.store.load_records().get(m, {}).get("version", 0)
+                ) + 1
+                record = {
+                    "method": m,
+                    "version": version,
+                    "samples": report.samples,
+                    "accuracy": round(report.accuracy, 6),
+                    "seconds": round(report.seconds, 4),
+                    "options": model.summary(),
+                    "snapshots": {str(a): s.episode for a, s in snaps.items()},
+                }
+                self._models[m] = (model, record)  # the new model answers from now on
+            self.store.save_model(m, model.to_bytes(), record)
+            self.counts["fits"] += 1
+            log.info(
+                "fitted %s v%d on %d samples in %.2fs (training accuracy %.3f)",
+                m, version, report.samples, report.seconds, report.accuracy,
+            )  # fmt: skip
+            records.append(record)
+            if self.on_fit is not None:
+                self.on_fit(record)
+        return FitResult(tuple(records), {str(a): s.episode for a, s in snaps.items()})
+
+    # -- act --------------------------------------------------------------------------------
+    def _on_act(self, query: zenoh.Query) -> None:
+        t0 = time.perf_counter()
+        try:
+            req = ActRequest.decode(payload_bytes(query))
+            result = self.act(req.states, req.method)
+        except MessageError as exc:
+            self._refuse(query, "act", exc.reason, str(exc))
+            return
+        except RequestError as exc:
+            self._refuse(query, "act", exc.reason, str(exc))
+            return
+        query.reply(self.keys.approximator_act, result.encode())
+        self.counts["act_queries"] += 1
+        self.counts["states_answered"] += len(req.states)
+        if self._answers is not None:
+            latency = (time.perf_counter() - t0) * 1e6
+            self._answers.put(
+                Answer(result.method, result.version, req.states, result.actions, latency).encode()
+            )
+
+    def act(self, states, method: str) -> ActResult:
+        with self._lock:
+            entry = self._models.get(method)
+            info = self._info
+        if entry is None:
+            raise RequestError("no-model", f"no {method} model yet: ask approximator/fit first")
+        model, record = entry
+        space = MultiDiscrete.from_dict(info.observation_space) if info else model.space
+        width = len(space.low)
+        if len(states[0]) != width:
+            raise RequestError("width", f"states have {len(states[0])} elements, the space {width}")
+        obs = np.array(states, dtype=np.int64)
+        lo, hi = np.array(space.low), np.array(space.high)
+        bad = np.nonzero(np.any((obs < lo) | (obs > hi), axis=1))[0]
+        if len(bad):
+            raise RequestError(
+                "range",
+                f"state {obs[bad[0]].tolist()} lies outside {list(space.low)}..{list(space.high)}",
+            )
+        acts, dist = model.act(obs)
+        agents = info.agents if info else tuple(range(acts.shape[1]))
+        return ActResult(
+            method,
+            record["version"],
+            tuple(agents),
+            tuple(tuple(r) for r in acts.tolist()),
+            tuple(float(d) for d in dist),
+        )
+
+    def _refuse(self, query: zenoh.Query, what: str, reason: str, message: str) -> None:
+        self.drops.drop(what, reason, message)
+        query.reply_err(ErrorReply(reason, message[:8000]).encode())
+
+    # -- main -------------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> dict:
+        s, k = self.session, self.keys
+        self._answers = s.declare_publisher(
+            k.approximator_answers, congestion_control=zenoh.CongestionControl.DROP
+        )
+        s.declare_subscriber(k.all_snapshots, self._on_snapshot)
+        s.declare_queryable(k.approximator_fit, self._on_fit)
+        s.declare_queryable(k.approximator_act, self._on_act)
+        s.liveliness().declare_subscriber(k.alive_role("world"), self._on_world_alive, history=True)
+        token = s.liveliness().declare_token(k.alive("approximator", 0))
+        log.info("approximator of %s is up (%d cached snapshots)", k.root, len(self._snapshots))
+        try:
+            while not stop.wait(0.5):
+                pass
+        finally:
+            token.undeclare()
+        return self.stats()
+
+    def stats(self) -> dict:
+        with self._lock:
+            models = {m: r["version"] for m, (_, r) in self._models.items()}
+            snaps = {str(a): s.episode for a, s in self._snapshots.items()}
+        return {
+            **self.counts,
+            "models": models,
+            "snapshots_cached": snaps,
+            "drops": self.drops.as_dict(),
+        }
