@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $@
 
 demo: $(STAMP)
-	$(BIN)/wolfpack up --spec deploy/specs/grid-paper.toml
+	$(BIN)/wolfpack up --spec deploy/specs/grid-paper-trace.toml --evaluate bottom-row $(DEMO_ARGS)
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -251,6 +251,32 @@ def cmd_query(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from deploy.evaluation import run_evaluation
+    from deploy.rundir import RunDir
+
+    check_run_name(args.run)
+    run_dir = RunDir(args.runs_dir / args.run)
+    spec = load_spec(run_dir.path / "spec.toml")
+    methods = ["qtable", "kernel", "mlp"] if args.method == "all" else [args.method]
+    session = client = None
+    if args.bus:
+        session, client = _client(args)
+    try:
+        report = run_evaluation(
+            spec, run_dir, methods=methods, starts=args.starts, count=args.count,
+            ask=args.ask, client=client, timeout=args.timeout,
+            png=args.png,
+        )  # fmt: skip
+    finally:
+        if session is not None:
+            session.close()
+    print(report["table"])
+    if "png" in report:
+        print(f"  paths drawn in {report['png']}")
+    return 0
+
+
 def cmd_layout(args: argparse.Namespace) -> int:
     from world.grid import GridTransport, builtin_layouts, load_layout
     from world.solver import optimal_steps
@@ -327,6 +353,15 @@ def build_parser() -> argparse.ArgumentParser:
         default="INFO",
         choices=["DEBUG", "INFO", "WARNING", "ERROR"],
         help="logging level of the child processes",
+    )
+    p.add_argument(
+        "--no-approximator", action="store_true", help="do not start the approximator service"
+    )
+    p.add_argument(
+        "--evaluate",
+        choices=["bottom-row", "random-free"],
+        help="after training: fit kernel and MLP on the service and evaluate every method "
+        "from these starts, the robots asking approximator/act (the whole paper pipeline)",
     )
     p.set_defaults(func=cmd_up)
 
@@ -447,6 +482,31 @@ def build_parser() -> argparse.ArgumentParser:
     _seconds(p, "--timeout", 5, "to wait for the answer")
     add_session_args(p, default_mode="client")
     p.set_defaults(func=cmd_query)
+
+    p = sub.add_parser(
+        "eval",
+        help="evaluate a finished run from many starts, with and without the approximator",
+        description="The paper's second-phase test: the run's Q-tables act greedily from "
+        "every bottom-row start pair (or a seeded set of random free starts); where a table "
+        "does not know the state the approximator answers. Prints success rate, mean steps, "
+        "mean ratio to the exact optimum and the share of steps the approximator answered, "
+        "per method; writes eval-<starts>.json and a PNG of the delivered paths into the run "
+        "directory. Models: over the bus with --bus (approximator/act, the spec's timeout), "
+        "else the service's saved models, else fitted in this process.",
+    )
+    p.add_argument("--run", metavar="NAME", required=True)
+    p.add_argument("--runs-dir", default="runs", type=Path, help="run directories (default ./runs)")
+    p.add_argument("--starts", choices=["bottom-row", "random-free"], default="bottom-row")
+    p.add_argument("--count", type=int, default=100, help="random-free: how many starts")
+    p.add_argument("--method", choices=["qtable", "kernel", "mlp", "all"], default="all")
+    p.add_argument(
+        "--ask", choices=["unvisited", "uninformed"], help="when robots ask (default: the spec's)"
+    )
+    p.add_argument("--bus", action="store_true", help="ask the approximator service over Zenoh")
+    p.add_argument("--timeout", type=float, help="with --bus: seconds per query (spec's)")
+    p.add_argument("--png", type=Path, help="where to draw the paths (default in the run dir)")
+    add_session_args(p, default_mode="client")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser(
         "layout",

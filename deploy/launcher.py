@@ -150,12 +150,19 @@ def up(
     log_level: str = "INFO",
     secure: bool = False,
     certs: Path | None = None,
+    approximator: bool = True,
+    evaluate: str | None = None,
 ) -> dict:
     """Run ``spec`` distributed on this machine; returns the report (also written).
 
     ``secure``: every process gets its own certificate and Zenoh config (mutual TLS, access
     control on the router, see :mod:`deploy.certs`), from ``certs`` (made by ``wolfpack
-    certs``) or made afresh in ``runs/<run>/certs``."""
+    certs``) or made afresh in ``runs/<run>/certs``.
+
+    ``approximator``: also start the approximator service (it caches the snapshots as the
+    agents publish them).  ``evaluate`` (a start set, e.g. ``bottom-row``): after training,
+    fit kernel and MLP over the bus and evaluate every method from those starts, the robots
+    asking ``approximator/act`` (``report["evaluation"]``)."""
     run = spec.run.name
     run_dir = RunDir(runs_dir / run)
     run_dir.write_spec(spec.to_toml())
@@ -190,6 +197,9 @@ def up(
             ),
         )
         _wait_for_port(connect, 15.0, router)
+        if approximator or evaluate:
+            argv = child_argv("approximator", *common, *conf("approximator"), log_level=log_level)
+            sup.start("approximator", argv)
         sup.start("world", child_argv("world", "--spec", spec_file, *common, *conf("world"),
                                       log_level=log_level))  # fmt: skip
         for i in range(spec.world.agents):
@@ -212,15 +222,44 @@ def up(
         bad = sup.failed(workers)
         if bad is not None:
             raise ChildFailed(f"{bad.name} exited with code {bad.proc.returncode}")
+        evaluation = None
+        if evaluate:
+            evaluation = _fit_and_evaluate(spec, run_dir, connect, evaluate, write, configs)
     finally:
         if bar is not None:
             bar.close()
         sup.stop()
     seconds = time.perf_counter() - t0
     report = report_from_run(spec, run_dir, seconds)
+    if evaluation is not None:
+        report["evaluation"] = evaluation
     run_dir.write_json("report.json", report)
     write_learning_plot(run_dir, run_dir.read_episodes(), report)
     return report
+
+
+def _fit_and_evaluate(spec, run_dir, connect, starts, write, configs) -> dict:
+    """The second half of the paper's pipeline over the bus: fit both models on the
+    service, then evaluate every method with the robots asking approximator/act."""
+    from approximator.client import ApproximatorClient
+    from deploy.evaluation import run_evaluation
+
+    conf_file = configs.get("viewer", [None, None])[1]
+    conf = make_config(conf_file) if conf_file else make_config(mode="client", connect=[connect])
+    with open_session(conf) as session:
+        client = ApproximatorClient(session, Keys(spec.run.name))
+        fit = client.fit(["kernel", "mlp"], timeout=300)
+        for m in fit.models:
+            write(
+                f"fitted {m['method']} v{m['version']} on {m['samples']:,} samples in "
+                f"{m['seconds']:.2f} s (training accuracy {m['accuracy']:.3f})"
+            )
+        ev = run_evaluation(
+            spec, run_dir, methods=["qtable", "kernel", "mlp"], starts=starts, client=client,
+            log=write,
+        )  # fmt: skip
+    ev["fits"] = list(fit.models)
+    return ev
 
 
 def report_from_run(spec: RunSpec, run_dir: RunDir, seconds: float) -> dict:
@@ -310,6 +349,8 @@ def up_from_args(args: argparse.Namespace) -> int:
             log_level=getattr(args, "child_log_level", "INFO"),
             secure=getattr(args, "secure", False),
             certs=getattr(args, "certs", None),
+            approximator=not getattr(args, "no_approximator", False),
+            evaluate=getattr(args, "evaluate", None),
         )
     except ChildFailed as exc:
         print(f"wolfpack up: {exc}", file=sys.stderr)
@@ -323,5 +364,10 @@ def up_from_args(args: argparse.Namespace) -> int:
             f"p50 {lat['p50']} us, p99 {lat['p99']} us, {bus['resends']} resends, "
             f"{sum(bus['drops'].values())} drops"
         )
+    ev = report.get("evaluation")
+    if ev is not None:
+        print(ev["table"])
+        if "png" in ev:
+            print(f"  paths drawn in {ev['png']}")
     print(f"  run directory            {RunDir(args.runs_dir / spec.run.name).path}")
     return 0

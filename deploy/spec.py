@@ -8,6 +8,7 @@
                    trace_lambda                                            (learner.wolf_phc)
     [snapshots]    every        (publish / write each agent's snapshot every K episodes)
     [evaluation]   every        (in-process runs: greedy check of the joint policy every N)
+    [approximator] method, timeout, ask   (how robots use the approximator in evaluation)
 
 Unknown tables or keys are errors, so a typo never silently falls back to a default.
 """
@@ -65,12 +66,33 @@ class EvaluationConfig:
 
 
 @dataclass(frozen=True)
+class ApproximatorConfig:
+    """How robots use the approximator service when they act greedily: which ``method``
+    answers, how long (seconds) a robot waits for ``approximator/act`` before it falls back
+    to its own table, and when it asks (``unvisited`` states, or ``uninformed`` ones too:
+    visited with a still-constant Q row, see ``agents.robot.Robot.knows``)."""
+
+    method: str = "kernel"
+    timeout: float = 0.1
+    ask: str = "unvisited"
+
+    def __post_init__(self) -> None:
+        if self.method not in ("kernel", "mlp"):
+            raise ValueError(f"approximator.method must be kernel or mlp, got {self.method!r}")
+        if not 0 < self.timeout <= 60:
+            raise ValueError(f"approximator.timeout must be in (0, 60] s, got {self.timeout}")
+        if self.ask not in ("unvisited", "uninformed"):
+            raise ValueError(f"approximator.ask must be unvisited or uninformed, got {self.ask!r}")
+
+
+@dataclass(frozen=True)
 class RunSpec:
     run: RunConfig = field(default_factory=RunConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     learner: WoLFPHCConfig = field(default_factory=WoLFPHCConfig)
     snapshots: SnapshotConfig = field(default_factory=SnapshotConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    approximator: ApproximatorConfig = field(default_factory=ApproximatorConfig)
 
     # -- derived --------------------------------------------------------------------------
     def world_seed(self) -> int:
@@ -130,6 +152,7 @@ _SECTIONS = {
     "learner": WoLFPHCConfig,
     "snapshots": SnapshotConfig,
     "evaluation": EvaluationConfig,
+    "approximator": ApproximatorConfig,
 }
 
 
@@ -199,7 +222,9 @@ def _check_layout(spec: RunSpec, source: Path) -> None:
 def _coerce_floats(spec: RunSpec) -> RunSpec:
     """TOML writes 1 for 1.0; make float fields floats so digests do not depend on it."""
     ln = spec.learner
-    return replace(spec, learner=replace(ln, **{k: float(v) for k, v in asdict(ln).items()}))
+    ap = replace(spec.approximator, timeout=float(spec.approximator.timeout))
+    learner = replace(ln, **{k: float(v) for k, v in asdict(ln).items()})
+    return replace(spec, learner=learner, approximator=ap)
 
 
 def dumps_toml(data: dict) -> str:

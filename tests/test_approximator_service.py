@@ -14,10 +14,15 @@ import numpy as np
 import pytest
 import zenoh
 
+from approximator.client import ApproximatorClient, BusFallback
 from approximator.data import from_snapshots
 from approximator.models import build_model
+from approximator.store import ModelStore
+from bus.keys import Keys
+from deploy.evaluation import ModelFallback, bottom_row_starts, evaluate
 from deploy.rundir import RunDir
 from deploy.spec import load_spec
+from world.grid import GridTransport
 
 from conftest import PAPER
 
@@ -163,3 +168,35 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
         assert ok and again["actions"] == act["actions"] and again["version"] == 1
         ok, res = ask(z, f"{root}/approximator/fit", {**fit, "methods": ["kernel"]}, timeout=60)
         assert ok and res["models"][0]["version"] == 2
+
+        # robots asking the service over the bus act exactly as with the saved model here
+        keys = Keys(run)
+        api = ApproximatorClient(z, keys)
+        starts = bottom_row_starts(env.layout, 2)[::7]
+        snaps = {i: rd.read_snapshot(i) for i in (0, 1)}
+        model, record = ModelStore(rd.path / "approximator").load_models()["kernel"]
+        assert record["version"] == 2
+        cache: dict = {}
+        local = evaluate(env, snaps, "kernel", starts,
+                         fallback_factory=lambda a, c: ModelFallback(model, c, cache))  # fmt: skip
+
+        def over_bus(a, c, t=2.0):
+            return BusFallback(api, a, "kernel", timeout=t)
+
+        remote = evaluate(env, snaps, "kernel", starts, fallback_factory=over_bus)
+        assert remote.to_dict() == local.to_dict() and remote.answered > 0
+        assert remote.failures == {}
+
+    # with the service gone, robots time out, count it and use their own tables
+    procs.stop_all()
+    procs.procs.clear()
+    procs.start("router3", "router", "--listen", router)
+    time.sleep(1.0)
+    with client(router) as z:
+        api = ApproximatorClient(z, Keys(run))  # over_bus uses it
+        short = GridTransport(env.layout, 2, max_steps=8)
+        alone = evaluate(short, snaps, "qtable", starts[:2])
+        lost = evaluate(short, snaps, "kernel", starts[:2],
+                        fallback_factory=lambda a, c: over_bus(a, c, 0.05))  # fmt: skip
+        assert lost.failures["timeout"] > 0 and lost.answered == 0
+        assert [p for p in lost.paths] == [p for p in alone.paths]

@@ -76,7 +76,7 @@ def test_up_gives_the_same_snapshots_as_local_training(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert "distributed" in r.stdout and "ticks/s" in r.stdout
     # every child's log line came through with its prefix
-    for name in ("router", "world", "agent-0", "agent-1"):
+    for name in ("router", "approximator", "world", "agent-0", "agent-1"):
         assert f"[{name}]" in r.stdout
     dist = RunDir(tmp_path / "dist")
     local = train_locally(tmp_path, "local", 20, 3)
@@ -334,7 +334,7 @@ def test_a_failing_child_is_named_and_everything_stops(tmp_path):
 
 def test_ctrl_c_stops_every_process_cleanly(tmp_path):
     up, children = start_up(tmp_path, "interrupted")
-    assert len(children) == 4  # router, world, two agents
+    assert len(children) == 5  # router, approximator, world, two agents
     time.sleep(0.5)
     up.send_signal(signal.SIGINT)
     up.communicate(timeout=60)

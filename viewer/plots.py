@@ -67,3 +67,43 @@ def study_curves(curves: dict[str, list[float]], out: Path, *, title: str, paper
     ax.set_title(title)
     ax.legend(loc="lower right", fontsize=8)
     return _save(plt, fig, out)
+
+
+def evaluation_paths(layout, results, out: Path, *, title: str):
+    """Per method, the map (obstacles, target, home row) with every delivered greedy path
+    drawn on it (the paper's Figures 6-7) and the starts that failed marked x."""
+    plt = _pyplot()
+    n = len(results)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.2), dpi=110, squeeze=False)
+    colours = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+    for ax, res in zip(axes[0], results, strict=True):
+        ax.set_xlim(0.5, layout.width + 0.5)
+        ax.set_ylim(0.5, layout.height + 0.5)
+        ax.set_aspect("equal")
+        ax.axhspan(layout.home_row - 0.5, layout.home_row + 0.5, color="0.85", zorder=0)
+        for x, y in layout.obstacles:
+            ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, color="0.25", zorder=1))
+        tx, ty = layout.target
+        ax.add_patch(plt.Rectangle((tx - 0.4, ty - 0.4), 0.8, 0.8, color="tab:red", zorder=2))
+        for path, ok in zip(res.paths, res.outcomes, strict=True):
+            k = len(path[0]) // 3
+            for i in range(k):
+                xs = [o[3 * i] for o in path]
+                ys = [o[3 * i + 1] for o in path]
+                if ok:
+                    jitter = (i - (k - 1) / 2) * 0.12
+                    ax.plot([x + jitter for x in xs], [y + jitter for y in ys],
+                            color=colours[i % 4], alpha=0.15, lw=1.5, zorder=3)  # fmt: skip
+                else:
+                    ax.scatter([xs[0]], [ys[0]], marker="x", color=colours[i % 4], s=30, zorder=4)
+        d = res.to_dict()
+        ax.set_title(
+            f"{res.method}: {res.delivered}/{res.starts} delivered"
+            + (f", ratio {d['mean_ratio']:.2f}" if d["mean_ratio"] else ""),
+            fontsize=9,
+        )
+        ax.set_xticks(range(1, layout.width + 1))
+        ax.set_yticks(range(1, layout.height + 1))
+        ax.tick_params(labelsize=7)
+    fig.suptitle(title, fontsize=10)
+    return _save(plt, fig, out)
