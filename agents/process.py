@@ -9,6 +9,11 @@ that is not the next tick, fails validation or lies outside the observation spac
 dropped, logged and counted.  Every ``snapshots.every`` episodes, and at the end, the
 learner's snapshot is saved (through the injected ``save_snapshot``) and published on
 ``agent/<id>/snapshot``, which is also a queryable answering with the latest one.
+
+Those numbered snapshots are the agent's checkpoints.  The world may roll the run back to one
+(a query on ``agent/<id>/control`` with a ``rollback``): the agent takes the learner of that
+episode boundary from the injected ``restore``, expects the checkpoint's tick next and
+replies ``rolled-back``.
 """
 
 from __future__ import annotations
@@ -23,12 +28,15 @@ import zenoh
 from agents.robot import Robot
 from bus.drops import DropCounter
 from bus.keys import Keys
-from bus.messages import Act, EpisodeEnd, MessageError, Obs, SnapshotMsg
+from bus.messages import Act, EpisodeEnd, MessageError, Obs, Rollback, RolledBack, SnapshotMsg
 from bus.session import payload_bytes
+from learner.wolf_phc import WoLFPHC
 
 log = logging.getLogger("wolfpack.agent")
 
 SaveSnapshot = Callable[[int, bytes, "int | None"], object]
+Restore = Callable[[int], WoLFPHC]
+"""The learner as it was after ``episode`` episodes (0: a fresh one); raises if it has none."""
 
 
 class WorldLost(RuntimeError):
@@ -48,6 +56,7 @@ class AgentProcess:
         snapshot_every: int,
         save_snapshot: SaveSnapshot,
         world_timeout: float = 30.0,
+        restore: Restore | None = None,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -55,6 +64,8 @@ class AgentProcess:
         self.agent_id = robot.agent_id
         self._space = robot.space
         self.save_snapshot = save_snapshot
+        self.restore = restore
+        self.rollbacks = 0
         self.world_timeout = world_timeout
         self._final_episode = episodes - 1
         self._every = snapshot_every
@@ -145,6 +156,45 @@ class AgentProcess:
         else:
             query.reply(self.keys.snapshot(self.agent_id), latest)
 
+    def _on_control(self, query: zenoh.Query) -> None:
+        try:
+            msg = Rollback.decode(payload_bytes(query))
+        except MessageError as exc:
+            self.drops.drop("rollback", exc.reason, exc)
+            query.reply_err(f"not a rollback: {exc}".encode())
+            return
+        try:
+            self._roll_back(msg)
+        except Exception as exc:  # no such checkpoint here, a damaged file: tell the world
+            log.warning("agent %d cannot roll back to episode %d: %s", self.agent_id,
+                        msg.episode, exc)  # fmt: skip
+            query.reply_err(f"agent {self.agent_id}: {exc}".encode())
+            return
+        reply = RolledBack(self.agent_id, msg.generation, msg.episode, msg.tick)
+        query.reply(self.keys.control(self.agent_id), reply.encode())
+
+    def _roll_back(self, msg: Rollback) -> None:
+        if self.restore is None:
+            raise RuntimeError("this agent keeps no checkpoints")
+        learner = self.restore(msg.episode)
+        if learner.episodes != msg.episode:
+            raise ValueError(f"its checkpoint holds {learner.episodes} episodes, not {msg.episode}")
+        with self._lock:
+            self.robot.reset_to(learner)
+            self._episode = msg.episode
+            self._expected_tick = msg.tick
+            self._last_tick, self._last_reply, self._last_obs = -1, None, None
+            self._final_acked = False
+            self.snapshots = msg.episode // self._every
+            self._latest_snapshot = None
+            if self.snapshots:
+                self._latest_snapshot = SnapshotMsg(
+                    self.agent_id, msg.episode, self.snapshots, learner.to_snapshot()
+                ).encode()
+            self.rollbacks += 1
+        log.info("agent %d rolled back to episode %d (tick %d, rollback %d)", self.agent_id,
+                 msg.episode, msg.tick, msg.generation)  # fmt: skip
+
     def _on_episode(self, sample: zenoh.Sample) -> None:
         try:
             msg = EpisodeEnd.decode(payload_bytes(sample))
@@ -173,6 +223,7 @@ class AgentProcess:
         s.declare_subscriber(k.obs(i), self._on_obs)
         s.declare_subscriber(k.world_episode, self._on_episode)
         s.declare_queryable(k.snapshot(i), self._on_snapshot_query)
+        s.declare_queryable(k.control(i), self._on_control)
         s.liveliness().declare_subscriber(k.alive_role("world"), self._on_world_alive)
         token = s.liveliness().declare_token(k.alive("agent", i))
         log.info("agent %d joined %s", i, k.root)
@@ -196,5 +247,6 @@ class AgentProcess:
             "states": learner.n_states,
             "snapshots": self.snapshots,
             "duplicates": self.duplicates,
+            "rollbacks": self.rollbacks,
             "drops": self.drops.as_dict(),
         }

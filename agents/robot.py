@@ -123,3 +123,10 @@ class Robot:
 
     def snapshot(self) -> bytes:
         return self.learner.to_snapshot()
+
+    def reset_to(self, learner: WoLFPHC) -> None:
+        """Continue from ``learner`` at an episode boundary (a checkpoint): nothing of the
+        episode in progress is kept."""
+        self.learner = learner
+        self._prev = None
+        self._deferred = None

@@ -5,6 +5,7 @@ Everything of run ``<run>`` lives under ``wolfpack/<run>/``::
     agent/<id>/obs        world -> agent <id>: observation, reward, end of episode
     agent/<id>/act        agent <id> -> world: its action for a tick
     agent/<id>/snapshot   agent <id>'s latest Q-table snapshot (published, and queryable)
+    agent/<id>/control    queryable on agent <id>: the world's rollback to a checkpoint
     world/state           full world state each tick, for viewers
     world/episode         one summary per finished episode
     world/info            queryable: spec, agent ids, observation and action spaces
@@ -54,6 +55,9 @@ class Keys:
 
     def snapshot(self, agent_id: int) -> str:
         return f"{self.root}/agent/{int(agent_id)}/snapshot"
+
+    def control(self, agent_id: int) -> str:
+        return f"{self.root}/agent/{int(agent_id)}/control"
 
     @property
     def all_acts(self) -> str:

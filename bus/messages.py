@@ -483,6 +483,32 @@ class ErrorReply(Message):
     message: str = _f(_str, "what is wrong, for people")
 
 
+@dataclass(frozen=True)
+class Rollback(Message):
+    """world -> agent (the payload of a query on ``agent/<id>/control``): go back to the
+    consistent checkpoint taken when ``episode`` episodes were done; its first tick is
+    ``tick``.  Episode 0 is the start of the run (a fresh learner)."""
+
+    kind: ClassVar[str] = "rollback"
+    max_bytes: ClassVar[int] = 1024
+    generation: int = _f(_uint, "the world's rollback counter, +1 per rollback")
+    episode: int = _f(_uint, "episodes done at the checkpoint (a multiple of snapshots.every)")
+    tick: int = _f(_uint, "the tick of the checkpoint's first observation")
+
+
+@dataclass(frozen=True)
+class RolledBack(Message):
+    """agent -> world (the reply to a :class:`Rollback`): the agent now stands at the
+    checkpoint and expects ``tick`` next."""
+
+    kind: ClassVar[str] = "rolled-back"
+    max_bytes: ClassVar[int] = 1024
+    agent: int = _f(_uint)
+    generation: int = _f(_uint)
+    episode: int = _f(_uint)
+    tick: int = _f(_uint)
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     Obs,
     Act,
@@ -496,4 +522,6 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     ActResult,
     Answer,
     ErrorReply,
+    Rollback,
+    RolledBack,
 )

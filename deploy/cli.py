@@ -136,6 +136,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         resend_after=args.resend_after,
         join_timeout=args.join_timeout,
         agent_timeout=args.agent_timeout,
+        resume=args.resume,
     )
     return 0
 
@@ -349,6 +350,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --secure: the directory `wolfpack certs` made for this run",
     )
     p.add_argument(
+        "--resume",
+        type=Path,
+        metavar="RUN_DIR",
+        help="continue the run in RUN_DIR (e.g. runs/NAME) from the newest checkpoint that "
+        "every process has, with its own spec",
+    )
+    p.add_argument(
         "--child-log-level",
         default="INFO",
         choices=["DEBUG", "INFO", "WARNING", "ERROR"],
@@ -394,6 +402,12 @@ def build_parser() -> argparse.ArgumentParser:
     _seconds(p, "--join-timeout", 120, "to wait for every agent to join")
     _seconds(p, "--agent-timeout", 30, "an agent may be gone mid-run before the run fails")
     _seconds(p, "--resend-after", 0.25, "before an unanswered observation is sent again")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in RUNS_DIR/NAME from its newest consistent checkpoint "
+        "(every agent is rolled back to it), or from the start if it has none",
+    )
     p.set_defaults(func=cmd_world)
 
     p = sub.add_parser(

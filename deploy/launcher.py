@@ -48,6 +48,7 @@ class Child:
     proc: subprocess.Popen | None = None
     tail: deque = field(default_factory=lambda: deque(maxlen=30))
     reader: threading.Thread | None = None
+    restarts: int = 0
 
 
 def _connect_endpoint(listen: str) -> str:
@@ -84,6 +85,20 @@ class Supervisor:
 
     def start(self, name: str, argv: list[str]) -> Child:
         child = Child(name, argv)
+        self._spawn(child)
+        self.children.append(child)
+        return child
+
+    def restart(self, child: Child, argv: list[str]) -> None:
+        """Start ``child`` again (it has exited), with ``argv``."""
+        if child.reader is not None:
+            child.reader.join(timeout=2.0)
+        child.argv = argv
+        child.restarts += 1
+        self._spawn(child)
+
+    def _spawn(self, child: Child) -> None:
+        argv = child.argv
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         child.proc = subprocess.Popen(
             argv,
@@ -96,8 +111,6 @@ class Supervisor:
         )
         child.reader = threading.Thread(target=self._pump, args=(child,), daemon=True)
         child.reader.start()
-        self.children.append(child)
-        return child
 
     def _pump(self, child: Child) -> None:
         assert child.proc is not None and child.proc.stdout is not None
@@ -152,6 +165,7 @@ def up(
     certs: Path | None = None,
     approximator: bool = True,
     evaluate: str | None = None,
+    resume: bool = False,
 ) -> dict:
     """Run ``spec`` distributed on this machine; returns the report (also written).
 
@@ -168,6 +182,10 @@ def up(
     run_dir.write_spec(spec.to_toml())
     spec_file = str(run_dir.path / "spec.toml")
     configs: dict[str, list[str]] = {}
+    if resume:
+        check_resumable(run_dir, spec.world.agents)
+    if resume and certs is None and (run_dir.path / "certs" / "certs.json").is_file():
+        certs = run_dir.path / "certs"  # a secure run resumes with its own certificates
     if secure or certs is not None:
         listen = _tls_endpoint(listen)
         configs = _secure_configs(spec, run_dir, listen, certs)
@@ -200,8 +218,9 @@ def up(
         if approximator or evaluate:
             argv = child_argv("approximator", *common, *conf("approximator"), log_level=log_level)
             sup.start("approximator", argv)
+        resuming = ["--resume"] if resume else []
         sup.start("world", child_argv("world", "--spec", spec_file, *common, *conf("world"),
-                                      log_level=log_level))  # fmt: skip
+                                      *resuming, log_level=log_level))  # fmt: skip
         for i in range(spec.world.agents):
             sup.start(
                 f"agent-{i}",
@@ -214,10 +233,7 @@ def up(
             while not sup.all_exited(workers):
                 bad = sup.failed()
                 if bad is not None:
-                    raise ChildFailed(
-                        f"{bad.name} exited with code {bad.proc.returncode}; its last lines:\n"
-                        + "\n".join(f"  {line}" for line in bad.tail)
-                    )
+                    _restart_or_fail(sup, bad, spec, write)
                 time.sleep(0.1)
         bad = sup.failed(workers)
         if bad is not None:
@@ -230,6 +246,9 @@ def up(
             bar.close()
         sup.stop()
     seconds = time.perf_counter() - t0
+    restarts = {c.name: c.restarts for c in sup.children if c.restarts}
+    if restarts:
+        run_dir.write_json("restarts.json", restarts)
     report = report_from_run(spec, run_dir, seconds)
     if evaluation is not None:
         report["evaluation"] = evaluation
@@ -260,6 +279,42 @@ def _fit_and_evaluate(spec, run_dir, connect, starts, write, configs) -> dict:
         )  # fmt: skip
     ev["fits"] = list(fit.models)
     return ev
+
+
+def check_resumable(run_dir: RunDir, agents: int) -> None:
+    """Before anything starts: the world's checkpoint file and every agent's snapshot of the
+    newest checkpoint (all on this machine under ``up``) are readable; an error names the
+    file and the field."""
+    cps = run_dir.read_checkpoints()
+    if cps:
+        newest = max(cps)
+        for i in range(agents):
+            run_dir.read_snapshot(i, newest)
+    log.info("resuming %s from %s", run_dir.path,
+             f"the checkpoint after episode {max(cps)}" if cps else "its start")  # fmt: skip
+
+
+def _restart_or_fail(sup: Supervisor, child: Child, spec: RunSpec, write) -> None:
+    """Restart a crashed child (the world resumes from its newest checkpoint and rolls the
+    agents back to it; a restarted agent rejoins and the world rolls back), at most
+    ``supervision.restarts`` times each, after ``backoff`` seconds doubled each time."""
+    code = child.proc.returncode
+    limit = spec.supervision.restarts
+    if child.restarts >= limit or code == 2:  # 2: bad input or usage, a restart cannot help
+        raise ChildFailed(
+            f"{child.name} exited with code {code}"
+            + (f" after {child.restarts} restarts" if limit else "")
+            + "; its last lines:\n"
+            + "\n".join(f"  {line}" for line in child.tail)
+        )
+    delay = spec.supervision.backoff * 2**child.restarts
+    write(f"[{child.name}] exited with code {code}; restart {child.restarts + 1}/{limit} "
+          f"in {delay:.1f}s")  # fmt: skip
+    time.sleep(delay)
+    argv = child.argv
+    if child.name == "world" and "--resume" not in argv:
+        argv = [*argv, "--resume"]
+    sup.restart(child, argv)
 
 
 def report_from_run(spec: RunSpec, run_dir: RunDir, seconds: float) -> dict:
@@ -337,8 +392,18 @@ class _Progress:
 
 def up_from_args(args: argparse.Namespace) -> int:
     from deploy.cli import spec_from_args
+    from deploy.spec import load_spec
 
-    spec = spec_from_args(args, dated=True)
+    resume = getattr(args, "resume", None)
+    if resume is not None:
+        # the run's own resolved spec; its name is the directory's
+        spec = load_spec(resume / "spec.toml")
+        if spec.run.name != resume.name:
+            raise ValueError(f"{resume / 'spec.toml'}: run.name = {spec.run.name!r}, but the "
+                             f"run directory is {resume.name!r}")  # fmt: skip
+        args.runs_dir = resume.parent
+    else:
+        spec = spec_from_args(args, dated=True)
     listen = args.listen[0] if getattr(args, "listen", None) else DEFAULT_LISTEN
     try:
         report = up(
@@ -351,6 +416,7 @@ def up_from_args(args: argparse.Namespace) -> int:
             certs=getattr(args, "certs", None),
             approximator=not getattr(args, "no_approximator", False),
             evaluate=getattr(args, "evaluate", None),
+            resume=resume is not None,
         )
     except ChildFailed as exc:
         print(f"wolfpack up: {exc}", file=sys.stderr)

@@ -23,6 +23,7 @@ from bus.session import open_session, query_one
 from deploy.local import make_robot
 from deploy.rundir import RunDir
 from deploy.spec import RunSpec, SpecError, spec_from_dict
+from learner.wolf_phc import WoLFPHC
 from world.server import WorldServer
 from world.spaces import MultiDiscrete
 
@@ -97,12 +98,20 @@ def run_world(
     resend_after: float = 0.25,
     join_timeout: float = 120.0,
     agent_timeout: float = 30.0,
+    resume: bool = False,
 ) -> dict:
+    """The world of ``spec``.  ``resume``: continue the run in ``runs_dir`` from its newest
+    consistent checkpoint (rolling back every agent to it), or from its start if it has none."""
     keys = Keys(spec.run.name)
     env = spec.world.build(spec.world_seed())
     run_dir = RunDir(runs_dir / spec.run.name)
+    keep = 0
+    if resume:
+        cps = run_dir.read_checkpoints()  # a damaged file fails here, naming itself
+        keep = max(cps, default=0)
+        log.info("resuming %s: checkpoints at episodes %s", spec.run.name, sorted(cps) or "none")
     run_dir.write_spec(spec.to_toml())
-    with run_dir.episodes_writer() as episodes, open_session(conf) as session:
+    with run_dir.episodes_writer(keep) as episodes, open_session(conf) as session:
         server = WorldServer(
             session,
             keys,
@@ -112,6 +121,12 @@ def run_world(
             resend_after=resend_after,
             join_timeout=join_timeout,
             agent_timeout=agent_timeout,
+            checkpoint_every=spec.snapshots.every,
+            on_checkpoint=run_dir.write_checkpoint,
+            checkpoints=run_dir.read_checkpoints,
+            on_rollback=episodes.truncate,
+            on_recovery=run_dir.append_recovery,
+            resume=resume,
         )
         try:
             stats = server.run()
@@ -166,6 +181,13 @@ def run_agent(
             spec, agent_id, info.action_space["n"], MultiDiscrete.from_dict(info.observation_space)
         )
         run_dir = RunDir(runs_dir / run)
+
+        def restore(episode: int) -> WoLFPHC:
+            """The learner of this agent's checkpoint after ``episode`` episodes."""
+            if episode == 0:
+                return make_robot(spec, agent_id, info.action_space["n"], robot.space).learner
+            return WoLFPHC.from_snapshot(run_dir.read_snapshot(agent_id, episode))
+
         proc = AgentProcess(
             session,
             keys,
@@ -174,6 +196,7 @@ def run_agent(
             snapshot_every=spec.snapshots.every,
             save_snapshot=run_dir.write_snapshot,
             world_timeout=world_timeout,
+            restore=restore,
         )
         try:
             stats = proc.run()

@@ -8,6 +8,13 @@
     agent-<id>/snapshot.msgpack          latest snapshot of agent <id>'s learner
     agent-<id>/snapshot-e<episode>.msgpack   every ``snapshots.every`` episodes
     <role>-<id>.stats.json    counters of a process (messages dropped, by reason, ...)
+    world-0.checkpoints.json  the world's consistent checkpoints: episodes done -> next tick
+    recoveries.jsonl          one line per recovery of the world (rollback, resume, stall)
+
+A consistent checkpoint of episode boundary ``e`` (a multiple of ``snapshots.every``) is the
+world's entry for ``e`` plus every agent's ``snapshot-e<e>.msgpack``: agents write theirs
+before they acknowledge the episode's end, the world writes its entry after every agent has,
+so the world's newest entry is one every agent holds (see the README's recovery contract).
 
 Every file is written atomically (temporary file, fsync, rename), so a reader never sees a
 half-written snapshot, even if the writer dies.
@@ -24,6 +31,16 @@ from learner.snapshot import SnapshotError, unpack_snapshot
 
 
 def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``path`` so that it holds the old bytes or the new ones, never a part: a
+    temporary file beside it, fsync, rename, fsync of the directory.  OSError naming
+    ``path`` if the disk refuses (full, read-only, ...)."""
+    try:
+        _atomic_write(path, data)
+    except OSError as exc:
+        raise OSError(exc.errno, f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -74,6 +91,62 @@ class RunDir:
             raise SnapshotError(f"{p}: {exc}") from None
         return data
 
+    # -- the world's checkpoints ---------------------------------------------------------
+    @property
+    def checkpoints_path(self) -> Path:
+        return self.path / "world-0.checkpoints.json"
+
+    def read_checkpoints(self) -> dict[int, int]:
+        """{episodes done: first tick after them} of the world's checkpoints ({} if none
+        yet); CheckpointError naming the file and the field if the file is damaged."""
+        p = self.checkpoints_path
+        if not p.is_file():
+            return {}
+        try:
+            doc = json.loads(p.read_text())
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise CheckpointError(f"{p}: not JSON ({exc})") from None
+        if not isinstance(doc, dict) or doc.get("format") != CHECKPOINTS_FORMAT:
+            raise CheckpointError(f"{p}: format is not {CHECKPOINTS_FORMAT!r}")
+        if doc.get("version") != 1:
+            raise CheckpointError(f"{p}: version {doc.get('version')!r}, this build reads 1")
+        entries = doc.get("checkpoints")
+        if not isinstance(entries, list):
+            raise CheckpointError(f"{p}: checkpoints must be a list")
+        out: dict[int, int] = {}
+        for i, c in enumerate(entries):
+            for key in ("episode", "tick"):
+                v = c.get(key) if isinstance(c, dict) else None
+                if v.__class__ is not int or v < 0:
+                    raise CheckpointError(
+                        f"{p}: checkpoints[{i}].{key} must be a non-negative integer, got {v!r}"
+                    )
+            out[c["episode"]] = c["tick"]
+        return out
+
+    def write_checkpoint(self, episode: int, tick: int) -> None:
+        """Add the world's checkpoint after ``episode`` episodes (atomically: a crash while
+        writing leaves the previous file whole)."""
+        cps = self.read_checkpoints()
+        cps = {e: t for e, t in cps.items() if e < episode}  # a replay rewrites what follows
+        cps[episode] = tick
+        doc = {
+            "format": CHECKPOINTS_FORMAT,
+            "version": 1,
+            "checkpoints": [{"episode": e, "tick": t} for e, t in sorted(cps.items())],
+        }
+        atomic_write(self.checkpoints_path, (json.dumps(doc, indent=1) + "\n").encode())
+
+    def append_recovery(self, event: dict) -> None:
+        with (self.path / "recoveries.jsonl").open("a") as f:
+            f.write(json.dumps(event, sort_keys=True) + "\n")
+
+    def read_recoveries(self) -> list[dict]:
+        p = self.path / "recoveries.jsonl"
+        if not p.is_file():
+            return []
+        return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+
     def write_spec(self, toml_text: str) -> None:
         atomic_write(self.path / "spec.toml", toml_text.encode())
 
@@ -85,8 +158,8 @@ class RunDir:
     def write_stats(self, role: str, ident: int | str, stats: dict) -> Path:
         return self.write_json(f"{role}-{ident}.stats.json", stats)
 
-    def episodes_writer(self) -> EpisodeLog:
-        return EpisodeLog(self.path / "episodes.jsonl")
+    def episodes_writer(self, keep: int = 0) -> EpisodeLog:
+        return EpisodeLog(self.path / "episodes.jsonl", keep)
 
     def read_episodes(self) -> list[dict]:
         p = self.path / "episodes.jsonl"
@@ -95,12 +168,36 @@ class RunDir:
         return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
 
 
-class EpisodeLog:
-    """Appends one JSON line per episode, flushed as it goes."""
+CHECKPOINTS_FORMAT = "wolfpack.world-checkpoints"
 
-    def __init__(self, path: Path) -> None:
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used, naming the file and the field."""
+
+
+class EpisodeLog:
+    """One JSON line per episode, flushed as it goes.  ``keep`` > 0 continues an existing
+    log after its first ``keep`` lines (a resumed run)."""
+
+    def __init__(self, path: Path, keep: int = 0) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = path.open("w", buffering=1)
+        self.path = path
+        self._f = None
+        self.truncate(keep)
+
+    def truncate(self, keep: int) -> None:
+        """Keep the first ``keep`` episodes only (a rollback to a checkpoint)."""
+        lines = []
+        if keep and self.path.is_file():
+            lines = [x for x in self.path.read_text().splitlines() if x.strip()][:keep]
+            if len(lines) < keep:
+                raise CheckpointError(
+                    f"{self.path}: holds {len(lines)} episodes, the checkpoint needs {keep}"
+                )
+        if self._f is not None:
+            self._f.close()
+        atomic_write(self.path, "".join(x + "\n" for x in lines).encode())
+        self._f = self.path.open("a", buffering=1)
 
     def append(self, record: dict) -> None:
         self._f.write(json.dumps(record, sort_keys=True) + "\n")

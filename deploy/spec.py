@@ -9,6 +9,8 @@
     [snapshots]    every        (publish / write each agent's snapshot every K episodes)
     [evaluation]   every        (in-process runs: greedy check of the joint policy every N)
     [approximator] method, timeout, ask   (how robots use the approximator in evaluation)
+    [supervision]  restarts, backoff   (``wolfpack up`` restarts a crashed process at most
+                   ``restarts`` times, waiting ``backoff`` seconds, doubled each time)
 
 Unknown tables or keys are errors, so a typo never silently falls back to a default.
 """
@@ -86,6 +88,18 @@ class ApproximatorConfig:
 
 
 @dataclass(frozen=True)
+class SupervisionConfig:
+    restarts: int = 3
+    backoff: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.restarts < 0:
+            raise ValueError(f"supervision.restarts must be >= 0, got {self.restarts}")
+        if not 0 <= self.backoff <= 600:
+            raise ValueError(f"supervision.backoff must be in [0, 600] s, got {self.backoff}")
+
+
+@dataclass(frozen=True)
 class RunSpec:
     run: RunConfig = field(default_factory=RunConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
@@ -93,6 +107,7 @@ class RunSpec:
     snapshots: SnapshotConfig = field(default_factory=SnapshotConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     approximator: ApproximatorConfig = field(default_factory=ApproximatorConfig)
+    supervision: SupervisionConfig = field(default_factory=SupervisionConfig)
 
     # -- derived --------------------------------------------------------------------------
     def world_seed(self) -> int:
@@ -153,6 +168,7 @@ _SECTIONS = {
     "snapshots": SnapshotConfig,
     "evaluation": EvaluationConfig,
     "approximator": ApproximatorConfig,
+    "supervision": SupervisionConfig,
 }
 
 
@@ -223,8 +239,9 @@ def _coerce_floats(spec: RunSpec) -> RunSpec:
     """TOML writes 1 for 1.0; make float fields floats so digests do not depend on it."""
     ln = spec.learner
     ap = replace(spec.approximator, timeout=float(spec.approximator.timeout))
+    sup = replace(spec.supervision, backoff=float(spec.supervision.backoff))
     learner = replace(ln, **{k: float(v) for k, v in asdict(ln).items()})
-    return replace(spec, learner=learner, approximator=ap)
+    return replace(spec, learner=learner, approximator=ap, supervision=sup)
 
 
 def dumps_toml(data: dict) -> str:

@@ -14,7 +14,7 @@ from deploy.rundir import RunDir
 from learner.snapshot import SnapshotError
 from learner.wolf_phc import WoLFPHC, WoLFPHCConfig
 
-from conftest import child_env, wolfpack_argv
+from conftest import PAPER, child_env, wolfpack_argv
 
 
 def error_of(capsys, *argv: str) -> str:
@@ -131,3 +131,35 @@ def test_a_reader_that_goes_away_ends_a_command_quietly(tmp_path):
         capture_output=True, text=True, env=child_env(), timeout=30,
     )  # fmt: skip
     assert r.stderr == "" and len(r.stdout.splitlines()) == 3, r
+
+
+CHECKPOINTS = {
+    "not-json": ("{", ["not JSON"]),
+    "format": ('{"format": "x", "version": 1, "checkpoints": []}', ["format"]),
+    "field": (
+        '{"format": "wolfpack.world-checkpoints", "version": 1,'
+        ' "checkpoints": [{"episode": 10, "tick": -4}]}',
+        ["checkpoints[0].tick", "-4"],
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CHECKPOINTS))
+def test_a_damaged_checkpoint_file_names_the_file_and_the_field(tmp_path, capsys, case):
+    text, wanted = CHECKPOINTS[case]
+    run = RunDir(tmp_path / "r")
+    run.write_spec(PAPER.read_text().replace('name = "grid-paper"', 'name = "r"'))
+    run.checkpoints_path.write_text(text)
+    err = error_of(capsys, "up", "--resume", str(run.path), "--no-progress")
+    assert str(run.checkpoints_path) in err, err
+    for w in wanted:
+        assert w in err, err
+
+
+def test_a_damaged_checkpoint_snapshot_stops_a_resume_before_it_starts(tmp_path, capsys):
+    run = RunDir(tmp_path / "r")
+    run.write_spec(PAPER.read_text().replace('name = "grid-paper"', 'name = "r"'))
+    run.write_checkpoint(10, 4001)
+    run.write_snapshot(0, b"\x93garbage", 10)
+    err = error_of(capsys, "up", "--resume", str(run.path), "--no-progress")
+    assert str(run.snapshot_path(0, 10)) in err, err

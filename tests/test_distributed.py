@@ -297,10 +297,13 @@ def test_bad_input_on_every_key_is_dropped_counted_and_changes_nothing(tmp_path)
 
 
 # -- failures and shutdown -------------------------------------------------------------------
-def start_up(tmp_path, run, episodes=400):
+def start_up(tmp_path, run, episodes=400, restarts=3):
     port = free_port()
+    spec = tmp_path / "spec.toml"
+    text = PAPER.read_text().split("[supervision]")[0]
+    spec.write_text(text + f"[supervision]\nrestarts = {restarts}\n")
     p = subprocess.Popen(
-        wolfpack_argv("up", "--spec", str(PAPER), "--episodes", str(episodes), "--run", run,
+        wolfpack_argv("up", "--spec", str(spec), "--episodes", str(episodes), "--run", run,
                       "--runs-dir", str(tmp_path), "--listen", f"tcp/127.0.0.1:{port}",
                       "--no-progress"),
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -317,7 +320,8 @@ def start_up(tmp_path, run, episodes=400):
 
 
 def test_a_failing_child_is_named_and_everything_stops(tmp_path):
-    up, children = start_up(tmp_path, "crash")
+    """Without restarts in the spec a crash ends the run (test_faults.py: with them)."""
+    up, children = start_up(tmp_path, "crash", restarts=0)
 
     def agent_id(c):
         cmd = c.cmdline()

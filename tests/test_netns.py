@@ -344,3 +344,30 @@ def test_a_cut_link_stops_the_world_and_the_cut_off_agent(tmp_path, procs, hosts
     # agent 0 sees the world leave for good and gives up after its --world-timeout
     assert "agent-0" in exits, f"agent 0 still runs 45s after the cut{all_logs(procs)}"
     assert codes["agent-0"] not in (0, None), all_logs(procs)
+
+
+def test_a_network_cut_of_seconds_changes_nothing(tmp_path, procs, hosts):
+    """Agent 1's link goes down for 4 s mid-run (within the Zenoh lease): the world resends
+    until the link is back, and the run ends with local training's snapshots."""
+    start_run(tmp_path, procs, hosts, 30)
+    wait_for_log(procs, "world", "agents are alive; starting", 30)
+    episodes = tmp_path / "host-r" / RUN / "episodes.jsonl"
+    deadline = time.monotonic() + 30
+    while not (episodes.is_file() and len(episodes.read_text().splitlines()) >= 3):
+        assert time.monotonic() < deadline, f"no 3 episodes{all_logs(procs)}"
+        time.sleep(0.05)
+    ip("-n", hosts.r, "link", "set", hosts.r_links[1], "down")
+    time.sleep(4.0)
+    ip("-n", hosts.r, "link", "set", hosts.r_links[1], "up")
+    codes = wait_all(procs, ["world", "agent-0", "agent-1"], 90)
+    assert codes == {"world": 0, "agent-0": 0, "agent-1": 0}, f"{codes}{all_logs(procs)}"
+    local = train_locally(tmp_path, "local", 30, SEED)
+    for i in range(2):
+        remote = RunDir(tmp_path / f"host-a{i}" / RUN).agent_dir(i)
+        for p in sorted(local.agent_dir(i).glob("snapshot*.msgpack")):
+            assert (remote / p.name).read_bytes() == p.read_bytes(), f"agent {i}: {p.name}"
+    world_dir = RunDir(tmp_path / "host-r" / RUN)
+    assert strip_greedy(world_dir.read_episodes()) == strip_greedy(local.read_episodes())
+    stalls = [e for e in world_dir.read_recoveries() if "no answer" in e["cause"]]
+    assert stalls, world_dir.read_recoveries()  # the world saw the cut
+    print(f"\nnetwork cut 4 s: stalled {stalls[0]['resumed_at'] - stalls[0]['lost_at']:.2f} s")

@@ -49,13 +49,20 @@ class EpisodeSummary:
 class Lockstep:
     """A run of ``episodes`` episodes of ``env``, advanced one tick at a time."""
 
-    def __init__(self, env: GridTransport, episodes: int) -> None:
+    def __init__(
+        self, env: GridTransport, episodes: int, *, start_episode: int = 0, start_tick: int = 0
+    ) -> None:
+        """``start_episode``/``start_tick``: resume at the start of that episode, whose first
+        tick is ``start_tick`` (a checkpoint; the grid's episodes start from its layout, so
+        nothing else of the world needs restoring)."""
         if episodes < 1:
             raise ValueError("a run needs at least one episode")
+        if not 0 <= start_episode < episodes or start_tick < 0:
+            raise ValueError(f"cannot start at episode {start_episode} of {episodes}")
         self.env = env
         self.episodes = episodes
-        self.tick = 0
-        self.episode = 0
+        self.tick = start_tick
+        self.episode = start_episode
         self.finished = False
         self._start_episode()
 

@@ -9,6 +9,14 @@ no answer within ``resend_after`` seconds are sent again; agents
 answer a repeated tick with the same action, so loss or a slow start never changes a run.
 Messages that fail validation, answer another tick, or come from unknown agents are dropped,
 logged and counted.  The session is given (I/O injected); this module never opens one.
+
+Recovery: every ``checkpoint_every`` episodes the world records a checkpoint (episodes done,
+next tick) through ``on_checkpoint``, after every agent has acknowledged the episode's end
+(and so has written its own).  When a lost agent comes back (liveliness), or when the world
+starts with ``resume``, it rolls the run back to its newest checkpoint: it pauses the ticks,
+asks every agent to roll back (a query on ``agent/<id>/control``; an older checkpoint if
+one lacks it), truncates the episode log through ``on_rollback`` and carries on from the
+checkpoint's tick.  A replayed tick carries the same bytes as the first time.
 """
 
 from __future__ import annotations
@@ -24,7 +32,16 @@ import zenoh
 
 from bus.drops import DropCounter
 from bus.keys import Keys
-from bus.messages import Act, EpisodeEnd, MessageError, Obs, WorldInfo, WorldState
+from bus.messages import (
+    Act,
+    EpisodeEnd,
+    MessageError,
+    Obs,
+    Rollback,
+    RolledBack,
+    WorldInfo,
+    WorldState,
+)
 from bus.session import payload_bytes
 from world.episodes import EpisodeSummary, Lockstep
 from world.grid import GridTransport
@@ -45,6 +62,7 @@ class WorldStats:
     seconds: float = 0.0
     tick_seconds: array = field(default_factory=lambda: array("d"))
     drops: dict = field(default_factory=dict)
+    recoveries: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
         lat = sorted(self.tick_seconds)
@@ -61,6 +79,7 @@ class WorldStats:
             "ticks_per_second": round(self.ticks / self.seconds, 1) if self.seconds else None,
             "tick_latency_us": {"p50": pct(0.5), "p99": pct(0.99), "max": pct(1.0)},
             "drops": self.drops,
+            "recoveries": self.recoveries,
         }
 
 
@@ -78,6 +97,12 @@ class WorldServer:
         resend_after: float = 0.25,
         join_timeout: float = 120.0,
         agent_timeout: float = 30.0,
+        checkpoint_every: int = 0,
+        on_checkpoint: Callable[[int, int], None] | None = None,
+        checkpoints: Callable[[], dict[int, int]] | None = None,
+        on_rollback: Callable[[int], None] | None = None,
+        on_recovery: Callable[[dict], None] | None = None,
+        resume: bool = False,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -102,6 +127,17 @@ class WorldServer:
         self._lost_since: dict[int, float] = {}
         self._alive_changed = threading.Event()
         self._finished = False
+        self.checkpoint_every = checkpoint_every
+        self.on_checkpoint = on_checkpoint
+        self.checkpoints = checkpoints or dict
+        self.on_rollback = on_rollback
+        self.on_recovery = on_recovery
+        self._resume = resume
+        self._started = False
+        self._paused = False
+        self._rollback_wanted: str | None = None
+        self._lost_at: float | None = None
+        self._generation = 0
 
     # -- callbacks (zenoh threads) -----------------------------------------------------------
     def _on_act(self, sample: zenoh.Sample) -> None:
@@ -116,7 +152,9 @@ class WorldServer:
             self.drops.drop("act", exc.reason, f"agent {aid}: {exc}")
             return
         with self._lock:
-            if msg.tick != self._tick:
+            if self._paused:
+                self.drops.drop("act", "rollback", f"agent {aid} tick {msg.tick}: rolling back")
+            elif msg.tick != self._tick:
                 why = "stale-tick" if msg.tick < self._tick else "future-tick"
                 self.drops.drop("act", why, f"agent {aid} tick {msg.tick}, world at {self._tick}")
             elif aid not in self._pending:
@@ -141,11 +179,15 @@ class WorldServer:
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._alive.add(aid)
-                self._lost_since.pop(aid, None)
+                lost = self._lost_since.pop(aid, None)
                 log.info("agent %d is alive", aid)
+                if lost is not None and self._started and not self._finished:
+                    self._rollback_wanted = f"agent {aid} rejoined"
             else:
                 self._alive.discard(aid)
                 self._lost_since[aid] = time.monotonic()
+                if self._lost_at is None:
+                    self._lost_at = self._lost_since[aid]
                 if self._finished:
                     log.info("agent %d left after the end of the run", aid)
                 else:
@@ -187,8 +229,9 @@ class WorldServer:
             self.stats.drops = self.drops.as_dict()
         return self.stats
 
-    def _wait_for_agents(self) -> None:
-        deadline = time.monotonic() + self.join_timeout
+    def _wait_for_agents(self, timeout: float | None = None) -> None:
+        timeout = self.join_timeout if timeout is None else timeout
+        deadline = time.monotonic() + timeout
         log.info("waiting for agents %s on %s", self.agent_ids, self.keys.root)
         while True:
             with self._lock:
@@ -198,9 +241,7 @@ class WorldServer:
                 return
             left = deadline - time.monotonic()
             if left <= 0:
-                raise AgentLost(
-                    f"agents {missing} did not join {self.keys.root} within {self.join_timeout}s"
-                )
+                raise AgentLost(f"agents {missing} did not join {self.keys.root} within {timeout}s")
             self._alive_changed.wait(min(left, 1.0))
             self._alive_changed.clear()
 
@@ -208,21 +249,37 @@ class WorldServer:
         """Publish tick 0, then let the act callback that completes a tick step the world
         and publish the next one (no hand-off to this thread on the hot path).  This thread
         only resends what got no answer, watches the agents and waits for the end."""
-        self._loop = Lockstep(self.env, self.info.episodes)
         self._pubs = (obs_pubs, state_pub, episode_pub)
         self._fatal: BaseException | None = None
         self._done = threading.Event()
         t_run = time.perf_counter()
-        with self._lock:
-            self._publish_tick()
+        self._started = True
+        if self._resume:
+            self._rollback_wanted = "resume"
+        else:
+            self._loop = Lockstep(self.env, self.info.episodes)
+            with self._lock:
+                self._publish_tick()
         seen = -1
-        while not self._done.wait(self.resend_after):
+        stall: tuple[float, int, list[int]] | None = None  # (first resend, tick, agents)
+        while not self._done.wait(0 if self._rollback_wanted else self.resend_after):
             self._check_agents()
+            if self._rollback_wanted is not None:
+                self._roll_back()
+                stall = None
+                continue
             with self._lock:
                 if self._tick != seen:  # progress since the last look
                     seen = self._tick
+                    if stall is not None and time.monotonic() - stall[0] > 1.0:
+                        self._recovered({"cause": f"no answer from agents {stall[2]}",
+                                         "tick": stall[1], "lost_at": stall[0],
+                                         "resumed_at": time.monotonic()})  # fmt: skip
+                    stall = None
                     continue
                 late = sorted(self._pending)
+                if stall is None and late:
+                    stall = (time.monotonic() - self.resend_after, self._tick, late)
                 self.stats.resends += len(late)
                 if self.stats.resends <= 3 or self.stats.resends % 100 == 0:
                     log.info("tick %d: no answer yet from %s; sending again", self._tick, late)
@@ -232,6 +289,95 @@ class WorldServer:
             raise self._fatal
         self.stats.seconds = time.perf_counter() - t_run
         self._finished = True
+
+    # -- recovery ----------------------------------------------------------------------------
+    def _roll_back(self) -> None:
+        """Pause, bring every agent back to the newest checkpoint all of them hold, go on
+        from its tick (main thread)."""
+        with self._lock:
+            cause, self._rollback_wanted = self._rollback_wanted, None
+            self._paused = True
+            self._pending = set()
+            from_episode = self._loop.episode if hasattr(self, "_loop") else None
+        t0 = time.monotonic()
+        lost_at, self._lost_at = self._lost_at, None
+        log.warning("rolling back (%s)", cause)
+        self._wait_for_agents(self.agent_timeout)
+        cps = self.checkpoints()
+        candidates = sorted({**cps, 0: cps.get(0, 0)}.items(), reverse=True)  # newest first
+        for episode, tick in candidates:
+            self._generation += 1
+            missing = self._ask_rollback(Rollback(self._generation, episode, tick))
+            if self._rollback_wanted is not None:  # someone left and came back meanwhile
+                with self._lock:
+                    self._paused = False
+                return
+            if not missing:
+                break
+            log.warning("agents %s lack the checkpoint of episode %d; trying an older one",
+                        missing, episode)  # fmt: skip
+        else:
+            raise AgentLost("no checkpoint that every agent holds, not even the start")
+        with self._lock:
+            if self.on_rollback is not None:
+                self.on_rollback(episode)
+            self._loop = Lockstep(
+                self.env, self.info.episodes, start_episode=episode, start_tick=tick
+            )
+            self.stats.episodes = episode
+            now = time.monotonic()
+            self._recovered(
+                {
+                    "cause": cause,
+                    "from_episode": from_episode,
+                    "to_episode": episode,
+                    "tick": tick,
+                    "lost_at": lost_at,
+                    "resumed_at": now,
+                    "handshake_s": round(now - t0, 3),
+                }
+            )
+            log.warning("rolled back to episode %d, tick %d (%s)", episode, tick, cause)
+            self._paused = False
+            self._publish_tick()
+
+    def _recovered(self, event: dict) -> None:
+        """Record a recovery (times are time.monotonic(), comparable across processes of
+        one machine; ``wall`` is the time of day)."""
+        event["wall"] = round(time.time(), 3)
+        self.stats.recoveries.append(event)
+        if self.on_recovery is not None:
+            self.on_recovery(event)
+
+    def _ask_rollback(self, msg: Rollback) -> list[int]:
+        """Query every agent's control until each answered; the ids that refused."""
+        payload = msg.encode()
+        todo, refused = set(self.agent_ids), []
+        deadline = time.monotonic() + self.agent_timeout
+        while todo:
+            if time.monotonic() > deadline:
+                raise AgentLost(f"agents {sorted(todo)} did not answer the rollback in time")
+            if self._rollback_wanted is not None:
+                return []
+            for i in sorted(todo):
+                for reply in self.session.get(self.keys.control(i), payload=payload,
+                                              timeout=1.0):  # fmt: skip
+                    if reply.ok is None:
+                        log.warning("agent %d: %s", i, payload_bytes(reply.err).decode("utf-8",
+                                    "replace"))  # fmt: skip
+                        refused.append(i)
+                        todo.discard(i)
+                        continue
+                    try:
+                        ack = RolledBack.decode(payload_bytes(reply.ok))
+                    except MessageError as exc:
+                        self.drops.drop("rolled-back", exc.reason, exc)
+                        continue
+                    if (ack.agent, ack.generation) == (i, msg.generation):
+                        todo.discard(i)
+            if todo:
+                time.sleep(0.1)
+        return refused
 
     def _publish_tick(self) -> None:
         """Send the current tick's observations (caller holds the lock)."""
@@ -265,6 +411,10 @@ class WorldServer:
             summary = loop.advance([self._actions[i] for i in self.agent_ids])
             if summary is not None:
                 stats.episodes += 1
+                every = self.checkpoint_every
+                done = summary.episode + 1
+                if every and done % every == 0 and not loop.finished and self.on_checkpoint:
+                    self.on_checkpoint(done, loop.tick)  # every agent holds its own by now
                 self._pubs[2].put(
                     EpisodeEnd(
                         summary.episode,

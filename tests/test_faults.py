@@ -1,0 +1,195 @@
+"""Faults during real `wolfpack up` runs: crashed, hung and restarted processes, a failing
+disk, a writer killed mid-write.  Every run ends with the clean run's snapshots, byte for
+byte.  The measured detection and recovery times are printed (the README's fault table)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from deploy.rundir import RunDir, atomic_write
+
+from conftest import PAPER, free_port, wait_for_port, wolfpack_argv
+from test_distributed import assert_same_snapshots, strip_greedy, train_locally
+
+pytestmark = pytest.mark.multiprocess
+
+
+class Up:
+    """A background `wolfpack up` and handles on its children."""
+
+    def __init__(self, tmp_path: Path, run: str, *args: str) -> None:
+        self.port = free_port()
+        self.run = RunDir(tmp_path / run)
+        self.log = tmp_path / f"{run}.log"
+        self.proc = subprocess.Popen(
+            wolfpack_argv("up", "--run", run, "--runs-dir", str(tmp_path), "--listen",
+                          f"tcp/127.0.0.1:{self.port}", "--no-progress", *args),
+            cwd=tmp_path, stdout=self.log.open("w"), stderr=subprocess.STDOUT,
+            env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])},
+        )  # fmt: skip
+
+    def episodes(self) -> int:
+        p = self.run.path / "episodes.jsonl"
+        return len(p.read_text().splitlines()) if p.is_file() else 0
+
+    def wait_episodes(self, n: int, timeout: float = 60) -> None:
+        deadline = time.monotonic() + timeout
+        while self.episodes() < n:
+            assert self.proc.poll() is None, self.text()
+            assert time.monotonic() < deadline, f"not {n} episodes after {timeout}s"
+            time.sleep(0.01)
+
+    def child(self, name: str) -> psutil.Process:
+        role, _, ident = name.partition("-")
+        for c in psutil.Process(self.proc.pid).children():
+            cmd = c.cmdline()
+            if role in cmd and (not ident or cmd[cmd.index("--id") + 1] == ident):
+                return c
+        raise AssertionError(f"no {name} child")
+
+    def text(self) -> str:
+        return self.log.read_text()
+
+    def finish(self, timeout: float = 180) -> int:
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+
+
+def spec_with(tmp_path: Path, **supervision) -> Path:
+    text = PAPER.read_text().split("[supervision]")[0]
+    text += "[supervision]\n" + "".join(f"{k} = {v}\n" for k, v in supervision.items())
+    p = tmp_path / "spec.toml"
+    p.write_text(text)
+    return p
+
+
+def test_crashes_and_hangs_during_a_run_give_the_clean_runs_snapshots(tmp_path):
+    """One run, four faults in turn: agent 1 killed mid-episode, agent 0 hung for 2 s, the
+    world killed mid-episode, the router killed; the launcher restarts what crashed."""
+    up = Up(tmp_path, "faults", "--spec", str(PAPER), "--episodes", "50", "--seed", "4")
+    table = {}
+    up.wait_episodes(13)
+    time.sleep(0.05)  # mid-episode
+    killed = time.monotonic()
+    up.child("agent-1").send_signal(signal.SIGKILL)
+    table["agent killed"] = ("agent 1 rejoined", killed, 13)
+
+    up.wait_episodes(17)
+    agent0 = up.child("agent-0")
+    stopped = time.monotonic()
+    agent0.send_signal(signal.SIGSTOP)
+    time.sleep(2.0)
+    agent0.send_signal(signal.SIGCONT)
+    table["agent hung 2 s"] = ("no answer from agents [0]", stopped, None)
+
+    up.wait_episodes(25)
+    time.sleep(0.05)
+    killed = time.monotonic()
+    up.child("world").send_signal(signal.SIGKILL)
+    table["world killed"] = ("resume", killed, 25)
+
+    up.wait_episodes(33)
+    killed = time.monotonic()
+    up.child("router").send_signal(signal.SIGKILL)
+    time.sleep(0.2)
+    wait_for_port(up.port)
+    router_back = time.monotonic() - killed
+
+    assert up.finish() == 0, up.text()
+    local = train_locally(tmp_path, "clean", 50, 4)
+    assert_same_snapshots(up.run, local)
+    assert strip_greedy(up.run.read_episodes()) == strip_greedy(local.read_episodes())
+
+    restarts = json.loads((up.run.path / "restarts.json").read_text())
+    assert restarts == {"agent-1": 1, "world": 1, "router": 1}, restarts
+    events = up.run.read_recoveries()
+    print("\nfault | detected after | recovered after | episodes redone")
+    for fault, (cause, at, episode) in table.items():
+        ev = next((e for e in events if e["cause"] == cause), None)
+        assert ev is not None, (cause, events)
+        detected = f"{ev['lost_at'] - at:.3f} s" if ev["lost_at"] else "on restart"
+        redone = episode - ev["to_episode"] if episode is not None else 0
+        if episode is not None:
+            assert ev["to_episode"] == 10 * (episode // 10), ev
+        print(f"{fault} | {detected} | {ev['resumed_at'] - at:.3f} s | {redone}")
+    print(f"router killed | at once (child exit) | listening again after {router_back:.3f} s | 0")
+
+
+def test_a_failing_disk_is_named_and_loses_nothing_earlier(tmp_path):
+    """agent 0's directory turns read-only mid-run: the run fails naming the file it could
+    not write; once the disk is back, --resume finishes with the clean run's snapshots."""
+    agent_dir = tmp_path / "disk" / "agent-0"
+    agent_dir.mkdir(parents=True)
+    subprocess.run(["mount", "--bind", str(agent_dir), str(agent_dir)], check=True)
+    try:
+        spec = spec_with(tmp_path, restarts=1, backoff=0.1)
+        up = Up(tmp_path, "disk", "--spec", str(spec), "--episodes", "30", "--seed", "6")
+        up.wait_episodes(12)
+        subprocess.run(["mount", "-o", "remount,bind,ro", str(agent_dir)], check=True)
+        assert up.finish() == 1, up.text()
+        out = up.text()
+        assert "agent-0 exited with code 1 after 1 restarts" in out, out
+        assert f"cannot write {agent_dir}/snapshot-e000020.msgpack: Read-only file system" in out
+        subprocess.run(["mount", "-o", "remount,bind,rw", str(agent_dir)], check=True)
+    finally:
+        subprocess.run(["umount", str(agent_dir)], check=False)
+    assert (agent_dir / "snapshot-e000010.msgpack").is_file()  # what was written is whole
+    up.run.read_snapshot(0, 10)
+
+    resumed = subprocess.run(
+        wolfpack_argv("up", "--resume", str(up.run.path), "--listen",
+                      f"tcp/127.0.0.1:{free_port()}", "--no-progress"),
+        cwd=tmp_path, capture_output=True, text=True, timeout=180,
+        env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])},
+    )  # fmt: skip
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert "rolled back to episode 10" in resumed.stdout, resumed.stdout
+    local = train_locally(tmp_path, "clean", 30, 6)
+    assert_same_snapshots(up.run, local)
+    assert strip_greedy(up.run.read_episodes()) == strip_greedy(local.read_episodes())
+
+
+WRITER = """
+import sys
+from pathlib import Path
+from deploy.rundir import atomic_write
+path = Path(sys.argv[1])
+print("writing", flush=True)
+atomic_write(path, b"N" * (256 << 20))
+print("done", flush=True)
+"""
+
+
+def test_a_writer_killed_mid_write_leaves_the_previous_file_whole(tmp_path):
+    path = tmp_path / "checkpoint.bin"
+    atomic_write(path, b"old checkpoint")
+    for delay in (0.02, 0.1, 0.2):
+        p = subprocess.Popen(
+            [sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True,
+            env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])},
+        )  # fmt: skip
+        assert p.stdout.readline().strip() == "writing"
+        time.sleep(delay)
+        p.send_signal(signal.SIGKILL)
+        p.wait(30)
+        data = path.read_bytes()
+        assert data == b"old checkpoint" or data == b"N" * (256 << 20), len(data)
+        if data != b"old checkpoint":  # the rename had happened: start again from old
+            atomic_write(path, b"old checkpoint")
+        with contextlib.suppress(FileNotFoundError):
+            for tmp in tmp_path.glob(".checkpoint.bin.*.tmp"):
+                tmp.unlink()
+    assert path.read_bytes() == b"old checkpoint"
