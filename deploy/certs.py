@@ -58,7 +58,7 @@ def grants(identity: str) -> Grants:
         return Grants(
             put=("agent/*/obs", "world/state", "world/episode"),
             subscribe=(*sub, "agent/*/act"),
-            query=PUBLIC_QUERY,
+            query=(*PUBLIC_QUERY, "agent/*/control"),
             serve=("world/info", "world/history"),
             token=("alive/world/0",),
         )
@@ -68,7 +68,7 @@ def grants(identity: str) -> Grants:
             put=(f"agent/{i}/act", f"agent/{i}/snapshot"),
             subscribe=(*sub, f"agent/{i}/obs"),
             query=PUBLIC_QUERY,
-            serve=(f"agent/{i}/snapshot",),
+            serve=(f"agent/{i}/snapshot", f"agent/{i}/control"),
             token=(f"alive/agent/{i}",),
         )
     if identity == "approximator":
