@@ -208,6 +208,9 @@ def fuzz_payloads(rng: random.Random, tick: int) -> dict[str, list[bytes]]:
             pack({**obs, "tick": 10**12}),  # far future
             pack({**obs, "tick": "soon"}),  # wrong type
             pack({"v": 1, "kind": "act", "tick": tick, "action": 1}),  # wrong kind
+            pack({**obs, "tick": tick + 1, "reward": float("nan")}),  # NaN
+            pack({**obs, "tick": tick + 1, "reward": float("inf")}),  # infinity
+            pack({**obs, "tick": -1}),  # negative
             rng.randbytes(200_000),  # oversized
         ],
         "act": [
@@ -219,8 +222,18 @@ def fuzz_payloads(rng: random.Random, tick: int) -> dict[str, list[bytes]]:
             pack({"v": 7, "kind": "act", "tick": tick, "action": 1}),  # wrong version
             rng.randbytes(100_000),  # oversized
         ],
-        "other": [*garbage, rng.randbytes(100_000), pack({"v": 1, "kind": "episode"})],
-    }
+        "other": [*garbage, rng.randbytes(100_000), pack({"v": 1, "kind": "episode"}),
+                  pack({"v": 1, "kind": "answer", "method": "kernel", "version": 1,
+                        "states": [[1e308]], "actions": [], "latency_us": float("nan")})],
+        "query": [
+            *garbage[:2],
+            pack({"v": 1, "kind": "rollback", "generation": 1, "episode": 10**12, "tick": 0}),
+            pack({"v": 2, "kind": "rollback", "generation": 1, "episode": 0, "tick": 0}),
+            pack({"v": 1, "kind": "act_query", "states": [[float("inf")] * 6],
+                  "method": "kernel"}),
+            pack({"v": 1, "kind": "fit", "methods": ["nope"], "options": {}}),
+        ],
+    }  # fmt: skip
 
 
 def fuzz(endpoint: str, run: str, stop: threading.Event, counts: dict) -> None:
@@ -243,19 +256,25 @@ def fuzz(endpoint: str, run: str, stop: threading.Event, counts: dict) -> None:
                     f"{root}/agent/x/act"],
             "other": [f"{root}/world/state", f"{root}/world/episode", f"{root}/world/info",
                       f"{root}/agent/0/snapshot", f"{root}/agent/1/snapshot",
-                      f"{root}/approximator/act"],
+                      f"{root}/approximator/act", f"{root}/approximator/answers",
+                      f"{root}/approximator/fit", f"{root}/agent/0/control"],
         }  # fmt: skip
+        queryables = [f"{root}/world/info", f"{root}/world/history", f"{root}/agent/0/snapshot",
+                      f"{root}/agent/0/control", f"{root}/agent/1/control",
+                      f"{root}/approximator/act", f"{root}/approximator/fit"]  # fmt: skip
         while not stop.is_set():
-            for kind, payloads in fuzz_payloads(rng, latest["tick"]).items():
-                for key in keys[kind]:
-                    for p in payloads:
+            payloads = fuzz_payloads(rng, latest["tick"])
+            for kind, key_list in keys.items():
+                for key in key_list:
+                    for p in payloads[kind]:
                         z.put(key, p)
                         counts["sent"] = counts.get("sent", 0) + 1
-            # queries with garbage payloads on every queryable
-            for key in (f"{root}/world/info", f"{root}/agent/0/snapshot"):
-                replies = list(z.get(key, payload=rng.randbytes(64), timeout=1.0))
-                counts["replies"] = counts.get("replies", 0) + len(replies)
-            time.sleep(0.02)
+            # queries with garbage and ill-formed requests on every queryable
+            for key in queryables:
+                for p in payloads["query"]:
+                    replies = list(z.get(key, payload=p, timeout=1.0))
+                    counts["queries"] = counts.get("queries", 0) + 1
+                    counts["replies"] = counts.get("replies", 0) + len(replies)
         unexpected.undeclare()
 
 
@@ -263,7 +282,7 @@ def test_bad_input_on_every_key_is_dropped_counted_and_changes_nothing(tmp_path)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     up = subprocess.Popen(
-        wolfpack_argv("up", "--spec", str(PAPER), "--episodes", "20", "--seed", "5", "--run",
+        wolfpack_argv("up", "--spec", str(PAPER), "--episodes", "40", "--seed", "5", "--run",
                       "fuzzed", "--runs-dir", str(tmp_path), "--listen", endpoint,
                       "--no-progress"),
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -281,9 +300,11 @@ def test_bad_input_on_every_key_is_dropped_counted_and_changes_nothing(tmp_path)
         if up.poll() is None:
             up.kill()
     assert up.returncode == 0, out
-    assert counts.get("sent", 0) > 500, counts
+    print(f"\nfuzzer: {counts}")
+    assert counts.get("sent", 0) + counts.get("queries", 0) >= 10_000, counts
     fuzzed = RunDir(tmp_path / "fuzzed")
-    assert_same_snapshots(fuzzed, train_locally(tmp_path, "clean", 20, 5))
+    assert not (fuzzed.path / "restarts.json").exists()  # no process died
+    assert_same_snapshots(fuzzed, train_locally(tmp_path, "clean", 40, 5))
     world = json.loads((fuzzed.path / "world-0.stats.json").read_text())["drops"]
     for reason in ("malformed", "stale-tick", "future-tick", "range", "version", "oversized",
                    "unknown-agent"):  # fmt: skip
@@ -293,6 +314,8 @@ def test_bad_input_on_every_key_is_dropped_counted_and_changes_nothing(tmp_path)
         for reason in ("malformed", "stale-tick", "unexpected-tick", "range", "version",
                        "oversized", "field", "kind", "conflict"):  # fmt: skip
             assert agent.get(f"obs/{reason}", 0) > 0, agent
+        for reason in ("malformed", "version"):
+            assert agent.get(f"rollback/{reason}", 0) > 0, agent
     assert "dropped act" in out and "dropped obs" in out
 
 
