@@ -1,4 +1,4 @@
-"""Greedy evaluation of a team of robots (the joint policy of eq. 26)."""
+"""Greedy evaluation of a team of robots (the joint policy of eq. 26), in any world."""
 
 from __future__ import annotations
 
@@ -6,27 +6,31 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from agents.robot import Robot
-from world.grid import GridTransport
+from world.base import DELIVERED, Start, World
 
 
 @dataclass(frozen=True)
 class Rollout:
     delivered: bool
     steps: int
-    observations: tuple[tuple[int, ...], ...]  # the path, first observation included
+    observations: tuple[tuple[int, ...], ...]  # the joint path, first observation included
+    outcome: str | None = None  # world.base.World.outcome at the end
 
 
 def greedy_rollout(
-    env: GridTransport,
+    env: World,
     robots: Sequence[Robot],
-    starts: Sequence[tuple[int, int]] | None = None,
+    start: Start | None = None,
 ) -> Rollout:
-    """Run one episode with every robot acting greedily; ``env.max_steps`` bounds it."""
-    obs = env.reset(starts)
-    path = [obs]
+    """Run one episode with every robot acting greedily on its own observation, from
+    ``start`` (None: the world's reference start); ``env.max_steps`` bounds it."""
+    joint = env.reset(env.reference_start() if start is None else start)
+    obs = env.observations()
+    path = [joint]
     while True:
-        res = env.step([r.greedy_action(obs) for r in robots])
-        obs = res.observation
-        path.append(obs)
+        res = env.step([r.greedy_action(o) for r, o in zip(robots, obs, strict=True)])
+        obs = res.observations
+        path.append(res.observation)
         if res.terminated or res.truncated:
-            return Rollout(res.terminated, env.steps, tuple(path))
+            outcome = env.outcome
+            return Rollout(outcome == DELIVERED, env.steps, tuple(path), outcome)

@@ -75,7 +75,8 @@ def payload_sizes(n: int) -> dict:
     obs_vec = (5, 3, 1) * n  # x, y, grasp of every agent, as the grid observes
     obs = Obs(20_000, 50, 250, obs_vec, 0.0, False, False).encode()
     act = Act(20_000, 3).encode()
-    state = WorldState(20_000, 50, 250, obs_vec, (4, 4), (0.0,) * n, False, False).encode()
+    frame = {"cells": [[5, 3]] * n, "grasps": [1] * n, "target": [4, 4]}  # the grid's
+    state = WorldState(20_000, 50, 250, "grid", obs_vec, (0.0,) * n, False, False, frame).encode()
     return {"obs": len(obs), "act": len(act), "state": len(state)}
 
 

@@ -9,6 +9,7 @@ Everything of run ``<run>`` lives under ``wolfpack/<run>/``::
     world/state           full world state each tick, for viewers
     world/episode         one summary per finished episode
     world/info            queryable: spec, agent ids, observation and action spaces
+    world/scene           queryable: the world's static description, for viewers
     alive/<role>/<id>     liveliness token of every process (role: world, agent, ...)
     approximator/fit      queryable of the approximator service: fit models on the snapshots
     approximator/act      queryable: actions for a batch of states
@@ -75,6 +76,10 @@ class Keys:
     @property
     def world_info(self) -> str:
         return f"{self.root}/world/info"
+
+    @property
+    def world_scene(self) -> str:
+        return f"{self.root}/world/scene"
 
     # liveliness
     def alive(self, role: str, ident: int | str) -> str:

@@ -1,10 +1,15 @@
 """Message schemas of the wire contract: versioned msgpack maps, validated on decode.
 
-Every message is a msgpack map with ``"v"`` (schema version, :data:`SCHEMA_VERSION`) and
-``"kind"`` (the message type) beside its fields.  Decoding checks, in order: payload size,
-msgpack, map, version, kind, then every field's type and range.  Any failure raises
-:class:`MessageError`, whose ``reason`` says which check failed (for drop counters).
-Unknown extra fields are ignored, so a minor addition does not need a new version.
+Every message is a msgpack map with ``"v"`` (the schema version of its kind,
+``Message.schema_version``) and ``"kind"`` (the message type) beside its fields.  Decoding checks,
+in order: payload size, msgpack, map, version, kind, then every field's type and range.  Any
+failure raises :class:`MessageError`, whose ``reason`` says which check failed (for drop
+counters).  Unknown extra fields are ignored, so a minor addition does not need a new
+version; a change that old readers would misread gets a new version of that kind only, and
+a version this build no longer speaks is refused with what changed.
+
+Versions: ``state`` is 2 (world-agnostic since the arena: the world's ``frame`` replaced the
+grid's ``target``); every other kind is 1 (:data:`SCHEMA_VERSION`).
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from typing import Any, ClassVar
 
 import msgpack
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 1  # the version of every kind that never changed
 _I63 = 2**63
 _I31 = 2**31
 MAX_VECTOR = 4096
@@ -122,11 +127,14 @@ class Message:
 
     kind: ClassVar[str]
     max_bytes: ClassVar[int]
+    schema_version: ClassVar[int] = SCHEMA_VERSION
+    # earlier versions of this kind, and what changed since (for the error old peers get)
+    retired: ClassVar[dict[int, str]] = {}
 
     def encode(self) -> bytes:
         # the instance dict holds exactly the fields, in order; msgpack packs tuples as arrays
         data = msgpack.packb(
-            {"v": SCHEMA_VERSION, "kind": self.kind, **self.__dict__}, use_bin_type=True
+            {"v": self.schema_version, "kind": self.kind, **self.__dict__}, use_bin_type=True
         )
         if len(data) > self.max_bytes:
             raise MessageError(
@@ -162,9 +170,12 @@ class Message:
                 "malformed", f"{cls.kind}: expected a map, got {type(body).__name__}"
             )
         v = body.get("v")
-        if v.__class__ is not int or v != SCHEMA_VERSION:
+        if v.__class__ is not int or v != cls.schema_version:
+            why = cls.retired.get(v) if v.__class__ is int else None
             raise MessageError(
-                "version", f"{cls.kind}: schema version {v!r}, this build speaks {SCHEMA_VERSION}"
+                "version",
+                f"{cls.kind}: schema version {v!r}, this build speaks {cls.schema_version}"
+                + (f" (version {v} {why})" if why else ""),
             )
         if body.get("kind") != cls.kind:
             raise MessageError("kind", f"expected a {cls.kind} message, got {body.get('kind')!r}")
@@ -277,18 +288,24 @@ class Act(Message):
 
 @dataclass(frozen=True)
 class WorldState(Message):
-    """world -> viewers, each tick (never blocks the tick)."""
+    """world -> viewers, each tick (never blocks the tick).  Version 2: any world."""
 
     kind: ClassVar[str] = "state"
     max_bytes: ClassVar[int] = 64 * 1024
+    schema_version: ClassVar[int] = 2
+    retired: ClassVar[dict[int, str]] = {
+        1: "was the grid-only state with a `target` cell; since version 2 the world's "
+        "`frame` map carries what a viewer draws, and `world` names the world kind"
+    }
     tick: int = _f(_uint)
     episode: int = _f(_uint)
     step: int = _f(_uint)
-    observation: tuple[int, ...] = _f(_ints, "the joint observation")
-    target: tuple[int, ...] = _f(_ints, "target cell [x, y]")
+    world: str = _f(_str, "world kind (grid, arena): how to read frame")
+    observation: tuple[int, ...] = _f(_ints, "the joint observation (world/scene's state_space)")
     rewards: tuple[float, ...] = _f(_numbers, "per-agent reward of the step into this state")
-    terminated: bool = _f(_bool)
-    truncated: bool = _f(_bool)
+    terminated: bool = _f(_bool, "a terminal state: delivered, or (arena) a collision")
+    truncated: bool = _f(_bool, "the step limit ended the episode")
+    frame: dict = _f(_map, "the world's dynamic state for viewers (README: per world kind)")
 
 
 @dataclass(frozen=True)
@@ -509,6 +526,20 @@ class RolledBack(Message):
     tick: int = _f(_uint)
 
 
+@dataclass(frozen=True)
+class Scene(Message):
+    """Reply of the ``world/scene`` queryable: the static picture of the run's world, for
+    viewers (walls, obstacles, regions, sizes; README: per world kind)."""
+
+    kind: ClassVar[str] = "scene"
+    max_bytes: ClassVar[int] = 1024 * 1024
+    run: str = _f(_str)
+    world: str = _f(_str, "world kind (grid, arena)")
+    agents: tuple[int, ...] = _f(_agent_ids, "ids of the run's agents")
+    state_space: dict = _f(_space, "bounds of world/state's joint observation, inclusive")
+    scene: dict = _f(_map, "the world's static description")
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     Obs,
     Act,
@@ -524,4 +555,5 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     ErrorReply,
     Rollback,
     RolledBack,
+    Scene,
 )

@@ -32,7 +32,13 @@ from bus.keys import PREFIX, check_run
 
 PUBLIC_READ = ("world/episode", "world/state", "world/history", "approximator/answers")
 """Keys of a run every identity may subscribe to (besides public queryables)."""
-PUBLIC_QUERY = ("world/info", "world/history", "approximator/act", "agent/*/snapshot")
+PUBLIC_QUERY = (
+    "world/info",
+    "world/scene",
+    "world/history",
+    "approximator/act",
+    "agent/*/snapshot",
+)
 """Queryables of a run every identity may query."""
 
 
@@ -59,7 +65,7 @@ def grants(identity: str) -> Grants:
             put=("agent/*/obs", "world/state", "world/episode"),
             subscribe=(*sub, "agent/*/act"),
             query=(*PUBLIC_QUERY, "agent/*/control"),
-            serve=("world/info", "world/history"),
+            serve=("world/info", "world/scene", "world/history"),
             token=("alive/world/0",),
         )
     if identity.startswith("agent-"):

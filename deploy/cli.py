@@ -98,14 +98,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     run_dir = RunDir(args.runs_dir / spec.run.name)
     log.info("training %s in-process -> %s", spec.run.name, run_dir.path)
     result = train_local(spec, run_dir, progress=not args.no_progress)
-    print(format_report(result.report, result_layout(spec)))
+    print(format_report(result.report, spec.world.build(spec.world_seed())))
     print(f"  run directory            {run_dir.path}")
     return 0
-
-
-def result_layout(spec):
-    """The layout a run trained on (for drawing its greedy path)."""
-    return spec.world.build(spec.world_seed()).layout
 
 
 def cmd_up(args: argparse.Namespace) -> int:

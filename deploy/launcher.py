@@ -421,7 +421,7 @@ def up_from_args(args: argparse.Namespace) -> int:
     except ChildFailed as exc:
         print(f"wolfpack up: {exc}", file=sys.stderr)
         return 1
-    print(format_report(report, spec.world.build(spec.world_seed()).layout))
+    print(format_report(report, spec.world.build(spec.world_seed())))
     bus = report.get("bus", {})
     if bus:
         lat = bus["tick_latency_us"]

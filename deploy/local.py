@@ -19,8 +19,8 @@ from deploy.report import convergence, greedy_check
 from deploy.rundir import RunDir
 from deploy.spec import RunSpec
 from learner.wolf_phc import WoLFPHC
+from world.base import World
 from world.episodes import EpisodeSummary, Lockstep
-from world.grid import GridTransport
 from world.spaces import MultiDiscrete
 
 log = logging.getLogger("wolfpack.train")
@@ -45,7 +45,7 @@ def make_robots(spec: RunSpec, n_actions: int, space: MultiDiscrete) -> list[Rob
 
 
 def run_episodes(
-    env: GridTransport,
+    env: World,
     robots: Sequence[Robot],
     episodes: int,
     on_episode: Callable[[EpisodeSummary], None] | None = None,
@@ -132,7 +132,7 @@ def write_learning_plot(run_dir: RunDir, records: list[dict], report: dict) -> N
 
 def build_report(
     spec: RunSpec,
-    env: GridTransport,
+    env: World,
     robots: list[Robot],
     records: list[dict],
     steps: int,

@@ -1,4 +1,5 @@
-"""The results of a run: greedy joint policy against the exact optimum, training speed."""
+"""The results of a run: the greedy joint policy from the world's reference start (against
+the exact optimum where the world knows it), convergence, training speed."""
 
 from __future__ import annotations
 
@@ -6,14 +7,17 @@ from collections.abc import Sequence
 
 from agents.evaluate import greedy_rollout
 from agents.robot import Robot
-from world.grid import GridTransport, Layout
-from world.solver import optimal_steps
+from world.base import World
+from world.grid import draw_path
+
+__all__ = ["convergence", "draw_path", "format_report", "greedy_check"]
 
 
-def greedy_check(env: GridTransport, robots: Sequence[Robot]) -> dict:
-    """Greedy rollout from the layout's start: delivered?, steps, and the exact optimum."""
-    roll = greedy_rollout(env, robots)
-    opt = optimal_steps(env.layout, env.n_agents)
+def greedy_check(env: World, robots: Sequence[Robot]) -> dict:
+    """Greedy rollout from the world's reference start: delivered?, steps, the optimum."""
+    start = env.reference_start()
+    roll = greedy_rollout(env, robots, start)
+    opt = env.optimal_steps(start)
     return {
         "delivered": roll.delivered,
         "steps": roll.steps if roll.delivered else None,
@@ -36,40 +40,8 @@ def convergence(episodes: list[dict]) -> dict:
     return {"episodes_to_first_greedy_delivery": first, "episodes_to_stable_greedy": stable}
 
 
-def draw_path(layout: Layout, path: list[list[int]]) -> str:
-    """The greedy joint path on the map (the paper's Figure 4): each agent's cells as its
-    letter (a, b, ...; '+' where two paths cross), the target's carried route as 't'."""
-    n = len(path[0]) // 3
-    marks: dict[tuple[int, int], str] = {}
-    for obs in path:
-        for i in range(n):
-            x, y = obs[3 * i], obs[3 * i + 1]
-            letter = "abcd"[i]
-            old = marks.get((x, y))
-            marks[(x, y)] = letter if old in (None, letter) else "+"
-    # the target moves with its holders once they all hold: follow agent 0's offset
-    offsets = {1: (1, 0), 2: (-1, 0), 3: (0, 1), 4: (0, -1)}
-    for obs in path:
-        if all(obs[3 * i + 2] for i in range(n)):
-            dx, dy = offsets[obs[2]]
-            marks[(obs[0] + dx, obs[1] + dy)] = "t"
-    rows = []
-    for y in range(layout.height, 0, -1):
-        row = []
-        for x in range(1, layout.width + 1):
-            if (x, y) in layout.obstacles:
-                row.append("#")
-            elif (x, y) in marks:
-                row.append(marks[(x, y)])
-            elif (x, y) == layout.target:
-                row.append("T")
-            else:
-                row.append("=" if y == layout.home_row else ".")
-        rows.append(" ".join(row))
-    return "\n".join(rows)
-
-
-def format_report(report: dict, layout: Layout | None = None) -> str:
+def format_report(report: dict, env: World | None = None) -> str:
+    """The report as text; with the run's world, its picture of the greedy path."""
     g = report["greedy"]
     t = report["training"]
     conv = report.get("convergence", {})
@@ -86,18 +58,24 @@ def format_report(report: dict, layout: Layout | None = None) -> str:
             f"  greedy policy delivers   first after episode {first}"
             + (f", every check from episode {stable}" if stable else "")
         )
-    if g["delivered"]:
+    opt = g["optimal_steps"]
+    if g["delivered"] and opt:
         lines.append(
-            f"  final greedy path        {g['steps']} steps; exact optimum {g['optimal_steps']}"
+            f"  final greedy path        {g['steps']} steps; exact optimum {opt}"
             f" (ratio {g['ratio']:.2f})"
         )
+    elif g["delivered"]:
+        lines.append(f"  final greedy path        {g['steps']} steps")
     else:
         lines.append(
-            f"  final greedy path        does not deliver; exact optimum {g['optimal_steps']}"
+            "  final greedy path        does not deliver"
+            + (f"; exact optimum {opt}" if opt else "")
         )
     states = "  ".join(f"agent {a['id']}: {a['states']:,}" for a in report["learners"])
     lines.append(f"  states visited           {states}")
-    if layout is not None and g["delivered"]:
-        lines.append("  greedy path (a, b: the agents; t: the carried target; # obstacles):")
-        lines += ["      " + row for row in draw_path(layout, g["path"]).splitlines()]
+    picture = env.render_path(g["path"]) if env is not None and g["delivered"] else None
+    if picture is not None:
+        caption, *rows = picture.splitlines()
+        lines.append(f"  greedy path ({caption}):")
+        lines += ["      " + row for row in rows]
     return "\n".join(lines)

@@ -15,6 +15,7 @@ from bus import (
     Keys,
     MessageError,
     Obs,
+    Scene,
     SnapshotMsg,
     WorldInfo,
     WorldState,
@@ -34,14 +35,16 @@ INFO = WorldInfo(
     episodes=10,
     max_steps=500,
 )
+GRID_FRAME = {"cells": [[2, 1], [7, 1]], "grasps": [0, 0], "target": [4, 4]}
 EXAMPLES = [
     OBS,
     Act(12, 3),
     Act(13, None),
-    WorldState(12, 1, 3, (2, 1, 0, 7, 1, 0), (4, 4), (0.0, 1.0), False, True),
+    WorldState(12, 1, 3, "grid", (2, 1, 0, 7, 1, 0), (0.0, 1.0), False, True, GRID_FRAME),
     EpisodeEnd(1, 40, (11.0, 11.0), True, 99, False),
     SnapshotMsg(0, 10, 1, b"\x00\x01"),
     INFO,
+    Scene("r", "grid", (0, 1), {"low": [1, 1, 0], "high": [8, 7, 2]}, {"kind": "grid"}),
 ]
 
 
@@ -53,6 +56,7 @@ def test_keys_are_exactly_the_contract():
     assert k.world_state == "wolfpack/demo/world/state"
     assert k.world_episode == "wolfpack/demo/world/episode"
     assert k.world_info == "wolfpack/demo/world/info"
+    assert k.world_scene == "wolfpack/demo/world/scene"
     assert k.alive("agent", 2) == "wolfpack/demo/alive/agent/2"
     assert k.approximator == "wolfpack/demo/approximator/**"
     assert k.all_acts == "wolfpack/demo/agent/*/act"
@@ -69,7 +73,8 @@ def test_run_names_that_would_break_keys_are_refused(bad):
 def test_round_trip(msg):
     data = msg.encode()
     body = msgpack.unpackb(data)
-    assert body["v"] == SCHEMA_VERSION and body["kind"] == msg.kind
+    assert body["v"] == type(msg).schema_version and body["kind"] == msg.kind
+    assert type(msg).schema_version == (2 if msg.kind == "state" else SCHEMA_VERSION)
     assert type(msg).decode(data) == msg
 
 
@@ -101,6 +106,23 @@ def test_each_check_has_its_reason():
     assert reason(Obs, body(observation=[2**40])) == "range"
     assert reason(Obs, body(terminated=1)) == "field"
     assert reason(Act, Obs.decode(OBS.encode()).encode()) == "kind"
+
+
+def test_state_is_version_2_and_old_peers_get_clear_errors():
+    new = EXAMPLES[3].encode()
+    # a client built for version 1 (the grid-only state with `target`) is sent version 2
+    old_client = type("OldState", (WorldState,), {"schema_version": 1, "retired": {}})
+    with pytest.raises(MessageError, match="schema version 2, this build speaks 1") as e:
+        old_client.decode(new)
+    assert e.value.reason == "version"
+    # this build refuses a version-1 state and says what changed
+    v1 = {"v": 1, "kind": "state", "tick": 0, "episode": 0, "step": 0, "target": [4, 4],
+          "observation": [2, 1, 0, 7, 1, 0], "rewards": [0.0, 0.0], "terminated": False,
+          "truncated": False}  # fmt: skip
+    with pytest.raises(MessageError, match="version 1 was the grid-only state") as e:
+        WorldState.decode(msgpack.packb(v1))
+    assert e.value.reason == "version"
+    assert reason(WorldState, msgpack.packb({**msgpack.unpackb(new), "frame": [1]})) == "field"
 
 
 def test_unknown_fields_are_ignored_for_forward_compatibility():

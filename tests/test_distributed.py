@@ -259,7 +259,8 @@ def fuzz(endpoint: str, run: str, stop: threading.Event, counts: dict) -> None:
                       f"{root}/approximator/act", f"{root}/approximator/answers",
                       f"{root}/approximator/fit", f"{root}/agent/0/control"],
         }  # fmt: skip
-        queryables = [f"{root}/world/info", f"{root}/world/history", f"{root}/agent/0/snapshot",
+        queryables = [f"{root}/world/info", f"{root}/world/scene", f"{root}/world/history",
+                      f"{root}/agent/0/snapshot",
                       f"{root}/agent/0/control", f"{root}/agent/1/control",
                       f"{root}/approximator/act", f"{root}/approximator/fit"]  # fmt: skip
         while not stop.is_set():

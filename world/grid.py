@@ -25,14 +25,16 @@ not part of it.  :attr:`GridTransport.observation_space` indexes it bijectively.
 
 from __future__ import annotations
 
+import itertools
 import random
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any
 
+from world.base import DELIVERED, STEP_LIMIT, Observation, Start, StepResult, World
 from world.spaces import MultiDiscrete
 
 LEFT, RIGHT, DOWN, UP, STAND = range(5)
@@ -43,6 +45,8 @@ FREE, HOLD_LEFT, HOLD_RIGHT, HOLD_BELOW, HOLD_ABOVE = range(5)
 GRASP_NAMES = ("free", "left", "right", "below", "above")
 # The side an agent ends up holding when it moves into the target with a given action.
 _SIDE_OF_ACTION = (HOLD_RIGHT, HOLD_LEFT, HOLD_ABOVE, HOLD_BELOW, FREE)
+
+_new = tuple.__new__
 
 GRASP_REWARD = 1.0
 DELIVERY_REWARD = 10.0
@@ -218,20 +222,15 @@ class GridState:
     steps: int = 0
 
 
-class StepResult(NamedTuple):
-    observation: tuple[int, ...]
-    rewards: tuple[float, ...]
-    terminated: bool
-    truncated: bool
-
-
-class GridTransport:
+class GridTransport(World):
     """The transport task as a plain simultaneous-move environment (no I/O, no randomness).
 
     ``reset()`` starts an episode from the layout's start cells (or given ones) and returns the
-    joint observation; ``step(actions)`` applies one joint action.
+    joint observation; ``step(actions)`` applies one joint action.  Every agent observes the
+    joint state, so :attr:`observation_space` and :attr:`state_space` are one space.
     """
 
+    kind = "grid"
     n_actions = N_ACTIONS
     action_names = ACTION_NAMES
 
@@ -263,20 +262,30 @@ class GridTransport:
         for _ in range(n_agents):
             low += [1, 1, 0]
             high += [w, h, self.n_sides]
-        self.observation_space = MultiDiscrete(tuple(low), tuple(high))
+        self.observation_space = self.state_space = MultiDiscrete(tuple(low), tuple(high))
+        self._starts: dict[str, tuple[Start, ...]] | None = None
         self._pos: list[int] = []
         self._g: list[int] = []
         self._target = 0
         self._carrying = False
         self._t = 0
         self._done = True
+        self._delivered = False
 
     # -- episode ---------------------------------------------------------------------------
-    def reset(self, starts: Sequence[tuple[int, int]] | None = None) -> tuple[int, ...]:
-        cells = tuple(starts) if starts is not None else self.layout.starts[: self.n_agents]
+    def reset(self, start: Start | None = None, *, episode: int | None = None) -> tuple[int, ...]:
+        """Start from the cells ``start`` (default: the layout's start cells); the grid has
+        no randomness, so ``episode`` changes nothing."""
+        if start is None:
+            cells = self.layout.starts[: self.n_agents]
+        else:
+            cells = tuple((int(c[0]), int(c[1])) for c in start)
         tx, ty = self.layout.target
         self.set_state(GridState(cells=cells, grasps=(FREE,) * self.n_agents, target=(tx, ty)))
         return self.observation()
+
+    def observations(self) -> tuple[Observation, ...]:
+        return (self.observation(),) * self.n_agents
 
     def step(self, actions: Sequence[int]) -> StepResult:
         if self._done:
@@ -291,7 +300,10 @@ class GridTransport:
         self._t += 1
         truncated = not delivered and self._t >= self.max_steps
         self._done = delivered or truncated
-        return StepResult(self.observation(), rewards, delivered, truncated)
+        self._delivered = delivered
+        obs = self.observation()
+        # tuple.__new__ skips the named tuple's argument parsing (this runs every step)
+        return _new(StepResult, (obs, rewards, delivered, truncated, (obs,) * n))
 
     def _advance(self, actions: Sequence[int]) -> tuple[tuple[float, ...], bool]:
         """Apply the rules to a validated joint action; return (rewards, delivered)."""
@@ -368,6 +380,12 @@ class GridTransport:
     def done(self) -> bool:
         return self._done
 
+    @property
+    def outcome(self) -> str | None:
+        if not self._done:
+            return None
+        return DELIVERED if self._delivered else STEP_LIMIT
+
     def state(self) -> GridState:
         xs, ys = self._x, self._y
         return GridState(
@@ -395,6 +413,58 @@ class GridTransport:
         self._carrying = all(self._g)
         self._t = state.steps
         self._done = False
+        self._delivered = False
+
+    # -- for viewers, evaluation and reports (world.base.World) --------------------------------
+    def frame(self) -> dict[str, Any]:
+        """``cells`` [[x, y], ...] and ``grasps`` [g, ...] of the agents, the ``target`` [x, y]."""
+        xs, ys = self._x, self._y
+        return {
+            "cells": [[xs[p], ys[p]] for p in self._pos],
+            "grasps": list(self._g),
+            "target": [xs[self._target], ys[self._target]],
+        }
+
+    def scene(self) -> dict[str, Any]:
+        """The layout (``width``, ``height``, ``home_row``, ``target``, ``obstacles``,
+        ``starts``), the grasp names and the number of agents."""
+        return {
+            "kind": self.kind,
+            **self.layout.to_dict(),
+            "agents": self.n_agents,
+            "grasp_names": list(GRASP_NAMES[: self.n_sides + 1]),
+        }
+
+    def evaluation_starts(self) -> dict[str, tuple[Start, ...]]:
+        """``layout``: the layout's start cells; ``bottom-row``: every assignment of the agents
+        to distinct free bottom-row cells (the paper's random starts, Figures 6-7), in
+        lexicographic order."""
+        if self._starts is None:
+            lay = self.layout
+            bottom = [
+                (x, 1)
+                for x in range(1, lay.width + 1)
+                if (x, 1) not in lay.obstacles and (x, 1) != lay.target
+            ]
+            self._starts = {
+                "layout": (tuple(lay.starts[: self.n_agents]),),
+                "bottom-row": tuple(itertools.permutations(bottom, self.n_agents)),
+            }
+        return self._starts
+
+    def optimal_steps(self, start: Start | None = None) -> int | None:
+        """The exact optimum from ``start`` (default: the layout's starts), by the solver."""
+        from world.solver import optimal_steps  # the solver is built on this module
+
+        if start is None:
+            return optimal_steps(self.layout, self.n_agents)
+        cells = tuple((int(c[0]), int(c[1])) for c in start)
+        state = GridState(cells, (FREE,) * self.n_agents, self.layout.target)
+        return optimal_steps(self.layout, self.n_agents, state)
+
+    def render_path(self, path: Sequence[Observation]) -> str | None:
+        caption = "a, b: the agents; t: the carried target; # obstacles"
+        return caption + "\n" + draw_path(self.layout, path)
 
     def render_ansi(self) -> str:
         """The grid as text, top row first: '#' obstacle, 'T' target, digits agents (a
@@ -418,3 +488,37 @@ class GridTransport:
         holds = ", ".join(f"{i + 1}:{GRASP_NAMES[g]}" for i, g in enumerate(self._g))
         lines.append(f"step {self._t}  grasp {holds}")
         return "\n".join(lines) + "\n"
+
+
+def draw_path(layout: Layout, path: Sequence[Sequence[int]]) -> str:
+    """An episode's joint observations drawn on the map (the paper's Figure 4): each agent's
+    cells as its letter (a, b, ...; '+' where two paths cross), the target's carried route
+    as 't'."""
+    n = len(path[0]) // 3
+    marks: dict[tuple[int, int], str] = {}
+    for obs in path:
+        for i in range(n):
+            x, y = obs[3 * i], obs[3 * i + 1]
+            letter = "abcd"[i]
+            old = marks.get((x, y))
+            marks[(x, y)] = letter if old in (None, letter) else "+"
+    # the target moves with its holders once they all hold: follow agent 0's offset
+    offsets = {1: (1, 0), 2: (-1, 0), 3: (0, 1), 4: (0, -1)}
+    for obs in path:
+        if all(obs[3 * i + 2] for i in range(n)):
+            dx, dy = offsets[obs[2]]
+            marks[(obs[0] + dx, obs[1] + dy)] = "t"
+    rows = []
+    for y in range(layout.height, 0, -1):
+        row = []
+        for x in range(1, layout.width + 1):
+            if (x, y) in layout.obstacles:
+                row.append("#")
+            elif (x, y) in marks:
+                row.append(marks[(x, y)])
+            elif (x, y) == layout.target:
+                row.append("T")
+            else:
+                row.append("=" if y == layout.home_row else ".")
+        rows.append(" ".join(row))
+    return "\n".join(rows)

@@ -1,7 +1,8 @@
 """The world process: runs :class:`world.episodes.Lockstep` with its agents on the bus.
 
-One tick: publish each agent's observation on ``agent/<id>/obs`` (and the full state on
+One tick: publish each agent's observation on ``agent/<id>/obs`` (and the world's state on
 ``world/state``, never waiting for anyone), collect every agent's ``act`` for that tick, step.
+Any :class:`world.base.World` is served; ``world/scene`` answers with its static description.
 The callback that receives a tick's last answer steps the world and publishes the next tick
 itself, so a tick costs no thread hand-off inside this process.
 ``world/state`` is encoded only while something subscribes to it.  Observations that get
@@ -39,12 +40,13 @@ from bus.messages import (
     Obs,
     Rollback,
     RolledBack,
+    Scene,
     WorldInfo,
     WorldState,
 )
 from bus.session import payload_bytes
+from world.base import World
 from world.episodes import EpisodeSummary, Lockstep
-from world.grid import GridTransport
 
 log = logging.getLogger("wolfpack.world")
 
@@ -90,7 +92,7 @@ class WorldServer:
         self,
         session: zenoh.Session,
         keys: Keys,
-        env: GridTransport,
+        env: World,
         info: WorldInfo,
         *,
         on_episode: Callable[[EpisodeSummary], None] | None = None,
@@ -118,6 +120,13 @@ class WorldServer:
         self._n_actions = info.action_space["n"]
         self._act_keys = {keys.act(i): i for i in self.agent_ids}
         self._info_bytes = info.encode()
+        self._scene_bytes = Scene(
+            run=info.run,
+            world=env.kind,
+            agents=tuple(info.agents),
+            state_space=env.state_space.to_dict(),
+            scene=env.scene(),
+        ).encode()
         self._lock = threading.Lock()
         self._tick = -1
         self._tick_done = False
@@ -201,6 +210,9 @@ class WorldServer:
     def _on_info(self, query: zenoh.Query) -> None:
         query.reply(self.keys.world_info, self._info_bytes)
 
+    def _on_scene(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.world_scene, self._scene_bytes)
+
     # -- main loop ---------------------------------------------------------------------------
     def run(self) -> WorldStats:
         s, k = self.session, self.keys
@@ -218,6 +230,7 @@ class WorldServer:
         episode_pub = s.declare_publisher(k.world_episode, congestion_control=block)
         s.declare_subscriber(k.all_acts, self._on_act)
         s.declare_queryable(k.world_info, self._on_info)
+        s.declare_queryable(k.world_scene, self._on_scene)
         s.liveliness().declare_subscriber(k.alive_role("agent"), self._on_alive, history=True)
         token = s.liveliness().declare_token(k.alive("world", 0))
         try:
@@ -439,17 +452,17 @@ class WorldServer:
 
     def _put_state(self, pub, views) -> None:
         v = views[0]
-        st = self.env.state()
         pub.put(
             WorldState(
                 v.tick,
                 v.episode,
                 v.step,
-                v.observation,
-                st.target,
-                tuple(x.reward for x in views),
+                self.env.kind,
+                self._loop.observation,
+                self._loop.rewards,
                 v.terminated,
                 v.truncated,
+                self.env.frame(),
             ).encode()
         )
 

@@ -29,28 +29,20 @@ Example (parallel API; ``env(...)`` takes the same arguments and gives the AEC v
 
 from __future__ import annotations
 
-import operator
 from pathlib import Path
 from typing import Any, ClassVar
 
-import gymnasium
-import numpy as np
-from gymnasium import spaces
-from pettingzoo import AECEnv, ParallelEnv
-from pettingzoo.utils import wrappers
-from pettingzoo.utils.conversions import parallel_to_aec
+from pettingzoo import AECEnv
 
-from world.grid import N_ACTIONS, GridTransport, Layout, load_layout
-from world.spaces import MultiDiscrete
+from world.grid import GridTransport, Layout, load_layout
+from world.pettingzoo._world_env import WorldParallelEnv, aec_env
 
 __all__ = ["GridTransportParallelEnv", "env", "parallel_env"]
 
 
 def env(**kwargs: Any) -> AECEnv:
     """The task as a PettingZoo AEC environment; arguments as for :func:`parallel_env`."""
-    aec = parallel_to_aec(parallel_env(**kwargs))
-    aec = wrappers.AssertOutOfBoundsWrapper(aec)
-    return wrappers.OrderEnforcingWrapper(aec)
+    return aec_env(parallel_env(**kwargs))
 
 
 def parallel_env(**kwargs: Any) -> GridTransportParallelEnv:
@@ -58,16 +50,7 @@ def parallel_env(**kwargs: Any) -> GridTransportParallelEnv:
     return GridTransportParallelEnv(**kwargs)
 
 
-def _gym_space(space: MultiDiscrete) -> spaces.MultiDiscrete:
-    """Our inclusive-bounds space as the equivalent gymnasium space."""
-    return spaces.MultiDiscrete(
-        np.array(space.nvec, dtype=np.int64),
-        dtype=np.int64,
-        start=np.array(space.low, dtype=np.int64),
-    )
-
-
-class GridTransportParallelEnv(ParallelEnv[str, np.ndarray, int]):
+class GridTransportParallelEnv(WorldParallelEnv):
     """The grid transport task with PettingZoo's parallel API.
 
     Args:
@@ -94,16 +77,10 @@ class GridTransportParallelEnv(ParallelEnv[str, np.ndarray, int]):
         render_mode: str | None = None,
         random_starts: bool = False,
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be None or one of {self.metadata['render_modes']}, "
-                f"got {render_mode!r}"
-            )
         if not isinstance(layout, Layout):
             layout = load_layout(layout)
         self._grid = GridTransport(layout, n_agents=n_agents, max_steps=max_cycles)
         self.layout = layout
-        self.render_mode = render_mode
         self.random_starts = random_starts
         self._bottom_cells = [
             (x, 1)
@@ -115,126 +92,15 @@ class GridTransportParallelEnv(ParallelEnv[str, np.ndarray, int]):
                 f"layout {layout.name!r} has {len(self._bottom_cells)} free bottom-row cells, "
                 f"random_starts needs {n_agents}"
             )
+        super().__init__(self._grid, render_mode)
 
-        self.possible_agents = [f"agent_{i}" for i in range(n_agents)]
-        self.agents: list[str] = []
-        # One space object per agent, created once: PettingZoo requires observation_space(a)
-        # to return the same object every time, and separate objects seed independently.
-        self.observation_spaces = {
-            a: _gym_space(self._grid.observation_space) for a in self.possible_agents
-        }
-        self.action_spaces = {a: spaces.Discrete(N_ACTIONS) for a in self.possible_agents}
-        self.state_space = _gym_space(self._grid.observation_space)
-        self._rng: np.random.Generator | None = None
-        self._joint: tuple[int, ...] | None = None  # last joint observation; None before reset
-
-    # -- spaces -----------------------------------------------------------------------------
-    def observation_space(self, agent: str) -> spaces.MultiDiscrete:
-        return self.observation_spaces[agent]
-
-    def action_space(self, agent: str) -> spaces.Discrete:
-        return self.action_spaces[agent]
-
-    @property
-    def max_cycles(self) -> int:
-        return self._grid.max_steps
-
-    @max_cycles.setter
-    def max_cycles(self, value: int) -> None:
-        # PettingZoo's parallel_api_test assigns this attribute to set the episode length.
-        if value < 1:
-            raise ValueError(f"max_cycles must be >= 1, got {value}")
-        self._grid.max_steps = int(value)
-
-    # -- episode ----------------------------------------------------------------------------
-    def reset(
-        self, seed: int | None = None, options: dict | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
-        """Start an episode. ``seed`` reseeds the generator used by ``random_starts``;
-        ``options`` is accepted for API compatibility and ignored."""
-        if seed is not None or self._rng is None:
-            self._rng = np.random.default_rng(seed)
-        starts = self._draw_starts() if self.random_starts else None
-        self._joint = self._grid.reset(starts)
-        self.agents = self.possible_agents[:]
-        if self.render_mode == "human":
-            self.render()
-        return self._observations(), {a: {} for a in self.agents}
-
-    def step(
-        self, actions: dict[str, int]
-    ) -> tuple[
-        dict[str, np.ndarray],
-        dict[str, float],
-        dict[str, bool],
-        dict[str, bool],
-        dict[str, dict],
-    ]:
-        """Apply one joint action; ``actions`` needs an integer action for every live agent."""
-        if not self.agents:
-            raise RuntimeError("step() called with no live agents; call reset() first")
-        unknown = set(actions) - set(self.agents)
-        if unknown:
-            raise ValueError(f"actions given for agents that are not live: {sorted(unknown)}")
-        joint_action = [_checked_action(agent, actions) for agent in self.agents]
-
-        result = self._grid.step(joint_action)
-        self._joint = result.observation
-        agents = self.agents
-        observations = self._observations()
-        rewards = dict(zip(agents, result.rewards, strict=True))
-        terminations = dict.fromkeys(agents, result.terminated)
-        truncations = dict.fromkeys(agents, result.truncated)
-        infos: dict[str, dict] = {a: {} for a in agents}
-        if result.terminated or result.truncated:
-            self.agents = []
-        if self.render_mode == "human":
-            self.render()
-        return observations, rewards, terminations, truncations, infos
-
-    def state(self) -> np.ndarray:
-        """The joint observation ``[x1, y1, g1, ...]`` (an element of ``state_space``)."""
-        if self._joint is None:
-            raise RuntimeError("state() called before reset()")
-        return np.array(self._joint, dtype=np.int64)
-
-    def render(self) -> str | None:
-        if self.render_mode is None:
-            gymnasium.logger.warn(
-                "render() called without a render_mode; create the environment with "
-                "render_mode='ansi' or 'human'"
-            )
+    def _start(self) -> list[tuple[int, int]] | None:
+        if not self.random_starts:
             return None
-        text = self._grid.render_ansi()
-        if self.render_mode == "human":
-            print(text, end="")
-            return None
-        return text
-
-    def close(self) -> None:
-        """Nothing to release: the environment holds no windows, files or processes."""
-
-    # -- helpers ----------------------------------------------------------------------------
-    def _draw_starts(self) -> list[tuple[int, int]]:
         assert self._rng is not None
         n = len(self.possible_agents)
         picks = self._rng.choice(len(self._bottom_cells), size=n, replace=False)
         return [self._bottom_cells[i] for i in picks]
 
-    def _observations(self) -> dict[str, np.ndarray]:
-        # A separate array per agent, so that one learner changing its copy affects no other.
-        return {a: np.array(self._joint, dtype=np.int64) for a in self.agents}
-
-
-def _checked_action(agent: str, actions: dict[str, Any]) -> int:
-    """The agent's action as a plain int (numpy integers accepted), validated."""
-    if agent not in actions:
-        raise ValueError(f"no action given for live agent {agent!r}")
-    action = actions[agent]
-    try:
-        value = int(operator.index(action))
-    except TypeError:
-        raise TypeError(f"action for {agent!r} must be an integer, got {action!r}") from None
-    if not 0 <= value < N_ACTIONS:
-        raise ValueError(f"action for {agent!r} must be in 0..{N_ACTIONS - 1}, got {value}")
-    return value
+    def _text(self) -> str:
+        return self._grid.render_ansi()
