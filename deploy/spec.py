@@ -227,10 +227,8 @@ def _check_layout(spec: RunSpec, source: Path) -> None:
     """A spec naming a layout file that cannot be used fails when it is loaded."""
     if spec.world.layout == "random":
         return
-    from world.grid import load_layout
-
     try:
-        load_layout(spec.world.layout)
+        spec.world.load_layout()
     except (ValueError, FileNotFoundError) as exc:
         raise SpecError(f"{source}: world.layout = {spec.world.layout!r}: {exc}") from None
 

@@ -12,13 +12,13 @@ import msgpack
 import pytest
 
 from deploy.spec import load_spec
-from world.base import DELIVERED, STEP_LIMIT, World
+from world.base import STEP_LIMIT, World
 from world.episodes import Lockstep
 
 from conftest import PAPER
 from test_distributed import client_session
 
-SPECS = {"grid": PAPER}
+SPECS = {"grid": PAPER, "arena": PAPER.parent / "arena-paper.toml"}
 
 
 def build(kind: str, seed: int = 0) -> World:
@@ -58,8 +58,9 @@ def test_a_world_keeps_the_interface(kind):
         assert env.steps <= env.max_steps
         if res.terminated or res.truncated:
             assert env.outcome is not None
-            assert res.truncated == (env.outcome == STEP_LIMIT)
-            assert res.truncated == (env.steps == env.max_steps and env.outcome != DELIVERED)
+            assert res.truncated == (env.outcome == STEP_LIMIT) != res.terminated
+            assert res.terminated == (env.outcome != STEP_LIMIT)
+            assert not res.truncated or env.steps == env.max_steps
             ended += 1
             env.reset()
         else:

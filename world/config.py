@@ -12,25 +12,47 @@ from dataclasses import dataclass, fields
 from world.base import World
 from world.grid import MAX_AGENTS, GridTransport, load_layout, random_layout
 
-KINDS = ("grid",)
+KINDS = ("grid", "arena")
 # Keys that only one kind reads, and each kind's defaults for the shared ones.
 _ONLY = {
     "obstacles": "grid",
     "layout_seed": "grid",
+    "observation": "arena",
+    "starts": "arena",
+    "sensor_noise": "arena",
+    "bearing_noise": "arena",
+    "substeps": "arena",
+    "collision_reward": "arena",
 }
 _DEFAULTS = {
     "grid": {"max_steps": 500, "obstacles": 6},
+    "arena": {
+        "max_steps": 2000,
+        "observation": "joint",
+        "starts": "random",
+        "sensor_noise": 0.0,
+        "bearing_noise": 0.0,
+        "substeps": 5,
+        "collision_reward": 0.0,
+    },
 }
-_MAX_AGENTS = {"grid": MAX_AGENTS}
+_MAX_AGENTS = {"grid": MAX_AGENTS, "arena": 8}
+_FLOATS = ("sensor_noise", "bearing_noise", "collision_reward")
 
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """``kind = "grid"``: the transport task of section 4.1.
+    """``kind = "grid"``: the transport task of section 4.1; ``kind = "arena"``: the Khepera
+    room of section 4.2 (:mod:`world.arena`).
 
-    ``layout`` is a built-in name (``paper``), a path to a layout TOML file, or (grid)
+    ``layout`` is a built-in name (``paper``: ``world/layouts/paper.toml`` for the grid,
+    ``world/arenas/paper.toml`` for the arena), a path to a layout TOML file, or (grid)
     ``random``: a solvable random layout of ``obstacles`` obstacles drawn from
-    ``layout_seed``, or from the run seed if unset.  ``max_steps`` defaults to 500.
+    ``layout_seed``, or from the run seed if unset.  ``max_steps`` defaults to 500 (grid) and
+    2,000 (arena).  Arena only: ``observation`` (``joint``: the 16 values of eq. 25;
+    ``local``: a robot's own 8 and its teammates' grasp flags), ``starts`` (``random``,
+    ``tests``, ``test1``..``test3``), ``sensor_noise`` (mm) and ``bearing_noise`` (degrees),
+    ``substeps`` (physics steps per action) and ``collision_reward``.
     """
 
     kind: str = "grid"
@@ -39,6 +61,12 @@ class WorldConfig:
     max_steps: int | None = None
     obstacles: int | None = None
     layout_seed: int | None = None
+    observation: str | None = None
+    starts: str | None = None
+    sensor_noise: float | None = None
+    bearing_noise: float | None = None
+    substeps: int | None = None
+    collision_reward: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -52,6 +80,9 @@ class WorldConfig:
         for key, value in _DEFAULTS[self.kind].items():
             if getattr(self, key) is None:
                 object.__setattr__(self, key, value)
+        for key in _FLOATS:  # TOML writes 1 for 1.0: keep digests independent of that
+            if getattr(self, key) is not None:
+                object.__setattr__(self, key, float(getattr(self, key)))
         top = _MAX_AGENTS[self.kind]
         if not 1 <= self.agents <= top:
             raise ValueError(f"world.agents must be in 1..{top}, got {self.agents}")
@@ -59,12 +90,64 @@ class WorldConfig:
             raise ValueError(f"world.max_steps must be >= 1, got {self.max_steps}")
         if self.obstacles is not None and self.obstacles < 0:
             raise ValueError(f"world.obstacles must be >= 0, got {self.obstacles}")
+        if self.kind == "arena":
+            self._check_arena()
+
+    def _check_arena(self) -> None:
+        if self.layout == "random":
+            raise ValueError("world.layout = 'random' is for the grid; the arena needs a layout")
+        if self.observation not in ("joint", "local"):
+            raise ValueError(
+                f"world.observation must be 'joint' or 'local', not {self.observation!r}"
+            )
+        if not (self.starts in ("random", "tests") or self.starts.startswith("test")):
+            raise ValueError(
+                f"world.starts must be 'random', 'tests' or a test name, not {self.starts!r}"
+            )
+        if not 1 <= self.substeps <= 100:
+            raise ValueError(f"world.substeps must be in 1..100, got {self.substeps}")
+        for key in ("sensor_noise", "bearing_noise"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"world.{key} must be >= 0, got {getattr(self, key)}")
+
+    def load_layout(self) -> object:
+        """The layout this config names (FileNotFoundError, ValueError if unusable)."""
+        if self.kind == "arena":
+            return _arena().load_arena(self.layout)
+        return load_layout(self.layout)
 
     def build(self, seed: int) -> World:
         """The world this config describes, its randomness (if any) drawn from ``seed``."""
+        if self.kind == "arena":
+            arena = _arena()
+            return arena.Arena(
+                arena.load_arena(self.layout),
+                self.agents,
+                self.max_steps,
+                observation=self.observation,
+                starts=self.starts,
+                sensor_noise=self.sensor_noise,
+                bearing_noise=self.bearing_noise,
+                substeps=self.substeps,
+                collision_reward=self.collision_reward,
+                seed=seed,
+            )
         if self.layout == "random":
             s = self.layout_seed if self.layout_seed is not None else seed
             layout = random_layout(s, n_agents=self.agents, n_obstacles=self.obstacles)
         else:
             layout = load_layout(self.layout)
         return GridTransport(layout, self.agents, self.max_steps)
+
+
+def _arena():
+    """world.arena, which needs pymunk (the ``arena`` extra)."""
+    try:
+        from world import arena
+    except ModuleNotFoundError as exc:
+        if exc.name != "pymunk":
+            raise
+        raise ModuleNotFoundError(
+            "the arena world needs pymunk: pip install 'wolfpack[arena]'", name="pymunk"
+        ) from None
+    return arena

@@ -1,0 +1,440 @@
+"""The rules of the Khepera arena (section 4.2, eq. 25), one rule a test, on hand-made rooms;
+determinism within and across processes."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import math
+import random
+import subprocess
+import sys
+
+import pytest
+
+from deploy.rundir import RunDir
+from deploy.spec import SpecError, load_spec, spec_from_dict
+from world.arena import (
+    COLLISION,
+    DELIVERY_REWARD,
+    FAR_MM,
+    FORWARD,
+    GRASP_REWARD,
+    NEAR_MM,
+    ROBOT_RADIUS,
+    STAND,
+    TURN_CCW,
+    TURN_CW,
+    Arena,
+    ArenaLayout,
+    bearing_bin,
+    distance_bin,
+    load_arena,
+    range_reading,
+)
+from world.base import DELIVERED, STEP_LIMIT
+
+from conftest import ROOT, free_port, run_wolfpack
+from test_distributed import assert_same_snapshots, strip_greedy
+
+R = ROBOT_RADIUS
+# An empty 1.8 m room with a wide box (two robots fit below it side by side) and the goal
+# 200 mm above it.
+OPEN = ArenaLayout(
+    name="open",
+    target=(700.0, 1100.0, 1000.0, 1200.0),
+    goal=(600.0, 1200.0, 1400.0, 1800.0),
+    width=1800.0,
+    height=1800.0,
+)
+# The same with an obstacle (x 1300-1500, y 300-500).
+WALLED = ArenaLayout(
+    name="walled",
+    target=OPEN.target,
+    goal=OPEN.goal,
+    obstacles=(((1300.0, 300.0), (1500.0, 300.0), (1500.0, 500.0), (1300.0, 500.0)),),
+    width=1800.0,
+    height=1800.0,
+)
+FAR_AWAY = (1500.0, 1500.0, 180.0)  # a parked second robot that senses nothing near
+
+
+def arena(layout=OPEN, n=2, **kw) -> Arena:
+    return Arena(layout, n, kw.pop("max_steps", 200), **kw)
+
+
+def robot_values(obs, i):
+    return obs[8 * i : 8 * i + 8]
+
+
+# -- sensing -------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("gap", "reading"),
+    [(5.0, 0), (NEAR_MM - 1, 0), (NEAR_MM + 1, 1), (FAR_MM - 1, 1), (FAR_MM + 1, 2), (700.0, 2)],
+)
+def test_front_sensor_reads_the_wall_at_its_thresholds(gap, reading):
+    env = arena(WALLED)
+    # facing the left wall (heading 180), rim `gap` mm from it
+    obs = env.reset(((R + gap, 900.0, 180.0), FAR_AWAY))
+    left, _, front, _, right = robot_values(obs, 0)[:5]
+    assert front == reading
+    assert (left, right) == (2, 2)  # up and down the room: nothing within 300 mm
+    assert env.frame()["ranges"][0][2] == (pytest.approx(gap, abs=1e-6) if gap < FAR_MM else -1)
+
+
+def test_sensors_see_a_hand_placed_obstacle_at_their_angles():
+    env = arena(WALLED)
+    # obstacle x 1300-1500, y 300-500; robot left of it facing up (90): the obstacle is on
+    # its right (-90 degrees), 150 mm from the rim
+    obs = env.reset(((1300.0 - R - 150.0, 400.0, 90.0), FAR_AWAY))
+    assert robot_values(obs, 0)[:5] == (2, 2, 2, 2, 1)
+    # turned to face it (heading 0): the front sensor reads it, and the +-45 rays too
+    obs = env.reset(((1300.0 - R - 20.0, 400.0, 0.0), FAR_AWAY))
+    assert robot_values(obs, 0)[:5] == (2, 0, 0, 0, 2)
+    # 60 mm away the +-45 degree rays pass above and below its corners (y 500 and 300)
+    obs = env.reset(((1300.0 - R - 60.0, 400.0, 0.0), FAR_AWAY))
+    assert robot_values(obs, 0)[:5] == (2, 2, 0, 2, 2)
+
+
+def test_sensors_see_other_robots_but_not_the_box():
+    env = arena()
+    obs = env.reset(((300.0, 500.0, 0.0), (300.0 + 2 * R + 60.0, 500.0, 180.0)))
+    assert robot_values(obs, 0)[2] == 0 and robot_values(obs, 1)[2] == 0  # 60 mm apart
+    # facing the box from 60 mm: the range sensors ignore it, d says it is near
+    obs = env.reset(((900.0, 1000.0 - R - 60.0, 90.0), FAR_AWAY))
+    values = robot_values(obs, 0)
+    assert values[:5] == (2, 2, 2, 2, 2)
+    assert values[5] == distance_bin(60.0) == 1 and values[6] == 4
+
+
+@pytest.mark.parametrize(
+    ("mm", "b"),
+    [(0.0, 0), (49.9, 0), (50.0, 1), (99.9, 1), (100.0, 2), (200.0, 3), (350.0, 4),
+     (500.0, 5), (750.0, 6), (1000.0, 7), (1499.9, 7), (1500.0, 8), (1e6, 8)],
+)  # fmt: skip
+def test_distance_bins_at_their_edges(mm, b):
+    assert distance_bin(mm) == b
+
+
+@pytest.mark.parametrize(
+    ("deg", "b"),
+    [(0.0, 4), (19.9, 4), (20.0, 5), (-20.0, 4), (-20.1, 3), (59.9, 5), (60.0, 6),
+     (179.9, 8), (-180.0, 0), (180.0, 0), (-100.0, 2), (100.0, 7), (360.0, 4), (-360.0, 4)],
+)  # fmt: skip
+def test_bearing_bins_at_their_edges(deg, b):
+    assert bearing_bin(deg) == b
+
+
+def test_range_readings_at_their_edges():
+    assert [range_reading(v) for v in (0.0, 99.9, 100.0, 299.9, 300.0, math.inf)] == [
+        0, 0, 1, 1, 2, 2,
+    ]  # fmt: skip
+
+
+def test_distance_and_bearing_follow_the_box_then_the_goal():
+    env = arena()
+    # 400 mm left of the box's left side, level with its centre, facing it
+    obs = env.reset(((700.0 - R - 400.0, 1100.0, 0.0), FAR_AWAY))
+    assert robot_values(obs, 0)[5:] == (distance_bin(400.0), 4, 0)
+    obs = env.reset(((700.0 - R - 400.0, 1100.0, 90.0), FAR_AWAY))  # box on its right
+    assert robot_values(obs, 0)[6] == bearing_bin(-90.0) == 2
+    obs = env.reset(((700.0 - R - 400.0, 1100.0, -90.0), FAR_AWAY))  # box on its left
+    assert robot_values(obs, 0)[6] == bearing_bin(90.0) == 6
+
+
+def test_local_observation_is_own_values_and_teammates_grasp_flags():
+    env = arena(observation="local")
+    env.reset(((800.0, 1000.0 - R - 10.0, 90.0), (1000.0, 1000.0 - R - 10.0, 90.0)))
+    res = env.step([FORWARD, STAND])  # robot 0 grasps
+    joint = res.observation
+    assert len(joint) == 16 and env.state_space.size == (3**5 * 9 * 9 * 2) ** 2
+    assert res.observations[0] == (*robot_values(joint, 0), 0)
+    assert res.observations[1] == (*robot_values(joint, 1), 1)
+    assert env.observation_space.size == 3**5 * 9 * 9 * 2 * 2
+    assert all(env.observation_space.index(o) >= 0 for o in res.observations)
+
+
+def test_sensor_noise_changes_readings_but_not_determinism():
+    noisy = [arena(sensor_noise=40.0, bearing_noise=30.0, seed=3) for _ in range(2)]
+    starts = ((R + 95.0, 900.0, 180.0), FAR_AWAY)  # 5 mm below the near threshold
+    seen = set()
+    for e in range(40):
+        a, b = (env.reset(starts, episode=e) for env in noisy)
+        assert a == b
+        seen.add(robot_values(a, 0)[2])
+    assert seen == {0, 1}
+    clean = arena()
+    assert {robot_values(clean.reset(starts, episode=e), 0)[2] for e in range(5)} == {0}
+
+
+# -- actions -------------------------------------------------------------------------------------
+def test_actions_move_50_mm_and_turn_25_degrees():
+    env = arena()
+    env.reset(((300.0, 300.0, 90.0), FAR_AWAY))
+    env.step([FORWARD, STAND])
+    x, y, h = env.poses()[0]
+    assert (x, y, h) == (pytest.approx(300.0, abs=1e-6), pytest.approx(350.0, abs=1e-6), 90.0)
+    env.step([TURN_CW, STAND])
+    assert env.poses()[0][2] == pytest.approx(65.0, abs=1e-6)
+    env.step([TURN_CCW, STAND])
+    env.step([TURN_CCW, STAND])
+    assert env.poses()[0][2] == pytest.approx(115.0, abs=1e-6)
+    before = env.poses()
+    env.step([STAND, STAND])
+    assert env.poses() == before
+    assert env.poses()[1] == pytest.approx(FAR_AWAY)
+
+
+def test_actions_are_validated():
+    env = arena()
+    env.reset(((300.0, 300.0, 90.0), FAR_AWAY))
+    for bad in ([0], [0, 4], [0, -1], [0, 1.0], [0, True]):
+        with pytest.raises(ValueError):
+            env.step(bad)
+    with pytest.raises(ValueError, match="overlaps"):
+        env.reset(((300.0, 300.0, 90.0), (350.0, 300.0, 90.0)))
+
+
+# -- grasp, carry, deliver ------------------------------------------------------------------------
+BELOW_BOX = ((800.0, 1000.0 - R - 10.0, 90.0), (1000.0, 1000.0 - R - 10.0, 90.0))
+
+
+def test_touching_the_box_grasps_it_and_the_holder_waits_for_its_teammate():
+    env = arena()
+    env.reset(BELOW_BOX)
+    res = env.step([FORWARD, STAND])
+    assert res.rewards == (GRASP_REWARD, 0.0) and not res.terminated
+    assert robot_values(res.observation, 0)[7] == 1 and robot_values(res.observation, 1)[7] == 0
+    held = env.poses()[0]
+    for a in (FORWARD, TURN_CW, TURN_CCW):  # a holding robot's actions do nothing yet
+        res = env.step([a, STAND])
+        assert res.rewards == (0.0, 0.0)
+        assert env.poses()[0] == pytest.approx(held, abs=0.1)  # the weld settles, no more
+    assert env.frame()["grasps"] == [1, 0] and not env.frame()["carrying"]
+    # once grasped: d measures the box's centre to the goal region, p points at the goal
+    box_y = env.frame()["box"][1]
+    assert robot_values(res.observation, 0)[5] == distance_bin(1400.0 - box_y)
+    assert robot_values(res.observation, 0)[6] == 4
+    res = env.step([STAND, FORWARD])
+    assert res.rewards == (0.0, GRASP_REWARD)
+    assert env.frame()["carrying"]
+
+
+def test_both_holding_carry_the_box_into_the_goal():
+    env = arena()
+    env.reset(BELOW_BOX)
+    env.step([FORWARD, FORWARD])  # both grasp in one step
+    box0 = env.frame()["box"]
+    res = env.step([FORWARD, FORWARD])
+    box1 = env.frame()["box"]
+    assert box1[1] - box0[1] > 30.0 and abs(box1[0] - box0[0]) < 5.0  # the box moved up
+    steps = 0
+    while not res.terminated:
+        res = env.step([FORWARD, FORWARD])
+        steps += 1
+        assert steps < 20
+    assert env.outcome == DELIVERED and res.rewards == (DELIVERY_REWARD, DELIVERY_REWARD)
+    assert not res.truncated
+    x, y, _ = env.frame()["box"]
+    assert 600.0 <= x <= 1200.0 and 1400.0 <= y <= 1800.0
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step([STAND, STAND])
+
+
+def test_turning_together_turns_the_carried_box_slowly():
+    """Each holder turning on the spot also holds its own centre still, which a rigid group
+    cannot do while it turns: the group turns, by much less than 25 degrees a step."""
+    env = arena()
+    env.reset(BELOW_BOX)
+    env.step([FORWARD, FORWARD])
+    a0 = env.frame()["box"][2]
+    for _ in range(3):
+        env.step([TURN_CCW, TURN_CCW])
+    turned = (env.frame()["box"][2] - a0) % 360.0
+    assert 5.0 < turned < 25.0
+    for _ in range(3):
+        env.step([TURN_CW, TURN_CW])
+    assert abs((env.frame()["box"][2] - a0 + 180.0) % 360.0 - 180.0) < 2.0
+
+
+# -- collisions and truncation ------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("start", "actions", "what"),
+    [
+        (((R + 20.0, 900.0, 180.0), FAR_AWAY), [FORWARD, STAND], "wall"),
+        (((1300.0 - R - 20.0, 400.0, 0.0), FAR_AWAY), [FORWARD, STAND], "obstacle"),
+        (((300.0, 500.0, 0.0), (300.0 + 2 * R + 20.0, 500.0, 180.0)), [FORWARD, STAND], "robot"),
+        (((300.0, 500.0, 0.0), (300.0 + 2 * R + 20.0, 500.0, 180.0)), [STAND, FORWARD], "robot"),
+    ],
+)
+def test_every_collision_ends_the_episode(start, actions, what):
+    env = arena(WALLED, collision_reward=-2.0)
+    env.reset(start)
+    res = env.step(actions)
+    assert res.terminated and not res.truncated, what
+    assert env.outcome == COLLISION and res.rewards == (-2.0, -2.0)
+
+
+def test_a_carried_box_hitting_a_wall_ends_the_episode():
+    # the box 40 mm below the top wall, its holders below it
+    near_top = ArenaLayout(
+        name="top", target=(700.0, 1100.0, 1560.0, 1760.0), goal=(0.0, 300.0, 0.0, 300.0),
+        width=1800.0, height=1800.0,
+    )  # fmt: skip
+    env = arena(near_top)
+    env.reset(((800.0, 1560.0 - R - 10.0, 90.0), (1000.0, 1560.0 - R - 10.0, 90.0)))
+    res = env.step([FORWARD, FORWARD])
+    assert env.frame()["carrying"] and not res.terminated
+    for _ in range(3):
+        res = env.step([FORWARD, FORWARD])
+        if res.terminated:
+            break
+    assert env.outcome == COLLISION
+
+
+def test_a_carried_box_hitting_an_obstacle_ends_the_episode():
+    blocked = ArenaLayout(
+        name="blocked", target=OPEN.target, goal=OPEN.goal, width=1800.0, height=1800.0,
+        obstacles=(((700.0, 1240.0), (1100.0, 1240.0), (1100.0, 1300.0), (700.0, 1300.0)),),
+    )  # fmt: skip
+    env = arena(blocked)
+    env.reset(BELOW_BOX)
+    env.step([FORWARD, FORWARD])
+    res = env.step([FORWARD, FORWARD])
+    assert res.terminated and env.outcome == COLLISION
+
+
+def test_episodes_are_truncated_at_max_steps():
+    env = arena(max_steps=7)
+    env.reset(((300.0, 300.0, 90.0), FAR_AWAY))
+    for t in range(1, 8):
+        res = env.step([TURN_CW, STAND])
+        assert res.truncated == (t == 7) and not res.terminated
+    assert env.outcome == STEP_LIMIT and env.steps == 7
+
+
+# -- starts, layouts, specs ----------------------------------------------------------------------
+def test_paper_room_keeps_every_coordinate_of_table_2():
+    lay = load_arena("paper")
+    assert (lay.width, lay.height) == (1800.0, 3000.0)
+    assert lay.target == (675.0, 900.0, 2307.0, 2538.0)
+    assert lay.goal == (450.0, 1350.0, 2760.0, 3000.0)
+    assert [[p[:2] for p in lay.starts[t]] for t in ("test1", "test2", "test3")] == [
+        [(337.0, 115.0), (1462.0, 115.0)],
+        [(112.0, 1500.0), (514.0, 115.0)],
+        [(337.0, 115.0), (562.0, 1500.0)],
+    ]
+    env = Arena(lay, 2)
+    sets = env.evaluation_starts()
+    assert list(sets) == ["tests", "random"] and len(sets["random"]) == 20
+    assert env.reference_start() == lay.starts["test1"]
+    for start in sets["tests"] + sets["random"]:
+        env.reset(start)  # every start is free
+
+
+def test_random_starts_are_seeded_by_episode_and_keep_clear():
+    a, b = Arena(load_arena("paper"), 2, seed=5), Arena(load_arena("paper"), 2, seed=5)
+    firsts = [a.reset(episode=e) for e in range(30)]
+    assert [b.reset(episode=e) for e in reversed(range(30))][::-1] == firsts  # any order
+    assert len(set(firsts)) > 20
+    for e in range(30):
+        a.reset(episode=e)
+        for i in range(2):
+            assert 0 not in robot_values(a.observations()[0], i)[:5]  # 210 mm clear: none near
+
+
+def test_arena_spec_is_table_4_and_keys_are_checked_per_kind(tmp_path):
+    spec = load_spec(ROOT / "deploy" / "specs" / "arena-paper.toml")
+    ln = spec.learner
+    assert (ln.epsilon, ln.epsilon_decay, ln.delta_win, ln.delta_lose, ln.alpha, ln.gamma) == (
+        0.8, 0.7, 0.25, 0.45, 0.15, 0.96,
+    )  # fmt: skip
+    assert (spec.world.kind, spec.world.max_steps, spec.world.agents) == ("arena", 2000, 2)
+    env = spec.world.build(spec.world_seed())
+    assert env.n_actions == 4 and env.action_names == ("forward", "turn-cw", "turn-ccw", "stand")
+    assert env.state_space.size == (3**5 * 9 * 9 * 2) ** 2  # about 1.5e9
+    with pytest.raises(SpecError, match="applies to kind 'arena' only"):
+        spec_from_dict({"world": {"kind": "grid", "sensor_noise": 1.0}})
+    with pytest.raises(SpecError, match="applies to kind 'grid' only"):
+        spec_from_dict({"world": {"kind": "arena", "obstacles": 3}})
+    with pytest.raises(SpecError, match="observation"):
+        spec_from_dict({"world": {"kind": "arena", "observation": "global"}})
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[world]\nkind = "arena"\nlayout = "nowhere.toml"\n')
+    with pytest.raises(SpecError, match=r"nowhere\.toml"):
+        load_spec(bad)
+
+
+# -- determinism -----------------------------------------------------------------------------
+DIGEST = """
+import hashlib, json, random, sys
+from world.arena import Arena, load_arena
+env = Arena(load_arena("paper"), 2, 300, sensor_noise=20.0, bearing_noise=5.0, seed=11)
+rng = random.Random(4)
+h = hashlib.sha256()
+for e in range(6):
+    env.reset(episode=e)
+    while True:
+        res = env.step([rng.randrange(4), rng.randrange(4)])
+        h.update(json.dumps([res, env.frame()]).encode())
+        if res.terminated or res.truncated:
+            break
+print(h.hexdigest())
+"""
+
+
+def test_same_seed_and_actions_give_bit_identical_states_in_any_process():
+    def child() -> str:
+        return subprocess.run(
+            [sys.executable, "-c", DIGEST], capture_output=True, text=True, cwd=ROOT,
+            timeout=120, check=True,
+        ).stdout.strip()  # fmt: skip
+
+    here = io.StringIO()
+    with contextlib.redirect_stdout(here):
+        exec(DIGEST, {})
+    assert child() == child() == here.getvalue().strip()
+
+
+def test_a_reset_does_not_depend_on_earlier_episodes():
+    """The space is rebuilt at every reset: episode 3 after episodes 0-2 is episode 3 alone."""
+
+    def play(env, e):
+        env.reset(episode=e)
+        trace = []
+        r = random.Random(e)
+        while True:
+            res = env.step([r.randrange(4), r.randrange(4)])
+            trace.append((res, env.frame()))
+            if res.terminated or res.truncated:
+                return hashlib.sha256(json.dumps(trace).encode()).hexdigest()
+
+    a = Arena(load_arena("paper"), 2, 200, seed=2)
+    b = Arena(load_arena("paper"), 2, 200, seed=2)
+    for e in range(3):
+        play(a, e)
+    assert play(a, 3) == play(b, 3)
+
+
+# -- the arena over the bus ----------------------------------------------------------------------
+@pytest.mark.multiprocess
+def test_up_with_the_arena_gives_the_same_snapshots_as_local_training(tmp_path):
+
+    spec = str(ROOT / "deploy" / "specs" / "arena-paper.toml")
+    common = ["--spec", spec, "--episodes", "20", "--seed", "3", "--runs-dir", str(tmp_path),
+              "--no-progress"]  # fmt: skip
+    r = run_wolfpack("up", *common, "--run", "dist", "--no-approximator",
+                     "--listen", f"tcp/127.0.0.1:{free_port()}", cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "distributed" in r.stdout
+    r = run_wolfpack("train", "--local", *common, "--run", "local", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    dist, local = RunDir(tmp_path / "dist"), RunDir(tmp_path / "local")
+    assert_same_snapshots(dist, local)
+    records = dist.read_episodes()
+    assert strip_greedy(records) == strip_greedy(local.read_episodes()) and len(records) == 20
+    assert {rec["outcome"] for rec in records} <= {"collision", "delivered", "step-limit"}
+    info = json.loads((dist.path / "report.json").read_text())
+    assert info["bus"]["drops"] == {} and info["agents"] == 2
