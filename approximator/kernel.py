@@ -37,6 +37,7 @@ CV_FACTORS = (0.25, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0, 5.6, 8.0)
 KERNELS = ("gaussian",)
 ESTIMATORS = ("nw", "pc")
 DEFAULT_CHUNK_BYTES = 32 * 1024 * 1024
+LOG_FLOOR = -60.0  # log-weights relative to a query's largest are clipped here (eq. 18 only)
 
 
 def paper_bandwidth(n_samples: int) -> float:
@@ -105,6 +106,7 @@ class NadarayaWatson:
         self.X_ = np.ascontiguousarray(X)
         self.Y_ = np.ascontiguousarray(Y)
         self._x2 = np.einsum("ij,ij->i", self.X_, self.X_)
+        self._xt = np.ascontiguousarray(self.X_.T)
         # [Y, 1]: one matrix product gives the weighted sums and the sum of weights
         self._y1 = np.hstack([self.Y_, np.ones((len(Y), 1))])
         spread = X.max(axis=0) - X.min(axis=0)
@@ -135,7 +137,7 @@ class NadarayaWatson:
     def _sq_dist(self, q: np.ndarray, out: np.ndarray) -> np.ndarray:
         """|q_i - x_t|^2 for a chunk of queries, into ``out`` (clipped at 0: the expansion
         |q|^2 + |x|^2 - 2 q.x can go slightly negative in floating point)."""
-        np.matmul(q, self.X_.T, out=out)
+        np.matmul(q, self._xt, out=out)
         out *= -2.0
         out += self._x2
         out += np.einsum("ij,ij->i", q, q)[:, None]
@@ -179,6 +181,9 @@ class NadarayaWatson:
                 out[lo : lo + len(q)] = scale * (w @ self.Y_)
                 continue
             w -= (dmin * inv)[:, None]  # the largest log-weight of each row becomes 0
+            # weights below e^-60 of the largest change nothing beyond rounding; clipping
+            # them keeps exp off its (very slow) subnormal path
+            np.maximum(w, LOG_FLOOR, out=w)
             np.exp(w, out=w)
             s = w @ self._y1
             out[lo : lo + len(q)] = s[:, :-1] / s[:, -1:]  # the sum is >= 1: no 0/0
@@ -231,9 +236,31 @@ class NadarayaWatson:
         return min(candidates, key=lambda s: (self.cv_scores_[s], s))
 
 
+class NearestDistance:
+    """Euclidean distance from queries to the nearest of a fixed set of points, chunked."""
+
+    def __init__(self, X, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> None:
+        self.X = np.ascontiguousarray(_as_2d(X, "X"))
+        self._xt = np.ascontiguousarray(self.X.T)
+        self._x2 = np.einsum("ij,ij->i", self.X, self.X)
+        self._rows = max(1, chunk_bytes // (8 * max(1, len(self.X))))
+
+    def __call__(self, Xq) -> np.ndarray:
+        Xq = _as_2d(Xq, "Xq")
+        out = np.empty(len(Xq))
+        if len(self.X) == 0:
+            out.fill(np.inf)
+            return out
+        for lo in range(0, len(Xq), self._rows):
+            q = Xq[lo : lo + self._rows]
+            d2 = q @ self._xt
+            d2 *= -2.0
+            d2 += self._x2
+            d2 += np.einsum("ij,ij->i", q, q)[:, None]
+            out[lo : lo + len(q)] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+        return out
+
+
 def nearest_distance(X, Xq, *, chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> np.ndarray:
     """Euclidean distance from each row of ``Xq`` to its nearest row of ``X``, chunked."""
-    model = NadarayaWatson(1.0, chunk_bytes=chunk_bytes)
-    X = _as_2d(X, "X")
-    model.fit(X, np.zeros((len(X), 1)))
-    return model.predict_with_distance(Xq)[1]
+    return NearestDistance(X, chunk_bytes=chunk_bytes)(Xq)

@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from approximator.data import FEATURES, TrainingData, features
-from approximator.kernel import nearest_distance
+from approximator.kernel import NearestDistance
 from approximator.models import (
     FitReport,
     ModelError,
@@ -155,6 +155,7 @@ class MLPApproximator:
             else:
                 self._fit_ours(x, acts, mask, gen)
         self._train_obs = data.observations.astype(np.float64)
+        self._near = NearestDistance(self._train_obs)
         seconds = time.perf_counter() - t0
         return FitReport(
             data.n_samples, training_accuracy(self, data), seconds, {"epochs": self.epochs_run}
@@ -231,7 +232,7 @@ class MLPApproximator:
             acts = np.clip(np.rint(y) - 1.0, 0, self._n_actions - 1).astype(np.int64)
         else:
             acts = y.reshape(len(y), self._n_agents, self._n_actions).argmax(axis=2)
-        return acts.astype(np.int64), nearest_distance(self._train_obs, obs)
+        return acts.astype(np.int64), self._near(obs)
 
     def summary(self) -> dict:
         return {"method": self.method, **self.options, "hidden": list(self._hidden)}
@@ -259,6 +260,7 @@ class MLPApproximator:
         m.space = MultiDiscrete.from_dict(body["space"])
         m._n_agents, m._n_actions = int(body["n_agents"]), int(body["n_actions"])
         m._train_obs = unpack_array(body["train_obs"])
+        m._near = NearestDistance(m._train_obs)
         m.options["hidden"] = list(body["hidden"])
         m.net = m._make_net(len(m.space.low))
         m.options["hidden"] = body["options"]["hidden"]

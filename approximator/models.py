@@ -19,7 +19,7 @@ import numpy as np
 
 from approximator import actions
 from approximator.data import FEATURES, TrainingData, agent_groups, features, informed
-from approximator.kernel import NadarayaWatson, nearest_distance
+from approximator.kernel import NadarayaWatson, NearestDistance
 from world.spaces import MultiDiscrete
 
 FORMAT = "wolfpack.approximator"
@@ -155,6 +155,7 @@ class KernelApproximator:
             nw = NadarayaWatson(o["bandwidth"], estimator=o["estimator"], seed=o["seed"])
             self._groups.append((cols, w, nw.fit(x, y)))
         self._train_obs = data.observations.astype(np.float64)
+        self._near = NearestDistance(self._train_obs)
         seconds = time.perf_counter() - t0
         return FitReport(
             data.n_samples,
@@ -172,7 +173,7 @@ class KernelApproximator:
         for cols, w, nw in self._groups:
             y = nw.predict(x * w)
             out[:, cols] = actions.decode(y, self.mode, len(cols), self._n_actions)
-        return out, nearest_distance(self._train_obs, obs)
+        return out, self._near(obs)
 
     def summary(self) -> dict:
         return {"method": self.method, **self.options}
@@ -204,6 +205,7 @@ class KernelApproximator:
         m.space = MultiDiscrete.from_dict(body["space"])
         m._n_agents, m._n_actions = int(body["n_agents"]), int(body["n_actions"])
         m._train_obs = unpack_array(body["train_obs"])
+        m._near = NearestDistance(m._train_obs)
         for g in body["groups"]:
             nw = NadarayaWatson(float(g["bandwidth_"]), estimator=m.options["estimator"])
             nw.fit(unpack_array(g["X"]), unpack_array(g["Y"]))

@@ -14,7 +14,8 @@ Given a session (I/O injected; this module never opens one) it:
   and saved;
 * ``approximator/act`` (queryable): one action per agent per state, the model version, and
   the distance to the nearest training state; each answer is also published on
-  ``approximator/answers`` (congestion control DROP, for viewers);
+  ``approximator/answers`` (congestion control DROP, for viewers; encoded only while
+  something subscribes);
 * declares ``alive/approximator/0``.
 
 A bad request gets an ``error`` reply (reason and message), is logged and counted like
@@ -85,6 +86,7 @@ class ApproximatorService:
         self._info: WorldInfo | None = store.load_info()
         self._models: dict[str, tuple[object, dict]] = store.load_models()
         self._answers = None
+        self._answers_watched = False
         if self._models:
             log.info(
                 "reloaded models %s from %s",
@@ -248,7 +250,7 @@ class ApproximatorService:
         query.reply(self.keys.approximator_act, result.encode())
         self.counts["act_queries"] += 1
         self.counts["states_answered"] += len(req.states)
-        if self._answers is not None:
+        if self._answers is not None and self._answers_watched:
             latency = (time.perf_counter() - t0) * 1e6
             self._answers.put(
                 Answer(result.method, result.version, req.states, result.actions, latency).encode()
@@ -283,6 +285,9 @@ class ApproximatorService:
             tuple(float(d) for d in dist),
         )
 
+    def _on_answers_matching(self, status: zenoh.MatchingStatus) -> None:
+        self._answers_watched = status.matching
+
     def _refuse(self, query: zenoh.Query, what: str, reason: str, message: str) -> None:
         self.drops.drop(what, reason, message)
         query.reply_err(ErrorReply(reason, message[:8000]).encode())
@@ -293,6 +298,9 @@ class ApproximatorService:
         self._answers = s.declare_publisher(
             k.approximator_answers, congestion_control=zenoh.CongestionControl.DROP
         )
+        # encode answers only while someone subscribes (a viewer may attach at any time)
+        self._answers_watched = self._answers.matching_status.matching
+        self._answers.declare_matching_listener(self._on_answers_matching)
         s.declare_subscriber(k.all_snapshots, self._on_snapshot)
         s.declare_queryable(k.approximator_fit, self._on_fit)
         s.declare_queryable(k.approximator_act, self._on_act)

@@ -12,7 +12,9 @@ answering the states a table does not know.  Methods:
                     1, other agents' elements weighted 0.3, grasp elements 3, and robots also
                     asking where their table's Q row is still constant;
 * ``mlp-paper``     eq. 22 with Table 2's network, per-sample gradient descent, 23 epochs;
-* ``mlp-ours``      softmax heads, Adam, early stopping, informed samples, asking as above.
+* ``mlp-ours``      softmax heads, Adam, early stopping, informed samples, asking as above;
+* ``... + escape``  the same with the loop escape of ``deploy.evaluation`` (not the paper's
+                    greedy policy: a robot seeing a joint state again shifts its action).
 
 The ``ours`` settings were chosen by looking at seed 0 only; the table reports seeds 1..N.
 Run from the project root::
@@ -42,14 +44,17 @@ OURS_KERNEL = {
     "element_weights": [1, 1, 3],
     "samples": "informed",
 }
-METHODS = {
-    "qtable": (None, None, "unvisited"),
-    "kernel-paper": ("kernel", {"mode": "paper", "bandwidth": "paper"}, "unvisited"),
-    "kernel-vote": ("kernel", {"mode": "vote", "bandwidth": 0.5}, "unvisited"),
-    "kernel-q": ("kernel", {"mode": "q", "bandwidth": 0.5}, "unvisited"),
-    "kernel-ours": ("kernel", OURS_KERNEL, "uninformed"),
-    "mlp-paper": ("mlp", {"mode": "paper"}, "unvisited"),
-    "mlp-ours": ("mlp", {"mode": "ours"}, "uninformed"),
+METHODS = {  # name: (method, options, ask, loop escape)
+    "qtable": (None, None, "unvisited", False),
+    "kernel-paper": ("kernel", {"mode": "paper", "bandwidth": "paper"}, "unvisited", False),
+    "kernel-vote": ("kernel", {"mode": "vote", "bandwidth": 0.5}, "unvisited", False),
+    "kernel-q": ("kernel", {"mode": "q", "bandwidth": 0.5}, "unvisited", False),
+    "kernel-ours": ("kernel", OURS_KERNEL, "uninformed", False),
+    "mlp-paper": ("mlp", {"mode": "paper"}, "unvisited", False),
+    "mlp-ours": ("mlp", {"mode": "ours"}, "uninformed", False),
+    "qtable + escape": (None, None, "unvisited", True),
+    "kernel-ours + escape": ("kernel", OURS_KERNEL, "uninformed", True),
+    "mlp-ours + escape": ("mlp", {"mode": "ours"}, "uninformed", True),
 }
 
 
@@ -70,18 +75,31 @@ def one_seed(job: tuple[int, int]) -> dict:
     starts = bottom_row_starts(env.layout, env.n_agents)
     optima: dict = {}
     out = {"seed": seed, "samples": data.n_samples, "methods": {}}
-    for name, (method, options, ask) in METHODS.items():
+    models: dict = {}
+    for name, (method, options, ask, escape) in METHODS.items():
         factory, fit_s = None, 0.0
-        if method is not None:
-            model = build_model(method, options)
-            d = informed(data) if method == "mlp" and ask == "uninformed" else data
-            fit_s = model.fit(d, env.observation_space).seconds
+        key = (method, json.dumps(options, sort_keys=True), ask)
+        if method is not None and key in models:
+            model, fit_s = models[key]
             cache: dict = {}
 
             def factory(a, c, model=model, cache=cache):
                 return ModelFallback(model, c, cache)
 
-        res = evaluate(env, snaps, name, starts, fallback_factory=factory, ask=ask, optima=optima)
+        elif method is not None:
+            model = build_model(method, options)
+            d = informed(data) if method == "mlp" and ask == "uninformed" else data
+            fit_s = model.fit(d, env.observation_space).seconds
+            models[key] = (model, fit_s)
+            cache = {}
+
+            def factory(a, c, model=model, cache=cache):
+                return ModelFallback(model, c, cache)
+
+        res = evaluate(
+            env, snaps, name, starts, fallback_factory=factory, ask=ask, optima=optima,
+            escape=escape,
+        )  # fmt: skip
         out["methods"][name] = {**res.to_dict(), "fit_seconds": round(fit_s, 2)}
     return out
 
@@ -94,6 +112,7 @@ def summarise(runs: list[dict]) -> dict:
             r["methods"][name]["mean_ratio"] for r in runs if r["methods"][name]["mean_ratio"]
         ]
         share = [r["methods"][name]["approximator_share"] for r in runs]
+        within = [r["methods"][name]["within_2x"] for r in runs]
         out[name] = {
             "median": statistics.median(rates),
             "mean": statistics.mean(rates),
@@ -102,6 +121,7 @@ def summarise(runs: list[dict]) -> dict:
             "ratio_median": statistics.median(ratios) if ratios else None,
             "share_median": statistics.median(share),
             "seeds_at_80": sum(1 for x in rates if x >= 0.8),
+            "within_2x_median": statistics.median(within),
         }
     return out
 
@@ -127,15 +147,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         "| method | delivered (median over seeds) | mean | range | seeds >= 80 % | "
-        "ratio to optimum (median) | steps answered by the approximator |"
+        "delivered within 2x the optimum (median) | ratio to optimum (median) | "
+        "steps answered by the approximator |"
     )
-    print("|---|---:|---:|---|---:|---:|---:|")
+    print("|---|---:|---:|---|---:|---:|---:|---:|")
     for name, s in summary.items():
         ratio = f"{s['ratio_median']:.2f}" if s["ratio_median"] else "-"
         print(
             f"| {name} | {100 * s['median']:.1f} % | {100 * s['mean']:.1f} % | "
             f"{100 * s['min']:.0f}-{100 * s['max']:.0f} % | {s['seeds_at_80']}/{len(runs)} | "
-            f"{ratio} | {100 * s['share_median']:.0f} % |"
+            f"{100 * s['within_2x_median']:.1f} % | {ratio} | {100 * s['share_median']:.0f} % |"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"summary": summary, "runs": runs}, indent=1) + "\n")

@@ -262,7 +262,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         report = run_evaluation(
             spec, run_dir, methods=methods, starts=args.starts, count=args.count,
             ask=args.ask, client=client, timeout=args.timeout,
-            png=args.png,
+            png=args.png, escape=args.escape,
         )  # fmt: skip
     finally:
         if session is not None:
@@ -532,6 +532,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--ask", choices=["unvisited", "uninformed"], help="when robots ask (default: the spec's)"
     )
     p.add_argument("--bus", action="store_true", help="ask the approximator service over Zenoh")
+    p.add_argument(
+        "--escape",
+        action="store_true",
+        help="loop escape: a robot that sees a joint state again for the k-th time in an "
+        "episode shifts its greedy action by k (not the paper's policy; reported as such)",
+    )
     p.add_argument("--timeout", type=float, help="with --bus: seconds per query (spec's)")
     p.add_argument("--png", type=Path, help="where to draw the paths (default in the run dir)")
     add_session_args(p, default_mode="client")

@@ -6,6 +6,12 @@ robot's table does not know the state (``Robot.knows``) its fallback answers: no
 or ``mlp`` model, either in this process or over the bus (``approximator/act``, with a
 timeout, falling back to the table's answer and counting the event).
 
+``escape=True`` adds a loop escape to the greedy policy, for every method alike: a robot
+that finds the joint observation it has already seen k times in this episode takes its
+greedy action shifted by k (mod the number of actions) instead, so a deterministic policy
+cannot repeat a dead end or a cycle forever.  It is not the paper's policy (eq. 26) and is
+reported separately.
+
 Start sets: ``bottom-row`` is every ordered choice of distinct bottom-row cells, one per
 agent (56 pairs for two agents on the paper's grid; the paper tests "from a random initial
 position on the bottom line"); ``random-free`` is a seeded sample of distinct free cells
@@ -17,12 +23,13 @@ from __future__ import annotations
 import itertools
 import random
 import statistics
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.evaluate import greedy_rollout
+from agents.evaluate import Rollout, greedy_rollout
 from agents.robot import Robot
 from learner.wolf_phc import WoLFPHC
 from world.grid import FREE, GridState, GridTransport, Layout
@@ -112,11 +119,30 @@ class MethodResult:
             "success_rate": round(self.delivered / self.starts, 4) if self.starts else None,
             "mean_steps": round(statistics.mean(self.steps), 2) if self.steps else None,
             "mean_ratio": round(statistics.mean(self.ratios), 4) if self.ratios else None,
+            "within_2x": round(sum(1 for x in self.ratios if x <= 2.0) / self.starts, 4)
+            if self.starts
+            else None,
             "approximator_share": round(self.answered / self.agent_steps, 4)
             if self.agent_steps
             else 0.0,
             "fallback_failures": dict(self.failures),
         }
+
+
+def escape_rollout(env: GridTransport, robots: Sequence[Robot], starts) -> Rollout:
+    """A greedy rollout with the loop escape of the module docstring."""
+    obs = env.reset(starts)
+    path = [obs]
+    seen: Counter = Counter()
+    n = env.n_actions
+    while True:
+        seen[obs] += 1
+        k = seen[obs] - 1
+        res = env.step([(r.greedy_action(obs) + k) % n for r in robots])
+        obs = res.observation
+        path.append(obs)
+        if res.terminated or res.truncated:
+            return Rollout(res.terminated, env.steps, tuple(path))
 
 
 def robots_from_snapshots(snapshots: dict[int, bytes], env: GridTransport, ask: str) -> list[Robot]:
@@ -135,6 +161,7 @@ def evaluate(
     fallback_factory: Callable[[int, int], Callable] | None = None,
     ask: str = "unvisited",
     optima: dict | None = None,
+    escape: bool = False,
 ) -> MethodResult:
     """Greedy rollouts of the run's robots from every start; ``fallback_factory(agent_id,
     column)`` gives each robot's fallback (None: the Q-table alone)."""
@@ -145,7 +172,7 @@ def evaluate(
     res = MethodResult(method, len(starts), 0)
     optima = {} if optima is None else optima
     for s in starts:
-        roll = greedy_rollout(env, robots, s)
+        roll = escape_rollout(env, robots, s) if escape else greedy_rollout(env, robots, s)
         res.agent_steps += roll.steps * len(robots)
         res.paths.append(roll.observations)
         res.outcomes.append(roll.delivered)
@@ -168,8 +195,8 @@ def evaluate(
 def format_table(results: Sequence[MethodResult], title: str) -> str:
     lines = [
         title,
-        "  method   delivered        mean steps  mean ratio to optimum  steps answered by "
-        "the approximator",
+        "  method   delivered        within 2x optimum  mean steps  mean ratio  "
+        "steps answered by the approximator",
     ]
     for r in results:
         d = r.to_dict()
@@ -179,7 +206,8 @@ def format_table(results: Sequence[MethodResult], title: str) -> str:
         extra = f" ({fails} fallbacks to the table)" if fails else ""
         lines.append(
             f"  {r.method:7s}  {r.delivered:3d}/{r.starts:<3d} ({100 * d['success_rate']:5.1f} %)"
-            f"  {steps:>10s}  {ratio:>21s}  {100 * d['approximator_share']:5.1f} %{extra}"
+            f"  {100 * d['within_2x']:15.1f} %  {steps:>10s}  {ratio:>10s}  "
+            f"{100 * d['approximator_share']:5.1f} %{extra}"
         )
     return "\n".join(lines)
 
@@ -196,6 +224,7 @@ def run_evaluation(
     timeout: float | None = None,
     png=None,
     log=print,
+    escape: bool = False,
 ) -> dict:
     """Evaluate a finished run (``run_dir`` holds its snapshots) with every method.  Models
     come from the service over the bus when ``client`` is given, else from the models the
@@ -237,12 +266,15 @@ def run_evaluation(
             def factory(agent_id, col, model=model, cache=cache):
                 return ModelFallback(model, col, cache)
 
-        results.append(
-            evaluate(env, snaps, method, chosen, fallback_factory=factory, ask=ask, optima=optima)
-        )
+        res = evaluate(
+            env, snaps, method, chosen, fallback_factory=factory, ask=ask, optima=optima,
+            escape=escape,
+        )  # fmt: skip
+        results.append(res)
     title = (
         f"evaluation of {spec.run.name} from {len(chosen)} {starts} starts "
-        f"(greedy Q-tables, approximator where a table does not know the state: {ask})"
+        f"(greedy Q-tables{', loop escape' if escape else ''}, approximator where a table "
+        f"does not know the state: {ask})"
     )
     report = {
         "run": spec.run.name,
@@ -250,6 +282,7 @@ def run_evaluation(
         "n_starts": len(chosen),
         "ask": ask,
         "via_bus": client is not None,
+        "escape": escape,
         "methods": [r.to_dict() for r in results],
     }
     run_dir.write_json(f"eval-{starts}.json", report)

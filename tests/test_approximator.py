@@ -4,6 +4,7 @@ training data from real snapshots, the action modes, the MLP, model files."""
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import subprocess
 import sys
@@ -15,18 +16,22 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from agents.evaluate import greedy_rollout
 from agents.robot import Robot
 from approximator import actions
 from approximator.data import TrainingData, from_snapshots, informed
 from approximator.kernel import CV_FACTORS, NadarayaWatson, nearest_distance, paper_bandwidth
 from approximator.mlp import MLPApproximator
 from approximator.models import KernelApproximator, ModelError, build_model, load_model
+from deploy.evaluation import bottom_row_starts, evaluate
 from deploy.local import train_local
+from deploy.rundir import RunDir
 from deploy.spec import load_spec
 from learner.wolf_phc import WoLFPHC
+from world.grid import GridTransport
 from world.spaces import MultiDiscrete
 
-from conftest import ROOT
+from conftest import ROOT, run_wolfpack
 
 SPACE = MultiDiscrete((1, 1, 0, 1, 1, 0), (8, 7, 2, 8, 7, 2))
 
@@ -393,3 +398,52 @@ def test_robot_asks_the_fallback_only_where_its_table_knows_nothing():
     assert asked == [(3,), (5,)]
     with pytest.raises(ValueError, match="ask"):
         Robot(0, learner, space, ask="always")
+
+
+# -- evaluation -------------------------------------------------------------------------------
+def test_loop_escape_changes_only_paths_that_repeat_a_state(trained):
+    robots, env, _ = trained
+    short = GridTransport(env.layout, 2, max_steps=60)
+    starts = bottom_row_starts(env.layout, 2)
+    plain = evaluate(short, {r.agent_id: r.snapshot() for r in robots}, "qtable", starts)
+    esc = evaluate(short, {r.agent_id: r.snapshot() for r in robots}, "qtable", starts, escape=True)
+    assert esc.delivered >= plain.delivered and esc.delivered > 0
+    for p, e in zip(plain.paths, esc.paths, strict=True):
+        if len(set(p)) == len(p):  # no state seen twice: the escape never acts
+            assert e == p
+    assert len(starts) == 56 and len(set(starts)) == 56
+
+
+def test_wolfpack_eval_on_a_local_run(tmp_path):
+    r = run_wolfpack(
+        "train", "--local", "--spec", "grid-paper-trace", "--episodes", "30", "--seed", "4",
+        "--run", "ev", "--runs-dir", str(tmp_path), "--no-progress", cwd=tmp_path,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    report: dict = {"methods": []}
+    for method in ("qtable", "kernel"):  # (mlp takes the same path: a fitted model answers)
+        r = run_wolfpack(
+            "eval", "--run", "ev", "--runs-dir", str(tmp_path), "--method", method, cwd=tmp_path
+        )
+        assert r.returncode == 0, r.stderr
+        assert method in r.stdout and "delivered" in r.stdout
+        one = json.loads((tmp_path / "ev" / "eval-bottom-row.json").read_text())["methods"]
+        report["methods"] += one
+    assert [m["method"] for m in report["methods"]] == ["qtable", "kernel"]
+    assert all(m["starts"] == 56 for m in report["methods"])
+    assert report["methods"][0]["approximator_share"] == 0.0
+    assert report["methods"][1]["approximator_share"] > 0
+    assert (tmp_path / "ev" / "eval-bottom-row.png").stat().st_size > 10_000
+    # the table's own answer is the learner's greedy rollout, start by start
+    spec = load_spec(tmp_path / "ev" / "spec.toml")
+    env = spec.world.build(spec.world_seed())
+    rd = RunDir(tmp_path / "ev")
+    robots = [
+        Robot(i, WoLFPHC.from_snapshot(rd.read_snapshot(i)), env.observation_space) for i in (0, 1)
+    ]
+    delivered = sum(
+        greedy_rollout(env, robots, s).delivered for s in bottom_row_starts(env.layout, 2)
+    )
+    assert report["methods"][0]["delivered"] == delivered
+    r = run_wolfpack("eval", "--run", "nothing-here", "--runs-dir", str(tmp_path), cwd=tmp_path)
+    assert r.returncode == 2 and "spec" in r.stderr

@@ -24,7 +24,7 @@ from deploy.rundir import RunDir
 from deploy.spec import load_spec
 from world.grid import GridTransport
 
-from conftest import PAPER
+from conftest import PAPER, wait_for_port
 
 pytestmark = pytest.mark.multiprocess
 
@@ -160,7 +160,7 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
     assert stats["drops"]["fit/options"] == 1
     procs.procs.clear()
     procs.start("router2", "router", "--listen", router)
-    time.sleep(1.0)
+    wait_for_port(int(router.rsplit(":", 1)[1]))
     procs.start("approximator2", "approximator", *common)
     with client(router) as z:
         wait_alive(z, f"{root}/alive/approximator/0")
@@ -191,7 +191,7 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
     procs.stop_all()
     procs.procs.clear()
     procs.start("router3", "router", "--listen", router)
-    time.sleep(1.0)
+    wait_for_port(int(router.rsplit(":", 1)[1]))
     with client(router) as z:
         api = ApproximatorClient(z, Keys(run))  # over_bus uses it
         short = GridTransport(env.layout, 2, max_steps=8)
