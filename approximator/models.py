@@ -175,6 +175,20 @@ class KernelApproximator:
             out[:, cols] = actions.decode(y, self.mode, len(cols), self._n_actions)
         return out, self._near(obs)
 
+    def outputs(self, observations) -> np.ndarray:
+        """The regression itself before decoding: (M, n_agents, width) with width 1 for
+        ``paper`` and n_actions for ``vote`` / ``q`` (the smoothed Q-vectors)."""
+        if self.space is None:
+            raise RuntimeError("fit() first")
+        x = features(
+            np.asarray(observations, dtype=np.float64), self.space, self.options["features"]
+        )
+        width = 1 if self.mode == "paper" else self._n_actions
+        out = np.empty((len(x), self._n_agents, width))
+        for cols, w, nw in self._groups:
+            out[:, cols, :] = nw.predict(x * w).reshape(len(x), len(cols), width)
+        return out
+
     def summary(self) -> dict:
         return {"method": self.method, **self.options}
 

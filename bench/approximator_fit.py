@@ -181,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     res = {
         "dense": bench_dense(args.repeats, 50_000, 1_000, 16),
         "statsmodels": bench_statsmodels(args.repeats, 10_000, 500, 16),
+        "statsmodels_small": bench_statsmodels(args.repeats, 2_000, 200, 16),
         "mlp": bench_mlp(0),
     }
     res["machine"] = machine_info()
@@ -199,11 +200,12 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"| dense numpy reference | {size} | {dn['dense_seconds']:.2f} | {1 / dn['speedup']:.2f} (rounds {dn['speedup_per_round']}) | {dn['dense_peak_mib']:.0f} MiB | {dn['dense_over_data_mib']:.0f} MiB |"  # noqa: E501
     )
-    size = " x ".join(f"{v:,}" for v in sm["size"])
-    print(f"| ours | {size} | {sm['ours_seconds']:.4f} | 1 | | |")
-    print(
-        f"| statsmodels KernelReg | {size} | {sm['statsmodels_seconds']:.2f} | {sm['speedup']:.0f}x slower (rounds {sm['speedup_per_round']}) | | |"  # noqa: E501
-    )
+    for sm in (res["statsmodels"], res["statsmodels_small"]):
+        size = " x ".join(f"{v:,}" for v in sm["size"])
+        print(f"| ours | {size} | {sm['ours_seconds']:.4f} | 1 | | |")
+        print(
+            f"| statsmodels KernelReg | {size} | {sm['statsmodels_seconds']:.2f} | {sm['speedup']:.0f}x slower (rounds {sm['speedup_per_round']}) | | |"  # noqa: E501
+        )
     print(
         f"answers agree: dense {dn['max_abs_difference']:.1e}, statsmodels {sm['max_abs_difference']:.1e}"  # noqa: E501
     )

@@ -9,13 +9,15 @@ from a generator seeded by the run seed (the same draws for every variant).  Eve
 ``--check`` episodes the greedy team is evaluated from all 56 bottom-row pairs (guided
 variants with the approximator answering what the tables do not know, plain variants with
 the tables alone; a check gives up after 100 steps).  Reported: the episodes until the
-greedy team first delivers from at least 95 % of the pairs, and the mean ratio of its
-paths to the exact optimum then and at the end.  Guided variants refit the kernel every
-``--refit`` episodes on the current tables; a guided robot in a state its table does not
-know takes the approximator's action (with probability 1 - epsilon; otherwise it explores
-as WoLF-PHC does).
+greedy team first delivers from at least 95 % of the pairs, and the mean ratio of its paths
+to the exact optimum then.
 
-    python bench/second_phase.py [--seeds 10] [--workers 2]
+Guided variants refit the kernel every ``--refit`` episodes on the current tables; a guided
+robot in a state its table does not know takes the approximator's action (with probability
+1 - epsilon; otherwise it explores as WoLF-PHC does).  ``warm`` variants are guided and
+also start every new Q-table row from the kernel's smoothed Q-vector (q mode) instead of 0.
+
+    python bench/second_phase.py [--seeds 10] [--workers 2] [--kernel JSON] [--ask unvisited]
 """
 
 from __future__ import annotations
@@ -42,17 +44,17 @@ KERNEL = {
     "samples": "informed",
 }
 ASK = "uninformed"
-VARIANTS = ("guided", "plain", "scratch-plain", "scratch-guided")
+VARIANTS = ("guided", "plain", "scratch-plain", "scratch-guided", "warm", "scratch-warm")
 TARGET = 0.95
 CHECK_STEPS = 100  # a greedy check gives up after this many steps (the optima are 8-20)
 
 
-def _fit(robots, env):
+def _fit(robots, env, kernel):
     from approximator.data import from_snapshots
     from approximator.models import build_model
 
     data = from_snapshots({r.agent_id: r.snapshot() for r in robots}, env.observation_space)
-    model = build_model("kernel", KERNEL)
+    model = build_model("kernel", kernel)
     model.fit(data, env.observation_space)
     return model
 
@@ -78,6 +80,20 @@ def _guide(robot, holder: dict):
     learner.act = act
 
 
+def _warm_start(robot, holder: dict) -> None:
+    """New Q-table rows start from the kernel's smoothed Q-vector of this agent (q mode)
+    instead of zeros; learning then goes on as usual."""
+    space, col = robot.space, robot.agent_id
+
+    def prior(state):
+        model = holder.get("model")
+        if model is None:
+            return [0.0] * robot.learner.n_actions
+        return model.outputs([space.unindex(state)])[0, col].tolist()
+
+    robot.learner.prior = prior
+
+
 def _evaluate(env, robots, starts, model, optima):
     from agents.evaluate import greedy_rollout
     from deploy.evaluation import ModelFallback, _start_state
@@ -99,13 +115,13 @@ def _evaluate(env, robots, starts, model, optima):
     return ok / len(starts), (statistics.mean(ratios) if ratios else None)
 
 
-def one(job: tuple[int, str, int, int, int, int]) -> dict:
+def one(job: tuple) -> dict:
     from deploy.evaluation import bottom_row_starts
     from deploy.local import make_robots, train_local
     from deploy.spec import load_spec
     from world.grid import GridTransport
 
-    seed, variant, first, episodes, check, refit = job
+    seed, variant, first, episodes, check, refit, kernel, ask = job
     spec = load_spec(ROOT / "deploy" / "specs" / "grid-paper-trace.toml")
     spec = spec.with_overrides(seed=seed, episodes=first, name=f"phase2-{seed}")
     env = spec.world.build(spec.world_seed())
@@ -114,12 +130,16 @@ def one(job: tuple[int, str, int, int, int, int]) -> dict:
     else:
         robots = train_local(spec).robots
     for r in robots:
-        r.ask = ASK
-    guided = variant.endswith("guided")
+        r.ask = ask
+    warm = variant.endswith("warm")
+    guided = variant.endswith("guided") or warm
     holder: dict = {}
     if guided:
         for r in robots:
             _guide(r, holder)
+    if warm:
+        for r in robots:
+            _warm_start(r, holder)
     starts = bottom_row_starts(env.layout, env.n_agents)
     check_env = GridTransport(env.layout, env.n_agents, max_steps=CHECK_STEPS)
     draw = random.Random(seed * 7919 + 1)  # the same start sequence for every variant
@@ -129,7 +149,7 @@ def one(job: tuple[int, str, int, int, int, int]) -> dict:
 
     def refresh():
         if guided and robots[0].learner.n_states:
-            holder["model"] = _fit(robots, env)
+            holder["model"] = _fit(robots, env, kernel)
             holder["cache"] = {}
 
     refresh()
@@ -173,20 +193,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--check", type=int, default=5)
     p.add_argument("--refit", type=int, default=10)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--kernel", type=json.loads, default=KERNEL, help="kernel options (JSON)")
+    p.add_argument("--ask", choices=["unvisited", "uninformed"], default=ASK)
+    p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "second_phase.json")
     args = p.parse_args(argv)
     m0 = machine_info()
     t0 = time.perf_counter()
     seeds = range(args.first_seed, args.first_seed + args.seeds)
+    variants = args.variants.split(",")
     jobs = [
-        (s, v, args.first, args.episodes, args.check, args.refit) for v in VARIANTS for s in seeds
+        (s, v, args.first, args.episodes, args.check, args.refit, args.kernel, args.ask)
+        for v in variants
+        for s in seeds
     ]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         runs = list(pool.map(one, jobs))
     print(
         f"second phase on grid-paper-trace, seeds {seeds[0]}-{seeds[-1]}, first phase "
         f"{args.first} episodes, at most {args.episodes} more, check every {args.check}, "
-        f"refit every {args.refit}; {time.perf_counter() - t0:.0f} s; {machine_line(m0)}"
+        f"refit every {args.refit}; kernel {json.dumps(args.kernel)}, ask {args.ask}; "
+        f"{time.perf_counter() - t0:.0f} s; {machine_line(m0)}"
     )
     print(
         "| variant | episodes to >= 95 % of pairs (median; seeds reaching) | range | "
@@ -194,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("|---|---:|---|---:|---:|")
     summary = {}
-    for v in VARIANTS:
+    for v in variants:
         rs = [r for r in runs if r["variant"] == v]
         hit = [r["reached"] for r in rs if r["reached"] is not None]
         # a seed that never reaches the target counts as more than the budget

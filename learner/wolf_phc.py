@@ -18,13 +18,15 @@ Ties in argmax_a Q(s,a) during the policy move are broken uniformly at random wi
 learner's own generator; :meth:`greedy_action` (eq. 26) breaks them by pi, then by index.
 
 Storage is sparse: only states that have been updated get a row, so arena-sized state spaces
-fit.  States are ints or tuples of ints.  Unvisited states read as Q = 0, pi = uniform.
+fit.  States are ints or tuples of ints.  Unvisited states read as Q = 0, pi = uniform; a
+``prior`` (a function of the state, e.g. an approximator's Q-vector) gives a new row its
+first Q values instead of 0 (None by default; it is not part of snapshots).
 """
 
 from __future__ import annotations
 
 import random
-from collections.abc import Hashable, Iterator
+from collections.abc import Callable, Hashable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -123,6 +125,7 @@ class WoLFPHC:
         self._pibar: list[list[float]] = []
         self._count: list[int] = []
         self._trace: dict[tuple[int, int], float] = {}
+        self.prior: Callable[[State], Sequence[float]] | None = None
         self._set_constants()
 
     @classmethod
@@ -245,7 +248,8 @@ class WoLFPHC:
         r = len(self._states)
         self._row[state] = r
         self._states.append(state)
-        self._q.append([0.0] * self.n_actions)
+        prior = self.prior
+        self._q.append([float(v) for v in prior(state)] if prior else [0.0] * self.n_actions)
         self._pi.append([self._uniform] * self.n_actions)
         self._pibar.append([self._uniform] * self.n_actions)
         self._count.append(0)
