@@ -382,9 +382,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--evaluate",
-        choices=["bottom-row", "random-free"],
+        metavar="STARTS",
         help="after training: fit kernel and MLP on the service and evaluate every method "
-        "from these starts, the robots asking approximator/act (the whole paper pipeline)",
+        "from this start set (e.g. bottom-row), the robots asking approximator/act (the "
+        "whole paper pipeline)",
     )
     p.set_defaults(func=cmd_up)
 
@@ -525,7 +526,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--run", metavar="NAME", required=True)
     p.add_argument("--runs-dir", default="runs", type=Path, help="run directories (default ./runs)")
-    p.add_argument("--starts", choices=["bottom-row", "random-free"], default="bottom-row")
+    p.add_argument(
+        "--starts",
+        default="bottom-row",
+        help="start set: the world's own (grid: layout, bottom-row; arena: tests, random) "
+        "or, on the grid, random-free (default bottom-row)",
+    )
     p.add_argument("--count", type=int, default=100, help="random-free: how many starts")
     p.add_argument("--method", choices=["qtable", "kernel", "mlp", "all"], default="all")
     p.add_argument(

@@ -12,10 +12,12 @@ greedy action shifted by k (mod the number of actions) instead, so a determinist
 cannot repeat a dead end or a cycle forever.  It is not the paper's policy (eq. 26) and is
 reported separately.
 
-Start sets: ``bottom-row`` is every ordered choice of distinct bottom-row cells, one per
-agent (56 pairs for two agents on the paper's grid; the paper tests "from a random initial
-position on the bottom line"); ``random-free`` is a seeded sample of distinct free cells
-anywhere below the home row, a harder set.  Every start is compared with the exact optimum.
+Start sets are the world's own (``World.evaluation_starts``): on the grid ``bottom-row`` is
+every ordered choice of distinct bottom-row cells, one per agent (56 pairs for two agents on
+the paper's grid; the paper tests "from a random initial position on the bottom line"), and
+here ``random-free`` adds a seeded sample of distinct free cells anywhere below the home row,
+a harder set; the arena has ``tests`` (Table 2) and ``random``.  Paths are compared with the
+exact optimum where the world has one (``World.optimal_steps``, the grid's solver).
 """
 
 from __future__ import annotations
@@ -32,11 +34,11 @@ import numpy as np
 from agents.evaluate import Rollout, greedy_rollout
 from agents.robot import Robot
 from learner.wolf_phc import WoLFPHC
-from world.grid import FREE, GridState, GridTransport, Layout
+from world.base import DELIVERED, World
+from world.grid import FREE, GridState, Layout
 from world.solver import optimal_steps
 
 METHODS = ("qtable", "kernel", "mlp")
-START_SETS = ("bottom-row", "random-free")
 
 
 def bottom_row_starts(layout: Layout, n_agents: int) -> list[tuple[tuple[int, int], ...]]:
@@ -59,21 +61,28 @@ def random_free_starts(
     ]
     rng = random.Random(seed)
     out: list[tuple[tuple[int, int], ...]] = []
-    seen = set()
-    while len(out) < count and len(seen) < 50 * count:
+    tries = 0
+    while len(out) < count and tries < 50 * count:
+        tries += 1
         s = tuple(rng.sample(cells, n_agents))
-        seen.add(s)
         if s not in out and optimal_steps(layout, n_agents, _start_state(layout, s)) is not None:
             out.append(s)
     return out
 
 
-def start_set(layout: Layout, n_agents: int, name: str, *, count: int = 100, seed: int = 0):
-    if name == "bottom-row":
-        return bottom_row_starts(layout, n_agents)
-    if name == "random-free":
-        return random_free_starts(layout, n_agents, count, seed)
-    raise ValueError(f"start set {name!r} is not known; known: {START_SETS}")
+def start_sets(env: World) -> list[str]:
+    names = list(env.evaluation_starts())
+    return [*names, "random-free"] if env.kind == "grid" else names
+
+
+def start_set(env: World, name: str, *, count: int = 100, seed: int = 0) -> list:
+    """The named set of starts of ``env`` (ValueError naming the sets it has)."""
+    sets = env.evaluation_starts()
+    if name in sets:
+        return list(sets[name])
+    if name == "random-free" and env.kind == "grid":
+        return random_free_starts(env.layout, env.n_agents, count, seed)
+    raise ValueError(f"the {env.kind} world has no start set {name!r}; it has {start_sets(env)}")
 
 
 def _start_state(layout: Layout, starts) -> GridState:
@@ -129,23 +138,27 @@ class MethodResult:
         }
 
 
-def escape_rollout(env: GridTransport, robots: Sequence[Robot], starts) -> Rollout:
-    """A greedy rollout with the loop escape of the module docstring."""
-    obs = env.reset(starts)
-    path = [obs]
-    seen: Counter = Counter()
+def escape_rollout(env: World, robots: Sequence[Robot], start) -> Rollout:
+    """A greedy rollout with the loop escape of the module docstring (each robot counts the
+    observations it has seen itself)."""
+    path = [env.reset(start)]
+    obs = env.observations()
+    seen = [Counter() for _ in robots]
     n = env.n_actions
     while True:
-        seen[obs] += 1
-        k = seen[obs] - 1
-        res = env.step([(r.greedy_action(obs) + k) % n for r in robots])
-        obs = res.observation
-        path.append(obs)
+        acts = []
+        for r, o, c in zip(robots, obs, seen, strict=True):
+            c[o] += 1
+            acts.append((r.greedy_action(o) + c[o] - 1) % n)
+        res = env.step(acts)
+        obs = res.observations
+        path.append(res.observation)
         if res.terminated or res.truncated:
-            return Rollout(res.terminated, env.steps, tuple(path))
+            outcome = env.outcome
+            return Rollout(outcome == DELIVERED, env.steps, tuple(path), outcome)
 
 
-def robots_from_snapshots(snapshots: dict[int, bytes], env: GridTransport, ask: str) -> list[Robot]:
+def robots_from_snapshots(snapshots: dict[int, bytes], env: World, ask: str) -> list[Robot]:
     return [
         Robot(i, WoLFPHC.from_snapshot(snapshots[i]), env.observation_space, ask=ask)
         for i in sorted(snapshots)
@@ -153,7 +166,7 @@ def robots_from_snapshots(snapshots: dict[int, bytes], env: GridTransport, ask: 
 
 
 def evaluate(
-    env: GridTransport,
+    env: World,
     snapshots: dict[int, bytes],
     method: str,
     starts: Sequence[tuple[tuple[int, int], ...]],
@@ -180,7 +193,7 @@ def evaluate(
             res.delivered += 1
             res.steps.append(roll.steps)
             if s not in optima:
-                optima[s] = optimal_steps(env.layout, env.n_agents, _start_state(env.layout, s))
+                optima[s] = env.optimal_steps(s)
             if optima[s]:
                 res.ratios.append(roll.steps / optima[s])
     for r in robots:
@@ -239,7 +252,7 @@ def run_evaluation(
     snaps = {i: run_dir.read_snapshot(i) for i in range(spec.world.agents)}
     ask = ask or spec.approximator.ask
     timeout = spec.approximator.timeout if timeout is None else timeout
-    chosen = start_set(env.layout, env.n_agents, starts, count=count, seed=spec.run.seed)
+    chosen = start_set(env, starts, count=count, seed=spec.run.seed)
     saved = ModelStore(run_dir.path / "approximator").load_models() if client is None else {}
     data = None
     optima: dict = {}
@@ -286,7 +299,7 @@ def run_evaluation(
         "methods": [r.to_dict() for r in results],
     }
     run_dir.write_json(f"eval-{starts}.json", report)
-    if png is not False:
+    if png is not False and env.kind == "grid":
         try:
             from viewer.plots import evaluation_paths
 
