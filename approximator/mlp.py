@@ -47,6 +47,21 @@ _DEFAULTS = {
 
 
 @contextlib.contextmanager
+def _one_thread():
+    """Tiny networks: torch's intra-op thread pool costs far more than it gives (a forward
+    pass of one state took 15 ms with two threads on a busy 2-core machine, 0.2 ms with one)."""
+    threads = torch.get_num_threads()
+    if threads == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+@contextlib.contextmanager
 def _deterministic(seed: int):
     """One thread and a private RNG state for the duration of a fit."""
     threads = torch.get_num_threads()
@@ -222,7 +237,7 @@ class MLPApproximator:
         if self.net is None:
             raise RuntimeError("fit() first")
         x = torch.from_numpy(features(observations, self.space, self.options["features"]))
-        with torch.no_grad():
+        with torch.no_grad(), _one_thread():
             return self.net(x).numpy()
 
     def act(self, observations) -> tuple[np.ndarray, np.ndarray]:

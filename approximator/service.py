@@ -85,6 +85,8 @@ class ApproximatorService:
         self._snapshots: dict[int, SnapshotMsg] = store.load_snapshots()
         self._info: WorldInfo | None = store.load_info()
         self._models: dict[str, tuple[object, dict]] = store.load_models()
+        for model, _ in self._models.values():  # warm up before the first query
+            model.act(model._train_obs[:1])
         self._answers = None
         self._answers_watched = False
         if self._models:
@@ -205,6 +207,7 @@ class ApproximatorService:
         for m, model in models.items():
             try:
                 report = model.fit(data, space)
+                model.act(data.observations[:1])  # warm up (torch's first call is slow)
             except (ModelError, ValueError) as exc:
                 raise RequestError("fit", f"{m}: {exc}") from None
             with self._lock:

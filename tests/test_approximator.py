@@ -306,38 +306,39 @@ spec = load_spec({spec!r}).with_overrides(seed=1, episodes=15, name="t")
 run = train_local(spec)
 env = spec.world.build(spec.world_seed())
 data = from_snapshots({{r.agent_id: r.snapshot() for r in run.robots}}, env.observation_space)
-m = MLPApproximator({mode!r}, epochs=4, seed=3)
-m.fit(data, env.observation_space)
-print(hashlib.sha256(b"".join(w.tobytes() for w in m.weights().values())).hexdigest())
+for mode in ("ours", "paper"):
+    m = MLPApproximator(mode, epochs=4, seed=3)
+    m.fit(data, env.observation_space)
+    print(hashlib.sha256(b"".join(w.tobytes() for w in m.weights().values())).hexdigest())
 """
 
 
-@pytest.mark.parametrize("mode", ["ours", "paper"])
-def test_mlp_fits_are_deterministic_bit_for_bit_across_processes(mode):
+def _digest(m) -> str:
+    return hashlib.sha256(b"".join(w.tobytes() for w in m.weights().values())).hexdigest()
+
+
+def test_mlp_fits_are_deterministic_bit_for_bit_across_processes():
     spec = ROOT / "deploy" / "specs" / "grid-paper-trace.toml"
-    script = _FIT_SCRIPT.format(root=str(ROOT), spec=str(spec), mode=mode)
-    digests = set()
-    for threads in ("2",):
-        out = subprocess.run(
-            [sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
-            env={"OMP_NUM_THREADS": threads, "PATH": "/usr/bin:/bin"},
-        )  # fmt: skip
-        assert out.returncode == 0, out.stderr
-        digests.add(out.stdout.strip())
-    # and in this process too
+    script = _FIT_SCRIPT.format(root=str(ROOT), spec=str(spec))
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+        env={"OMP_NUM_THREADS": "2", "PATH": "/usr/bin:/bin"},
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    theirs = out.stdout.split()
+    # and in this process too, whatever torch's thread setting here
     run = train_local(load_spec(spec).with_overrides(seed=1, episodes=15, name="t"))
     env = load_spec(spec).world.build(0)
     data = from_snapshots({r.agent_id: r.snapshot() for r in run.robots}, env.observation_space)
-    m = MLPApproximator(mode, epochs=4, seed=3)
-    m.fit(data, env.observation_space)
-    digests.add(hashlib.sha256(b"".join(w.tobytes() for w in m.weights().values())).hexdigest())
-    assert len(digests) == 1
-    other = MLPApproximator(mode, epochs=4, seed=4)
+    ours = []
+    for mode in ("ours", "paper"):
+        m = MLPApproximator(mode, epochs=4, seed=3)
+        m.fit(data, env.observation_space)
+        ours.append(_digest(m))
+    assert ours == theirs and len(set(ours)) == 2
+    other = MLPApproximator("ours", epochs=4, seed=4)
     other.fit(data, env.observation_space)
-    assert any(
-        not np.array_equal(a, b)
-        for a, b in zip(m.weights().values(), other.weights().values(), strict=True)
-    )
+    assert _digest(other) != ours[0]
 
 
 # -- model files ------------------------------------------------------------------------------
