@@ -255,6 +255,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     run_dir = RunDir(args.runs_dir / args.run)
     spec = load_spec(run_dir.path / "spec.toml")
     methods = ["qtable", "kernel", "mlp"] if args.method == "all" else [args.method]
+    if args.starts is None:
+        args.starts = "tests" if spec.world.kind == "arena" else "bottom-row"
     session = client = None
     if args.bus:
         session, client = _client(args)
@@ -528,9 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs-dir", default="runs", type=Path, help="run directories (default ./runs)")
     p.add_argument(
         "--starts",
-        default="bottom-row",
         help="start set: the world's own (grid: layout, bottom-row; arena: tests, random) "
-        "or, on the grid, random-free (default bottom-row)",
+        "or, on the grid, random-free (default: bottom-row on the grid, tests in the arena)",
     )
     p.add_argument("--count", type=int, default=100, help="random-free: how many starts")
     p.add_argument("--method", choices=["qtable", "kernel", "mlp", "all"], default="all")

@@ -17,7 +17,8 @@ every ordered choice of distinct bottom-row cells, one per agent (56 pairs for t
 the paper's grid; the paper tests "from a random initial position on the bottom line"), and
 here ``random-free`` adds a seeded sample of distinct free cells anywhere below the home row,
 a harder set; the arena has ``tests`` (Table 2) and ``random``.  Paths are compared with the
-exact optimum where the world has one (``World.optimal_steps``, the grid's solver).
+exact optimum where the world has one (``World.optimal_steps``, the grid's solver); the
+arena's are kept as the rollouts' frames (where its robots went) and drawn from those.
 """
 
 from __future__ import annotations
@@ -138,11 +139,12 @@ class MethodResult:
         }
 
 
-def escape_rollout(env: World, robots: Sequence[Robot], start) -> Rollout:
+def escape_rollout(env: World, robots: Sequence[Robot], start, *, frames: bool = False) -> Rollout:
     """A greedy rollout with the loop escape of the module docstring (each robot counts the
     observations it has seen itself)."""
     path = [env.reset(start)]
     obs = env.observations()
+    shown = [env.frame()] if frames else []
     seen = [Counter() for _ in robots]
     n = env.n_actions
     while True:
@@ -153,9 +155,11 @@ def escape_rollout(env: World, robots: Sequence[Robot], start) -> Rollout:
         res = env.step(acts)
         obs = res.observations
         path.append(res.observation)
+        if frames:
+            shown.append(env.frame())
         if res.terminated or res.truncated:
             outcome = env.outcome
-            return Rollout(outcome == DELIVERED, env.steps, tuple(path), outcome)
+            return Rollout(outcome == DELIVERED, env.steps, tuple(path), outcome, tuple(shown))
 
 
 def robots_from_snapshots(snapshots: dict[int, bytes], env: World, ask: str) -> list[Robot]:
@@ -184,10 +188,12 @@ def evaluate(
             r.fallback = fallback_factory(r.agent_id, col)
     res = MethodResult(method, len(starts), 0)
     optima = {} if optima is None else optima
+    frames = env.kind != "grid"  # the arena's paths are where its robots went
     for s in starts:
-        roll = escape_rollout(env, robots, s) if escape else greedy_rollout(env, robots, s)
+        rollout = escape_rollout if escape else greedy_rollout
+        roll = rollout(env, robots, s, frames=frames)
         res.agent_steps += roll.steps * len(robots)
-        res.paths.append(roll.observations)
+        res.paths.append(roll.frames if frames else roll.observations)
         res.outcomes.append(roll.delivered)
         if roll.delivered:
             res.delivered += 1
@@ -299,12 +305,16 @@ def run_evaluation(
         "methods": [r.to_dict() for r in results],
     }
     run_dir.write_json(f"eval-{starts}.json", report)
-    if png is not False and env.kind == "grid":
+    if png is not False:
         try:
-            from viewer.plots import evaluation_paths
+            from viewer.plots import arena_paths, evaluation_paths
 
             out = png or run_dir.path / f"eval-{starts}.png"
-            evaluation_paths(env.layout, results, out, title=f"{spec.run.name}: {starts} starts")
+            title = f"{spec.run.name}: {starts} starts"
+            if env.kind == "grid":
+                evaluation_paths(env.layout, results, out, title=title)
+            else:
+                arena_paths(env.scene(), results, out, title=title)
             report["png"] = str(out)
         except ImportError:
             pass

@@ -438,3 +438,40 @@ def test_up_with_the_arena_gives_the_same_snapshots_as_local_training(tmp_path):
     assert {rec["outcome"] for rec in records} <= {"collision", "delivered", "step-limit"}
     info = json.loads((dist.path / "report.json").read_text())
     assert info["bus"]["drops"] == {} and info["agents"] == 2
+
+
+def test_the_fast_queries_agree_with_pymunks_public_api():
+    env = Arena(load_arena("paper"), 2, seed=1)
+    rng = random.Random(3)
+    for e in range(5):
+        env.reset(episode=e)
+        space, fast = env._space, env._fast
+        for _ in range(200):
+            a = (rng.uniform(-50, 1850), rng.uniform(-50, 3050))
+            b = (a[0] + rng.uniform(-900, 900), a[1] + rng.uniform(-900, 900))
+            flt = env._filters[rng.randrange(2)]
+            hit = space.segment_query_first(a, b, 0.0, flt)
+            assert fast.ray(a, b, flt) == (None if hit is None else hit.alpha)
+            assert fast.gap(env._box_shape, *a) == env._box_shape.point_query(a).distance
+        for body in (*env._robots, env._box):
+            assert fast.position(body) == tuple(body.position)
+            assert fast.angle(body) == body.angle
+
+
+def test_wolfpack_eval_runs_table_2s_tests_with_every_method(tmp_path):
+    common = ["--runs-dir", str(tmp_path), "--run", "ev"]
+    r = run_wolfpack("train", "--local", "--spec", "arena-paper", "--episodes", "6",
+                     "--no-progress", *common, cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    r = run_wolfpack("eval", "--method", "all", *common, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = json.loads((tmp_path / "ev" / "eval-tests.json").read_text())
+    assert report["starts"] == "tests" and report["n_starts"] == 3
+    assert [m["method"] for m in report["methods"]] == ["qtable", "kernel", "mlp"]
+    assert all(m["starts"] == 3 and 0 <= m["delivered"] <= 3 for m in report["methods"])
+    assert report["methods"][0]["approximator_share"] == 0.0
+    assert report["methods"][1]["approximator_share"] > 0.0  # six episodes leave much unseen
+    assert (tmp_path / "ev" / "eval-tests.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "kernel" in r.stdout and "/3" in r.stdout
+    r = run_wolfpack("eval", "--starts", "bottom-row", *common, cwd=tmp_path)
+    assert r.returncode == 2 and "not known for the arena" in r.stderr

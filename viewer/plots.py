@@ -6,6 +6,7 @@ optimum), deliveries, and, for in-process runs, when the greedy joint policy del
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -106,4 +107,76 @@ def evaluation_paths(layout, results, out: Path, *, title: str):
         ax.set_yticks(range(1, layout.height + 1))
         ax.tick_params(labelsize=7)
     fig.suptitle(title, fontsize=10)
+    return _save(plt, fig, out)
+
+
+def _arena_room(ax, plt, scene: dict) -> None:
+    """The arena's room on ``ax``: walls, obstacles, the box's start, the goal region (mm)."""
+    w, h = scene["width"], scene["height"]
+    ax.set_xlim(0, w)
+    ax.set_ylim(0, h)
+    ax.set_aspect("equal")
+    ax.add_patch(plt.Rectangle((0, 0), w, h, fill=False, lw=2, color="0.2"))
+    gx0, gx1, gy0, gy1 = scene["goal"]
+    ax.add_patch(plt.Rectangle((gx0, gy0), gx1 - gx0, gy1 - gy0, color="0.85", zorder=0))
+    for poly in scene["obstacles"]:
+        ax.add_patch(plt.Polygon(poly, closed=True, color="0.3", zorder=1))
+    tx0, tx1, ty0, ty1 = scene["target"]
+    ax.add_patch(plt.Rectangle((tx0, ty0), tx1 - tx0, ty1 - ty0, fill=False, ls="--",
+                               color="tab:red", zorder=2))  # fmt: skip
+    ax.tick_params(labelsize=7)
+
+
+def arena_path(ax, plt, scene: dict, frames: Sequence[dict], *, alpha: float = 0.8) -> None:
+    """One arena episode from its frames: each robot's track (a circle at its start, its
+    heading there), the box's track, and where they ended."""
+    colours = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink",
+               "tab:olive", "tab:cyan")  # fmt: skip
+    r = scene["robot_radius"]
+    n = len(frames[0]["robots"])
+    for i in range(n):
+        xs = [f["robots"][i][0] for f in frames]
+        ys = [f["robots"][i][1] for f in frames]
+        c = colours[i % len(colours)]
+        ax.plot(xs, ys, color=c, alpha=alpha, lw=1.2, zorder=3)
+        x0, y0, h0 = frames[0]["robots"][i]
+        ax.add_patch(plt.Circle((x0, y0), r, fill=False, color=c, lw=1, zorder=4))
+        ax.plot([x0, x0 + r * math.cos(math.radians(h0))],
+                [y0, y0 + r * math.sin(math.radians(h0))], color=c, lw=1, zorder=4)  # fmt: skip
+        x1, y1, _ = frames[-1]["robots"][i]
+        ax.add_patch(plt.Circle((x1, y1), r, color=c, alpha=0.5, zorder=4))
+    bx = [f["box"][0] for f in frames]
+    by = [f["box"][1] for f in frames]
+    ax.plot(bx, by, color="tab:red", lw=2, alpha=alpha, zorder=3)
+
+
+def arena_paths(scene: dict, results, out: Path, *, title: str):
+    """Per method, the room with every start's greedy episode (tracks of robots and box;
+    the starts that did not deliver in grey), like the paper's Figures 10-12."""
+    plt = _pyplot()
+    n = len(results)
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 5.0), dpi=110, squeeze=False)
+    for ax, res in zip(axes[0], results, strict=True):
+        _arena_room(ax, plt, scene)
+        for frames, ok in zip(res.paths, res.outcomes, strict=True):
+            if ok:
+                arena_path(ax, plt, scene, frames, alpha=0.7)
+            else:  # the track in grey, the start marked x
+                for i, (x, y, _) in enumerate(frames[0]["robots"]):
+                    xs = [f["robots"][i][0] for f in frames]
+                    ys = [f["robots"][i][1] for f in frames]
+                    ax.plot(xs, ys, color="0.6", lw=0.8, alpha=0.5, zorder=2)
+                    ax.scatter([x], [y], marker="x", color="0.4", s=20, zorder=4)
+        ax.set_title(f"{res.method}: {res.delivered}/{res.starts} delivered", fontsize=9)
+    fig.suptitle(title, fontsize=10)
+    return _save(plt, fig, out)
+
+
+def arena_episode(scene: dict, frames: Sequence[dict], out: Path, *, title: str):
+    """One arena episode (a delivered path, say) as its own PNG."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(3.8, 5.8), dpi=120)
+    _arena_room(ax, plt, scene)
+    arena_path(ax, plt, scene, frames)
+    ax.set_title(title, fontsize=9)
     return _save(plt, fig, out)

@@ -37,7 +37,8 @@ x runs right, y up, the origin is the room's bottom-left corner.  Rules, as impl
   ``max_steps`` (2,000, section 4.2).
 * **Starts**: ``starts = "random"`` (section 4.2: "the start points are randomly selected"):
   uniform free poses at least four moves from any collision (rims 210 mm from walls,
-  obstacles and the box, 410 mm from each other), headings uniform;
+  obstacles and the box, 410 mm from each other; 110 mm with more than four robots),
+  headings uniform;
   ``"tests"`` cycles through Table 2's three tests; ``"test1"`` etc. is one of them.
 
 Deterministic: the physics space is built afresh at every reset and stepped single-threaded,
@@ -58,6 +59,7 @@ from typing import Any
 
 import numpy as np
 import pymunk
+from pymunk._chipmunk import ffi, lib
 
 from world.base import DELIVERED, STEP_LIMIT, Observation, Start, StepResult, World
 from world.spaces import MultiDiscrete
@@ -223,6 +225,39 @@ def range_reading(mm: float) -> int:
     return 0 if mm < NEAR_MM else (1 if mm < FAR_MM else 2)
 
 
+class _Queries:
+    """The queries :meth:`Arena._sense` makes every step, through chipmunk's C functions with
+    result structs allocated once: pymunk's public ``segment_query_first``, ``point_query``
+    and ``Body.position`` build a result object (and look the shape up) on every call,
+    which costs as much as the query itself.  Same functions, same numbers (a test compares
+    them with the public API)."""
+
+    def __init__(self, space: pymunk.Space) -> None:
+        self._space = space._space
+        self._ray = ffi.new("cpSegmentQueryInfo *")
+        self._point = ffi.new("cpPointQueryInfo *")
+
+    def ray(self, start, end, shape_filter) -> float | None:
+        """``alpha`` (0..1 along the segment) of the first shape hit, or None."""
+        info = self._ray
+        if lib.cpSpaceSegmentQueryFirst(self._space, start, end, 0.0, shape_filter, info):
+            return info.alpha
+        return None
+
+    def gap(self, shape: pymunk.Shape, x: float, y: float) -> float:
+        """Signed distance from (x, y) to ``shape``'s surface (negative inside)."""
+        return lib.cpShapePointQuery(shape._shape, (x, y), self._point)
+
+    @staticmethod
+    def position(body: pymunk.Body) -> tuple[float, float]:
+        p = lib.cpBodyGetPosition(body._body)
+        return p.x, p.y
+
+    @staticmethod
+    def angle(body: pymunk.Body) -> float:
+        return lib.cpBodyGetAngle(body._body)
+
+
 class Arena(World):
     """The arena task as a simultaneous-move environment (see the module docstring)."""
 
@@ -366,6 +401,7 @@ class Arena(World):
         space.on_collision(_BOX, _WALL, begin=self._on_box_crash)
         space.on_collision(_BOX, _OBSTACLE, begin=self._on_box_crash)
         self._space, self._box, self._box_shape = space, box, box_shape
+        self._fast = _Queries(space)
         self._robots, self._controls, self._robot_of = robots, controls, shapes
         self._held = [False] * self.n_agents
         self._carrying = False
@@ -443,21 +479,24 @@ class Arena(World):
 
     def random_start(self, rng: np.random.Generator) -> Start:
         """Uniform poses whose rims lie :data:`START_CLEARANCE` from walls, obstacles and the
-        box and :data:`START_SEPARATION` from each other; headings uniform."""
+        box and :data:`START_SEPARATION` from each other (110 mm with more than four robots,
+        which do not fit otherwise); headings uniform."""
         lay, r, c = self.layout, ROBOT_RADIUS, START_CLEARANCE
+        apart = 2 * r + (START_SEPARATION if self.n_agents <= 4 else 110.0)
         sensed = pymunk.ShapeFilter(mask=_CAT_WALL | _CAT_OBSTACLE | _CAT_BOX)
-        poses: list[tuple[float, float, float]] = []
-        for _ in range(100_000):
-            x = float(rng.uniform(r + c, lay.width - r - c))
-            y = float(rng.uniform(r + c, lay.height - r - c))
-            heading = float(rng.uniform(0.0, 360.0))
-            if self._starts_space.point_query_nearest((x, y), r + c, sensed) is not None:
-                continue
-            if any(math.hypot(x - px, y - py) < 2 * r + START_SEPARATION for px, py, _ in poses):
-                continue
-            poses.append((x, y, heading))
-            if len(poses) == self.n_agents:
-                return tuple(poses)
+        for _ in range(1000):
+            poses: list[tuple[float, float, float]] = []
+            for _ in range(200 * self.n_agents):  # then start over: earlier poses may block
+                x = float(rng.uniform(r + c, lay.width - r - c))
+                y = float(rng.uniform(r + c, lay.height - r - c))
+                heading = float(rng.uniform(0.0, 360.0))
+                if self._starts_space.point_query_nearest((x, y), r + c, sensed) is not None:
+                    continue
+                if any(math.hypot(x - px, y - py) < apart for px, py, _ in poses):
+                    continue
+                poses.append((x, y, heading))
+                if len(poses) == self.n_agents:
+                    return tuple(poses)
         raise RuntimeError(f"arena {lay.name!r}: no room for {self.n_agents} robots")
 
     def observations(self) -> tuple[Observation, ...]:
@@ -539,46 +578,43 @@ class Arena(World):
     # -- sensing (eq. 25) ---------------------------------------------------------------------
     def _sense(self) -> None:
         """Every robot's 8 values; the joint and per-agent observations."""
-        space, rays, r, n = self._space, self._rays, ROBOT_RADIUS, self.n_agents
+        fast, rays, r, n = self._fast, self._rays, ROBOT_RADIUS, self.n_agents
+        cast, reach = fast.ray, r + FAR_MM
         noise, bnoise = self.sensor_noise, self.bearing_noise
-        z = self._rng.normal(size=(n, 7)) if noise or bnoise else None
-        bx, by = self._box.position
+        z = self._rng.normal(size=(n, 7)).tolist() if noise or bnoise else None
+        bx, by = fast.position(self._box)
         gx, gy = self.layout.goal_centre
+        held = self._held
         values: list[int] = []
         ranges: list[list[float]] = []
         for i in range(n):
             body = self._robots[i]
-            px, py = body.position
-            th = body.angle
+            px, py = fast.position(body)
+            th = fast.angle(body)
             flt = self._filters[i]
             seen = []
-            row = []
-            for k, a in enumerate(rays):
+            for a in rays:
                 c, s = math.cos(th + a), math.sin(th + a)
-                hit = space.segment_query_first(
-                    (px + r * c, py + r * s),
-                    (px + (r + FAR_MM) * c, py + (r + FAR_MM) * s),
-                    0.0,
-                    flt,
-                )
-                mm = hit.alpha * FAR_MM if hit is not None else math.inf
-                seen.append(mm)
-                if z is not None:
-                    mm += noise * z[i, k]
-                row.append(0 if mm < NEAR_MM else (1 if mm < FAR_MM else 2))
-            if self._held[i]:
+                alpha = cast((px + r * c, py + r * s), (px + reach * c, py + reach * s), flt)
+                seen.append(alpha * FAR_MM if alpha is not None else math.inf)
+            if z is None:
+                row = [0 if mm < NEAR_MM else (1 if mm < FAR_MM else 2) for mm in seen]
+            else:
+                zi = z[i]
+                row = [range_reading(mm + noise * zi[k]) for k, mm in enumerate(seen)]
+            if held[i]:
                 dist = self._goal_distance(bx, by)
                 tx, ty = gx, gy
             else:
-                dist = self._box_shape.point_query((px, py)).distance - r
+                dist = fast.gap(self._box_shape, px, py) - r
                 tx, ty = bx, by
             bearing = math.degrees(math.atan2(ty - py, tx - px) - th)
             if z is not None:
-                dist += noise * z[i, 5]
-                bearing += bnoise * z[i, 6]
-            row.append(distance_bin(dist))
+                dist += noise * z[i][5]
+                bearing += bnoise * z[i][6]
+            row.append(bisect.bisect_right(DISTANCE_EDGES, dist))
             row.append(bearing_bin(bearing))
-            row.append(1 if self._held[i] else 0)
+            row.append(1 if held[i] else 0)
             values += row
             ranges.append(seen)
         self._ranges = ranges

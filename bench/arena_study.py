@@ -1,0 +1,281 @@
+"""Study: does WoLF-PHC learn the Khepera arena (section 4.2), and what do the approximators
+add from starts the Q-tables never saw?  Over seeds, per configuration.
+
+Run from the project root, in the project's virtualenv::
+
+    python bench/arena_study.py                                   # 5 seeds, both configurations
+    python bench/arena_study.py --configs local --seeds 5 --episodes 3000
+    python bench/arena_study.py --quick                           # 2 seeds, a few episodes
+
+Per seed (one subprocess each, ``--jobs`` at a time), for each configuration:
+
+1. Train ``arena-paper`` (Table 4; random starts) in-process, the loop of ``wolfpack train
+   --local``; every ``--check-every`` episodes the greedy joint policy (eq. 26, Q-tables alone)
+   runs Table 2's three tests.  Recorded: outcomes of training episodes, and the first check
+   at which all three tests deliver ("training episodes until the three tests deliver").
+2. At the end, ``wolfpack eval``'s own evaluation (:func:`deploy.evaluation.evaluate`) from
+   the three tests and the 20 fixed random starts (Figures 10-12), with the Q-tables alone,
+   the kernel and the MLP (the approximator's default modes, fitted in-process on the final
+   snapshots; they answer the states a robot's table never visited).
+
+Configurations: ``paper`` is the spec as it is (every robot observes the joint 16 values of
+eq. 25); ``local`` gives each robot its own 8 values and its teammate's grasp flag.
+
+Writes ``bench/out/arena_study.json``, prints the tables, and draws
+``docs/arena_learning.png`` (share of the three tests delivered per check) and, when any
+greedy episode delivered, ``docs/arena_delivered.png`` (the first one found).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+from _machine import machine_info, machine_line
+
+ROOT = Path(__file__).resolve().parent.parent
+SPEC = ROOT / "deploy" / "specs" / "arena-paper.toml"
+OUT = ROOT / "bench" / "out" / "arena_study.json"
+DOCS = ROOT / "docs"
+CONFIGS = {
+    "paper": {},
+    "local": {"observation": "local"},
+}
+METHODS = ("qtable", "kernel", "mlp")
+
+
+# -- one seed (in a child process) -------------------------------------------------------------
+def run_seed(config: str, seed: int, episodes: int, check_every: int) -> dict:
+    from agents.evaluate import greedy_rollout
+    from approximator.data import from_snapshots
+    from approximator.models import build_model
+    from deploy.evaluation import ModelFallback, evaluate
+    from deploy.local import make_robots, run_episodes
+    from deploy.spec import load_spec
+
+    spec = load_spec(SPEC)
+    spec = replace(
+        spec,
+        world=replace(spec.world, **CONFIGS[config]),
+        evaluation=replace(spec.evaluation, every=0),
+    ).with_overrides(seed=seed, episodes=episodes, name=f"study-{config}-{seed}")
+    env = spec.world.build(spec.world_seed())
+    check_env = spec.world.build(spec.world_seed())
+    tests = check_env.evaluation_starts()["tests"]
+    robots = make_robots(spec, env.n_actions, env.observation_space)
+    outcomes: list[str] = []
+    checks: list[dict] = []
+    t0 = time.perf_counter()
+    steps = [0]
+
+    def on_episode(summary) -> None:
+        outcomes.append(summary.outcome)
+        steps[0] += summary.steps
+        done = summary.episode + 1
+        if done % check_every == 0:
+            rolls = [greedy_rollout(check_env, robots, s) for s in tests]
+            checks.append(
+                {
+                    "episode": done,
+                    "delivered": [r.delivered for r in rolls],
+                    "steps": [r.steps for r in rolls],
+                    "outcomes": [r.outcome for r in rolls],
+                }
+            )
+
+    run_episodes(env, robots, episodes, on_episode)
+    train_seconds = time.perf_counter() - t0
+    first_all = next((c["episode"] for c in checks if all(c["delivered"])), None)
+    snaps = {r.agent_id: r.snapshot() for r in robots}
+
+    evaluation: dict = {}
+    delivered_frames = None
+    data = from_snapshots(snaps, env.observation_space)
+    models = {}
+    for method in METHODS[1:]:
+        model = build_model(method)
+        model.fit(data, env.observation_space)
+        models[method] = model
+    for set_name in ("tests", "random"):
+        starts = list(check_env.evaluation_starts()[set_name])
+        for method in METHODS:
+            factory = None
+            if method != "qtable":
+                cache: dict = {}
+
+                def factory(agent_id, col, model=models[method], cache=cache):
+                    return ModelFallback(model, col, cache)
+
+            res = evaluate(check_env, snaps, method, starts, fallback_factory=factory)
+            d = res.to_dict()
+            d.pop("fallback_failures", None)
+            d["delivered_each"] = list(res.outcomes)
+            evaluation[f"{set_name}/{method}"] = d
+            if delivered_frames is None:
+                for frames, ok in zip(res.paths, res.outcomes, strict=True):
+                    if ok:
+                        delivered_frames = {"set": set_name, "method": method, "frames": frames}
+                        break
+    return {
+        "config": config,
+        "seed": seed,
+        "episodes": episodes,
+        "training_steps": steps[0],
+        "train_seconds": round(train_seconds, 1),
+        "outcomes": {o: outcomes.count(o) for o in sorted(set(outcomes))},
+        "outcomes_last_500": {o: outcomes[-500:].count(o) for o in sorted(set(outcomes))},
+        "states": [r.learner.n_states for r in robots],
+        "checks": checks,
+        "episodes_until_tests_deliver": first_all,
+        "evaluation": evaluation,
+        "delivered_frames": delivered_frames,
+        "scene": env.scene(),
+    }
+
+
+# -- the parent ----------------------------------------------------------------------------------
+def child(job: dict) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(job)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"child {job} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def summarise(results: list[dict], configs: list[str]) -> str:
+    lines = []
+    lines.append(
+        "| configuration | seeds | training episodes until the three tests deliver (Q-table) "
+        "| training episodes: collision / step limit / delivered (last 500) | states per robot |"
+    )
+    lines.append("|---|---:|---|---|---:|")
+    for c in configs:
+        rs = [r for r in results if r["config"] == c]
+        firsts = [r["episodes_until_tests_deliver"] for r in rs]
+        got = sorted(f for f in firsts if f is not None)
+        first = (
+            f"{statistics.median(got):g} ({len(got)}/{len(rs)} seeds)" if got else
+            f"never within {rs[0]['episodes']} ({len(rs)}/{len(rs)} seeds)"
+        )  # fmt: skip
+        last = [r["outcomes_last_500"] for r in rs]
+        tot = {k: sum(x.get(k, 0) for x in last) for k in ("collision", "step-limit", "delivered")}
+        n = sum(tot.values()) or 1
+        states = statistics.median(max(r["states"]) for r in rs)
+        share = {k: 100 * v / n for k, v in tot.items()}
+        lines.append(
+            f"| {c} | {len(rs)} | {first} | {share['collision']:.0f} % / "
+            f"{share['step-limit']:.0f} % / {share['delivered']:.1f} % | {states:,.0f} |"
+        )
+    lines.append("")
+    lines.append(
+        "| configuration | starts | method | delivered (all seeds) | per seed | mean steps of "
+        "deliveries | steps answered by the approximator |"
+    )
+    lines.append("|---|---|---|---:|---|---:|---:|")
+    for c in configs:
+        rs = [r for r in results if r["config"] == c]
+        for set_name in ("tests", "random"):
+            for m in METHODS:
+                ev = [r["evaluation"][f"{set_name}/{m}"] for r in rs]
+                delivered = sum(e["delivered"] for e in ev)
+                total = sum(e["starts"] for e in ev)
+                per = ", ".join(str(e["delivered"]) for e in ev)
+                means = [e["mean_steps"] for e in ev if e["mean_steps"] is not None]
+                share = statistics.mean(e["approximator_share"] for e in ev)
+                mean = f"{statistics.mean(means):.0f}" if means else "-"
+                lines.append(
+                    f"| {c} | {set_name} | {m} | {delivered}/{total} "
+                    f"({100 * delivered / total:.0f} %) | {per} | {mean} | {100 * share:.0f} % |"
+                )
+    return "\n".join(lines)
+
+
+def plot(results: list[dict], configs: list[str]) -> list[Path]:
+    try:
+        from viewer.plots import _pyplot, _save, arena_episode
+    except ImportError:
+        return []
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.2), dpi=110)
+    for c in configs:
+        rs = [r for r in results if r["config"] == c]
+        if not rs or not rs[0]["checks"]:
+            continue
+        xs = [ch["episode"] for ch in rs[0]["checks"]]
+        ys = [
+            statistics.mean(sum(r["checks"][k]["delivered"]) / 3 for r in rs)
+            for k in range(len(xs))
+        ]
+        ax.plot(xs, ys, lw=1.8, marker=".", label=f"{c} ({len(rs)} seeds)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("share of Table 2's three tests delivered (greedy Q-tables)")
+    ax.set_title("Khepera arena: WoLF-PHC (Table 4), random training starts")
+    ax.legend(fontsize=8)
+    out = [_save(plt, fig, DOCS / "arena_learning.png")]
+    for r in results:
+        d = r.get("delivered_frames")
+        if d:
+            title = (f"{r['config']}, seed {r['seed']}: delivered from a {d['set']} start "
+                     f"({d['method']}), {len(d['frames']) - 1} steps")  # fmt: skip
+            out.append(arena_episode(r["scene"], d["frames"], DOCS / "arena_delivered.png",
+                                     title=title))  # fmt: skip
+            break
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--configs", default=",".join(CONFIGS), help=f"of {list(CONFIGS)}")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--episodes", type=int, default=2000)
+    p.add_argument("--check-every", type=int, default=100)
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.child:
+        job = json.loads(args.child)
+        print(json.dumps(run_seed(**job)))
+        return
+    if args.quick:
+        args.seeds, args.episodes, args.check_every = 2, 20, 10
+    configs = args.configs.split(",")
+    jobs = [
+        {"config": c, "seed": s, "episodes": args.episodes, "check_every": args.check_every}
+        for c in configs
+        for s in range(args.seeds)
+    ]
+    machine = machine_info()
+    t0 = time.perf_counter()
+    results = []
+    with ThreadPoolExecutor(args.jobs) as pool:
+        for r in pool.map(child, jobs):
+            results.append(r)
+            print(f"  {r['config']} seed {r['seed']}: until tests deliver "
+                  f"{r['episodes_until_tests_deliver']}, outcomes {r['outcomes']}, "
+                  f"{r['train_seconds']} s ({time.perf_counter() - t0:.0f} s)",
+                  flush=True)  # fmt: skip
+    table = summarise(results, configs)
+    print(f"\nmachine: {machine_line(machine)}; {time.perf_counter() - t0:.0f} s, {args.jobs} jobs")
+    print(table)
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    slim = [{k: v for k, v in r.items() if k not in ("delivered_frames", "scene")} for r in results]
+    OUT.write_text(json.dumps({"machine": machine, "args": vars(args), "results": slim,
+                               "table": table}, indent=1))  # fmt: skip
+    for path in plot(results, configs):
+        print(f"drawn: {path}")
+
+
+if __name__ == "__main__":
+    main()
