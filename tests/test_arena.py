@@ -474,4 +474,4 @@ def test_wolfpack_eval_runs_table_2s_tests_with_every_method(tmp_path):
     assert (tmp_path / "ev" / "eval-tests.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "kernel" in r.stdout and "/3" in r.stdout
     r = run_wolfpack("eval", "--starts", "bottom-row", *common, cwd=tmp_path)
-    assert r.returncode == 2 and "not known for the arena" in r.stderr
+    assert r.returncode == 2 and "has no start set" in r.stderr
