@@ -10,10 +10,13 @@ dropped, logged and counted.  Every ``snapshots.every`` episodes, and at the end
 learner's snapshot is saved (through the injected ``save_snapshot``) and published on
 ``agent/<id>/snapshot``, which is also a queryable answering with the latest one.
 
-Those numbered snapshots are the agent's checkpoints.  The world may roll the run back to one
-(a query on ``agent/<id>/control`` with a ``rollback``): the agent takes the learner of that
-episode boundary from the injected ``restore``, expects the checkpoint's tick next and
-replies ``rolled-back``.
+Those numbered snapshots are the agent's checkpoints.  They are written on a thread of their
+own (a write with fsync takes milliseconds; the tick goes on meanwhile), and every ``act``
+reports in ``saved`` the newest one on disk, so that the world records a checkpoint only
+once every agent holds it.  The world may roll the run back to one (a query on
+``agent/<id>/control`` with a ``rollback``): the agent takes the learner of that episode
+boundary from the injected ``restore``, expects the checkpoint's tick next and replies
+``rolled-back``.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from collections.abc import Callable
 import zenoh
 
 from agents.robot import Robot
+from bus.background import Background
 from bus.drops import DropCounter
 from bus.keys import Keys
 from bus.messages import Act, EpisodeEnd, MessageError, Obs, Rollback, RolledBack, SnapshotMsg
@@ -83,6 +87,8 @@ class AgentProcess:
         self._finished = threading.Event()
         self._world_gone_at: float | None = None
         self._fatal: BaseException | None = None
+        self._saved = 0  # the newest checkpoint on disk (episodes done); 0: the fresh start
+        self._writer = Background(f"agent {self.agent_id} snapshots", self._write_failed)
 
     # -- callbacks (zenoh threads) -----------------------------------------------------------
     def _on_obs(self, sample: zenoh.Sample) -> None:
@@ -126,7 +132,7 @@ class AgentProcess:
             action = self.robot.decide(state, msg.reward, msg.terminated, msg.truncated)
             if msg.done:
                 self._episode_finished(msg.episode)
-            reply = Act(msg.tick, action).encode()
+            reply = Act(msg.tick, action, self._saved).encode()
             self._last_tick, self._last_reply, self._last_obs = msg.tick, reply, payload
             self._expected_tick = msg.tick + 1
             self._act_pub.put(reply)
@@ -142,12 +148,31 @@ class AgentProcess:
             self._final_acked = True
 
     def _snapshot(self, numbered_episode: int | None) -> None:
+        """Take the learner's snapshot now (caller holds the lock); write and publish it on
+        the writer thread."""
         data = self.robot.snapshot()
-        self.save_snapshot(self.agent_id, data, numbered_episode)
-        self.snapshots += 1
-        msg = SnapshotMsg(self.agent_id, self.robot.learner.episodes, self.snapshots, data).encode()
+        episodes = self.robot.learner.episodes
+        self._writer.submit(self._write_snapshot, data, numbered_episode, episodes, self.rollbacks)
+
+    def _write_snapshot(self, data: bytes, numbered: int | None, episodes: int, gen: int) -> None:
+        """(writer thread) Save, then announce: ``saved`` in the next act, the snapshot on
+        ``agent/<id>/snapshot``.  A write that a rollback overtook is not announced."""
+        self.save_snapshot(self.agent_id, data, numbered)
+        with self._lock:
+            if gen != self.rollbacks:
+                return
+            self.snapshots += 1
+            version = self.snapshots
+            if numbered is not None:
+                self._saved = numbered
+        msg = SnapshotMsg(self.agent_id, episodes, version, data).encode()
         self._latest_snapshot = msg
         self._snapshot_pub.put(msg)
+
+    def _write_failed(self, exc: BaseException) -> None:
+        log.error("agent %d could not save its snapshot: %s", self.agent_id, exc)
+        self._fatal = exc
+        self._finished.set()
 
     def _on_snapshot_query(self, query: zenoh.Query) -> None:
         latest = self._latest_snapshot
@@ -179,6 +204,7 @@ class AgentProcess:
         learner = self.restore(msg.episode)
         if learner.episodes != msg.episode:
             raise ValueError(f"its checkpoint holds {learner.episodes} episodes, not {msg.episode}")
+        self._writer.flush()  # what was queued before the rollback is on disk
         with self._lock:
             self.robot.reset_to(learner)
             self._episode = msg.episode
@@ -186,6 +212,7 @@ class AgentProcess:
             self._last_tick, self._last_reply, self._last_obs = -1, None, None
             self._final_acked = False
             self.snapshots = msg.episode // self._every
+            self._saved = msg.episode  # it holds the checkpoint it just loaded
             self._latest_snapshot = None
             if self.snapshots:
                 self._latest_snapshot = SnapshotMsg(
@@ -234,6 +261,7 @@ class AgentProcess:
                     raise WorldLost(f"the world left {k.root} and has not come back")
             if self._fatal is not None:
                 raise self._fatal
+            self._writer.close()  # the final snapshot is on disk before the agent leaves
         finally:
             token.undeclare()
         return self.stats()

@@ -36,6 +36,7 @@ import argparse
 import contextlib
 import json
 import os
+import random
 import re
 import shutil
 import signal
@@ -52,18 +53,23 @@ from _machine import machine_info, machine_line
 
 from bus.messages import Act, Obs, WorldState
 
+from _lockstep_probe import VARIANTS, variant_argv, variant_settings
+
 ROOT = Path(__file__).resolve().parent.parent
 PROBE = Path(__file__).resolve().with_name("_lockstep_probe.py")
 DEFAULT_SPEC = ROOT / "deploy" / "specs" / "grid-paper.toml"
 DEFAULT_OUT = ROOT / "bench" / "out" / "lockstep_bus.json"
 
-PROBE_AGENTS = (2, 4, 8)
-REAL_AGENTS = (2, 4)
+AGENTS = (2, 4)
+SAME_VARIANT = "same-as-up"  # the probe with the structure of `wolfpack up`
+CLIENT_VARIANT = "client"  # ... and of `wolfpack up --mode client`
+FAST_VARIANT = "direct-noexpress-nostate"  # the fastest found (bench/lockstep_variants.py)
 # Episodes of the real runs: 2 agents learn to ~15-step episodes (~240 ticks/episode over
 # the first 100); 4 agents keep hitting the 500-step limit.  About 10-15 s of ticks each.
 DEFAULT_EPISODES = {2: 100, 4: 30}
 QUICK_EPISODES = {2: 20, 4: 4}
-RATIO_TARGET = 0.7
+RATIO_TARGETS = {2: 0.8, 4: 0.7}  # real ticks/s against the fastest probe's
+P99_TARGET = 2.0  # real p99 against the fastest probe's, 2 agents
 AGENT_RSS_TARGET_BYTES = 150 * 10**6
 
 
@@ -165,42 +171,51 @@ def wait_or_fail(sp: Spawner, name: str, proc: subprocess.Popen, timeout: float)
 
 
 # -- one probe run -----------------------------------------------------------------------------
-def run_probe(n: int, seconds: float, warmup: int, work: Path) -> dict:
+def run_probe(variant: str, n: int, seconds: float, warmup: int, work: Path) -> dict:
+    """One run of the bare probe with the settings of ``variant`` (``_lockstep_probe.VARIANTS``)."""
+    v = variant_settings(variant)
     sizes = payload_sizes(n)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    log_dir = Path(tempfile.mkdtemp(prefix=f"probe{n}-", dir=work))
+    log_dir = Path(tempfile.mkdtemp(prefix=f"probe-{variant}-{n}-", dir=work))
     sp = Spawner(log_dir)
     py = [sys.executable, str(PROBE)]
+    common = ["--endpoint", endpoint, "--prefix", f"probe{port}", *variant_argv(v)]
+    world_argv = [
+        *py, "world", *common, "--agents", str(n), "--obs-bytes", str(sizes["obs"]),
+        "--state-bytes", str(sizes["state"]), "--state", str(int(v["state"])),
+        "--seconds", str(seconds), "--warmup", str(warmup),
+    ]  # fmt: skip
+    agent_argv = [*py, "agent", *common, "--act-bytes", str(sizes["act"]),
+                  "--max-seconds", str(seconds + 120)]  # fmt: skip
     t0 = time.perf_counter()
+    router_rec = None
     try:
-        router = sp.start("router", [*py, "router", "--listen", endpoint])
-        wait_for_port(port, router)
-        common = ["--connect", endpoint, "--prefix", f"probe{n}"]
-        limit = str(seconds + 120)
-        agent_args = [*common, "--act-bytes", str(sizes["act"]), "--max-seconds", limit]
-        agents = [
-            sp.start(f"agent-{i}", [*py, "agent", "--id", str(i), *agent_args]) for i in range(n)
-        ]
-        world_args = [
-            *common, "--agents", str(n), "--obs-bytes", str(sizes["obs"]),
-            "--state-bytes", str(sizes["state"]), "--seconds", str(seconds),
-            "--warmup", str(warmup),
-        ]  # fmt: skip
-        world = sp.start("world", [*py, "world", *world_args])
+        router = None
+        if v["topology"] in ("router", "client"):
+            router = sp.start("router", [*py, "router", "--listen", endpoint])
+            wait_for_port(port, router)
+            world = sp.start("world", world_argv)
+        else:  # direct topologies: the world listens, the agents dial it
+            world = sp.start("world", world_argv)
+            wait_for_port(port, world)
+        agents = [sp.start(f"agent-{i}", [*agent_argv, "--id", str(i)]) for i in range(n)]
         wait_or_fail(sp, "world", world, seconds + 120)
         for i, proc in enumerate(agents):
             wait_or_fail(sp, f"agent-{i}", proc, 15)
-        stop_process(router)
+        if router is not None:
+            stop_process(router)
+            router_rec = sp.record("router")
         wall = time.perf_counter() - t0
         w = sp.record("world")
         agent_recs = [sp.record(f"agent-{i}") for i in range(n)]
-        router_rec = sp.record("router")
     finally:
         sp.stop_all()
     lat = w["tick_latency_us"]
     return {
         "kind": "probe",
+        "variant": variant,
+        "settings": v,
         "agents": n,
         "payload_bytes": sizes,
         "ticks": w["ticks"],
@@ -211,12 +226,14 @@ def run_probe(n: int, seconds: float, warmup: int, work: Path) -> dict:
         "p99_us": lat["p99"],
         "max_us": lat["max"],
         "mean_us": lat["mean"],
+        "stalls": len(w["stalls"]),
+        "seconds_in_stalls": w["seconds_in_stalls"],
         "resends": w["resends"],
         "drops": w["stale_acts"],
         "rss_kib": {
             "world": w["peak_rss_kib"],
             "agents": [a["peak_rss_kib"] for a in agent_recs],
-            "router": router_rec["peak_rss_kib"],
+            "router": router_rec["peak_rss_kib"] if router_rec else None,
         },
         "world": w,
     }
@@ -244,7 +261,9 @@ def wolfpack_argv() -> list[str]:
     return [found] if found else [sys.executable, "-m", "deploy.cli"]
 
 
-def run_real(n: int, episodes: int, spec: Path, work: Path, tag: str, timeout: float) -> dict:
+def run_real(
+    n: int, episodes: int, spec: Path, work: Path, tag: str, timeout: float, mode: str = "peer"
+) -> dict:
     spec_path = spec_with_agents(spec, n, work)
     runs_dir = work / "runs"
     run = f"bench-lockstep-{tag}-{os.getpid()}"
@@ -254,7 +273,7 @@ def run_real(n: int, episodes: int, spec: Path, work: Path, tag: str, timeout: f
     argv = [
         *wolfpack_argv(), "up", "--spec", str(spec_path), "--episodes", str(episodes),
         "--seed", "0", "--run", run, "--runs-dir", str(runs_dir),
-        "--listen", f"tcp/127.0.0.1:{port}", "--no-progress",
+        "--listen", f"tcp/127.0.0.1:{port}", "--no-progress", "--mode", mode,
     ]  # fmt: skip
     t0 = time.perf_counter()
     try:
@@ -283,6 +302,7 @@ def run_real(n: int, episodes: int, spec: Path, work: Path, tag: str, timeout: f
     lat = w["tick_latency_us"]
     return {
         "kind": "real",
+        "mode": mode,
         "agents": n,
         "episodes": w["episodes"],
         "ticks": w["ticks"],
@@ -314,6 +334,24 @@ def mib(kib: int | None) -> str:
     return "-" if kib is None else f"{kib / 1024:.1f}"
 
 
+def round_ratios(results: dict) -> dict:
+    """The per-round ratios the targets are judged on (None where a run is missing)."""
+
+    def ratio(a: str, b: str, field: str = "ticks_per_second") -> float | None:
+        if a in results and b in results and results[b][field]:
+            return round(results[a][field] / results[b][field], 3)
+        return None
+
+    out = {}
+    for n in AGENTS:
+        out[f"real/fast-{n}"] = ratio(f"real-{n}", f"probe-fast-{n}")
+        out[f"real/same-{n}"] = ratio(f"real-{n}", f"probe-same-{n}")
+        out[f"p99 real/fast-{n}"] = ratio(f"real-{n}", f"probe-fast-{n}", "p99_us")
+        out[f"client/probe-client-{n}"] = ratio(f"real-client-{n}", f"probe-client-{n}")
+        out[f"client/fast-{n}"] = ratio(f"real-client-{n}", f"probe-fast-{n}")
+    return {k: v for k, v in out.items() if v is not None}
+
+
 def summarise(rounds: list[dict]) -> dict:
     """Medians per configuration over rounds, and the median of per-round ratios."""
     configs: dict[str, list[dict]] = {}
@@ -325,11 +363,13 @@ def summarise(rounds: list[dict]) -> dict:
         agent_rss = [a for r in runs for a in r["rss_kib"]["agents"] if a is not None]
         summary[key] = {
             "kind": runs[0]["kind"],
+            "label": runs[0].get("variant") or runs[0].get("mode"),
             "agents": runs[0]["agents"],
             "runs": len(runs),
             "ticks_per_second": median(r["ticks_per_second"] for r in runs),
             "p50_us": median(r["p50_us"] for r in runs),
             "p99_us": median(r["p99_us"] for r in runs),
+            "max_us": median(r["max_us"] for r in runs),
             "resends": sum(r["resends"] for r in runs),
             "drops": sum(r["drops"] for r in runs),
             "peak_rss_kib": {
@@ -339,94 +379,129 @@ def summarise(rounds: list[dict]) -> dict:
             },
         }
     ratios = {}
-    for n in REAL_AGENTS:
-        per_round = [rnd["ratios"].get(n) for rnd in rounds]
-        per_round = [r for r in per_round if r is not None]
-        if per_round:
-            ratios[n] = {"median": round(median(per_round), 3), "rounds": per_round}
+    for key in sorted({k for rnd in rounds for k in rnd["ratios"]}):
+        per_round = [rnd["ratios"][key] for rnd in rounds if key in rnd["ratios"]]
+        ratios[key] = {"median": round(median(per_round), 3), "rounds": per_round}
     return {"configs": summary, "ratios": ratios}
+
+
+ROW_ORDER = ("probe-fast", "probe-same", "real", "probe-client", "real-client")
+ROW_NAMES = {
+    "probe-fast": "fastest bare probe",
+    "probe-same": "bare probe, topology of `up`",
+    "real": "**`wolfpack up`**",
+    "probe-client": "bare probe, clients of the router",
+    "real-client": "`wolfpack up --mode client`",
+}
 
 
 def format_table(summary: dict) -> str:
     head = (
-        "| run | agents | ticks/s | period us | p50 us | p99 us | real/probe | resends | drops "
-        "| RSS world MiB | RSS agent MiB | RSS router MiB |"
+        "| run | agents | ticks/s | p50 us | p99 us | max us | vs fastest probe "
+        "| vs probe of its topology | resends | drops | peak RSS world / agent / router MiB |"
     )
-    lines = [head, "|" + "---|" * 12]
-    configs = summary["configs"]
-    order = sorted(configs, key=lambda k: (configs[k]["agents"], configs[k]["kind"] != "probe"))
-    for key in order:
-        c = configs[key]
-        tps = c["ticks_per_second"]
-        ratio = "-"
-        if c["kind"] == "real" and c["agents"] in summary["ratios"]:
-            ratio = f"{summary['ratios'][c['agents']]['median']:.2f}"
-        rss = c["peak_rss_kib"]
-        lines.append(
-            f"| {c['kind']} | {c['agents']} | {tps:,.0f} | {1e6 / tps:,.0f} | {c['p50_us']:,.0f} "
-            f"| {c['p99_us']:,.0f} | {ratio} | {c['resends']} | {c['drops']} "
-            f"| {mib(rss['world'])} | {mib(rss['agent'])} | {mib(rss['router'])} |"
-        )
+    lines = [head, "|---|---:|---:|---:|---:|---:|---|---|---:|---:|---|"]
+    configs, ratios = summary["configs"], summary["ratios"]
+
+    def rr(key: str) -> str:
+        r = ratios.get(key)
+        if r is None:
+            return "-"
+        return f"{r['median']:.2f} ({', '.join(f'{x:.2f}' for x in r['rounds'])})"
+
+    for n in AGENTS:
+        for row in ROW_ORDER:
+            c = configs.get(f"{row}-{n}")
+            if c is None:
+                continue
+            vs_fast = vs_own = "-"
+            if row == "real":
+                vs_fast, vs_own = rr(f"real/fast-{n}"), rr(f"real/same-{n}")
+            elif row == "real-client":
+                vs_fast, vs_own = rr(f"client/fast-{n}"), rr(f"client/probe-client-{n}")
+            name = ROW_NAMES[row] + (f" (`{c['label']}`)" if c["kind"] == "probe" else "")
+            rss = c["peak_rss_kib"]
+            lines.append(
+                f"| {name} | {n} | {c['ticks_per_second']:,.0f} | {c['p50_us']:,.0f} "
+                f"| {c['p99_us']:,.0f} | {c['max_us']:,.0f} | {vs_fast} | {vs_own} "
+                f"| {c['resends']} | {c['drops']} "
+                f"| {mib(rss['world'])} / {mib(rss['agent'])} / {mib(rss['router'])} |"
+            )
     return "\n".join(lines)
 
 
 def check_targets(summary: dict) -> dict:
-    r2 = summary["ratios"].get(2)
+    ratios = summary["ratios"]
+
+    def med(key: str) -> float | None:
+        r = ratios.get(key)
+        return r["median"] if r else None
+
+    targets = {}
+    for n, want in RATIO_TARGETS.items():
+        v = med(f"real/fast-{n}")
+        targets[f"ticks_{n}_agents"] = {
+            "target": f"real >= {want} x fastest probe's ticks/s",
+            "value": v,
+            "met": v is not None and v >= want,
+        }
+    v = med("p99 real/fast-2")
+    targets["p99_2_agents"] = {
+        "target": f"real p99 <= {P99_TARGET} x fastest probe's p99",
+        "value": v,
+        "met": v is not None and v <= P99_TARGET,
+    }
     agent_rss = [
         c["peak_rss_kib"]["agent"]
         for c in summary["configs"].values()
         if c["kind"] == "real" and c["peak_rss_kib"]["agent"] is not None
     ]
     worst = max(agent_rss) if agent_rss else None
-    return {
-        "ratio_2_agents": {
-            "target": f">= {RATIO_TARGET}",
-            "value": r2["median"] if r2 else None,
-            "met": bool(r2 and r2["median"] >= RATIO_TARGET),
-        },
-        "agent_peak_rss": {
-            "target": f"< {AGENT_RSS_TARGET_BYTES / 1e6:.0f} MB",
-            "value_mb": round(worst * 1024 / 1e6, 1) if worst else None,
-            "met": bool(worst and worst * 1024 < AGENT_RSS_TARGET_BYTES),
-        },
+    targets["agent_peak_rss"] = {
+        "target": f"every agent < {AGENT_RSS_TARGET_BYTES / 1e6:.0f} MB peak RSS",
+        "value": round(worst * 1024 / 1e6, 1) if worst else None,
+        "met": bool(worst and worst * 1024 < AGENT_RSS_TARGET_BYTES),
     }
+    return targets
 
 
 # -- main --------------------------------------------------------------------------------------
-def round_plan(rnd: int, probe_agents: tuple[int, ...]) -> list[tuple[str, int]]:
-    """Interleaved runs of one round; each probe/real pair swaps order every other round."""
-    plan: list[tuple[str, int]] = []
-    for n in sorted(set(probe_agents) | set(REAL_AGENTS)):
-        pair = [("probe", n)] if n in probe_agents else []
-        if n in REAL_AGENTS:
-            pair.append(("real", n))
-        plan.extend(reversed(pair) if rnd % 2 else pair)
+def round_plan(rnd: int, rng: random.Random, client: bool) -> list[tuple[str, int]]:
+    """The runs of one round, in a shuffled order (a paired sample of the machine's state)."""
+    plan = []
+    for n in AGENTS:
+        rows = ["probe-fast", "probe-same", "real"]
+        if client and n == 2:
+            rows += ["probe-client", "real-client"]
+        rng.shuffle(rows)
+        plan += [(row, n) for row in rows]
     return plan
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        description="Lockstep ticks/s of `wolfpack up` against a bare zenoh-python probe "
-        "(same topology, same callback style), measured interleaved in one run.",
+        description="Lockstep ticks/s of `wolfpack up` against bare zenoh-python probes "
+        "(the fastest one found, and one of the same topology), measured interleaved.",
         epilog="Run from the project root inside its virtualenv. Writes the JSON to --out.",
     )
-    p.add_argument("--repeats", type=int, default=None, help="rounds (default 3; 1 with --quick)")
+    p.add_argument("--repeats", type=int, default=None, help="rounds (default 5; 1 with --quick)")
     p.add_argument("--quick", action="store_true", help="1 round of short runs (smoke test)")
     p.add_argument(
         "--probe-seconds", type=float, default=None, help="timed phase of each probe (default 5)"
     )
-    p.add_argument("--probe-warmup", type=int, default=200, help="untimed probe ticks first")
+    p.add_argument("--probe-warmup", type=int, default=300, help="untimed probe ticks first")
     p.add_argument(
-        "--probe-agents",
-        type=int,
-        nargs="+",
-        default=list(PROBE_AGENTS),
-        help="agent counts of the probe (default 2 4 8)",
+        "--fast-variant",
+        default=FAST_VARIANT,
+        choices=sorted(VARIANTS),
+        help=f"the fastest bare probe (default {FAST_VARIANT}; bench/lockstep_variants.py)",
     )
+    p.add_argument("--no-client", action="store_true", help="skip the client-mode rows")
     p.add_argument("--episodes-2", type=int, default=None, help="episodes of the 2-agent run")
     p.add_argument("--episodes-4", type=int, default=None, help="episodes of the 4-agent run")
     p.add_argument("--spec", type=Path, default=DEFAULT_SPEC, help="spec of the real runs")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds allowed per real run")
+    p.add_argument("--seed", type=int, default=0, help="seed of the per-round shuffles")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output path")
     p.add_argument("--keep", action="store_true", help="keep the run directories and logs")
     return p
@@ -436,53 +511,54 @@ def _terminated(signum, frame) -> None:
     raise SystemExit(128 + signum)  # unwind through the finally blocks that stop children
 
 
+def run_one(row: str, n: int, args, probe_s: float, eps: dict, work: Path, tag: str) -> dict:
+    if row == "probe-fast":
+        return run_probe(args.fast_variant, n, probe_s, args.probe_warmup, work)
+    if row == "probe-same":
+        return run_probe(SAME_VARIANT, n, probe_s, args.probe_warmup, work)
+    if row == "probe-client":
+        return run_probe(CLIENT_VARIANT, n, probe_s, args.probe_warmup, work)
+    mode = "client" if row == "real-client" else "peer"
+    return run_real(n, eps[n], args.spec, work, tag, args.timeout, mode)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     signal.signal(signal.SIGTERM, _terminated)
-    repeats = args.repeats or (1 if args.quick else 3)
+    repeats = args.repeats or (1 if args.quick else 5)
     probe_s = args.probe_seconds or (1.5 if args.quick else 5.0)
     eps = dict(QUICK_EPISODES if args.quick else DEFAULT_EPISODES)
     eps[2] = args.episodes_2 or eps[2]
     eps[4] = args.episodes_4 or eps[4]
-    probe_agents = tuple(args.probe_agents)
-
     machine = machine_info()
+    print(f"machine: {machine_line(machine)}", flush=True)
     print(
-        f"machine: {machine_line(machine)}",
+        f"rounds {repeats}; probes {probe_s:g} s after {args.probe_warmup} warm-up ticks "
+        f"(fastest: {args.fast_variant}); real runs {eps[2]} episodes (2 agents), "
+        f"{eps[4]} episodes (4 agents)",
         flush=True,
     )
-    print(
-        f"rounds {repeats}; probe {probe_s:g} s per run after {args.probe_warmup} warm-up ticks; "
-        f"real runs {eps[2]} episodes (2 agents), {eps[4]} episodes (4 agents)",
-        flush=True,
-    )
+    rng = random.Random(args.seed)
     work = Path(tempfile.mkdtemp(prefix="lockstep-bus-"))
     rounds: list[dict] = []
+    loads = [machine["loadavg"]]
     t_start = time.perf_counter()
     try:
         for rnd in range(repeats):
             results: dict[str, dict] = {}
-            for kind, n in round_plan(rnd, probe_agents):
-                if kind == "probe":
-                    res = run_probe(n, probe_s, args.probe_warmup, work)
-                else:
-                    res = run_real(n, eps[n], args.spec, work, f"r{rnd}n{n}", args.timeout)
-                results[f"{kind}-{n}"] = res
+            for row, n in round_plan(rnd, rng, not args.no_client):
+                res = run_one(row, n, args, probe_s, eps, work, f"r{rnd}{row}{n}")
+                results[f"{row}-{n}"] = res
                 print(
-                    f"  round {rnd + 1}/{repeats} {kind:5s} n={n}: "
+                    f"  round {rnd + 1}/{repeats} {row:12s} n={n}: "
                     f"{res['ticks_per_second']:8,.0f} ticks/s, p50 {res['p50_us']:6,.0f} us, "
-                    f"p99 {res['p99_us']:7,.0f} us, {res['ticks']} ticks, "
-                    f"{res['resends']} resends, {res['drops']} drops "
+                    f"p99 {res['p99_us']:7,.0f} us, max {res['max_us']:8,.0f} us, "
+                    f"{res['ticks']} ticks, {res['resends']} resends, {res['drops']} drops "
                     f"({res['wall_seconds']:.1f} s wall)",
                     flush=True,
                 )
-            ratios = {
-                n: round(results[f"real-{n}"]["ticks_per_second"]
-                         / results[f"probe-{n}"]["ticks_per_second"], 3)
-                for n in REAL_AGENTS
-                if f"real-{n}" in results and f"probe-{n}" in results
-            }  # fmt: skip
-            rounds.append({"round": rnd, "results": results, "ratios": ratios})
+            rounds.append({"round": rnd, "results": results, "ratios": round_ratios(results)})
+            loads.append(machine_info()["loadavg"])
     finally:
         if args.keep:
             print(f"kept run directories and logs in {work}")
@@ -492,36 +568,30 @@ def main(argv: list[str] | None = None) -> int:
 
     summary = summarise(rounds)
     targets = check_targets(summary)
+    load1 = [x[0] for x in loads]
     print()
-    print(f"Lockstep bus, medians of {repeats} round(s) ({elapsed:.0f} s); ratio = median of "
-          "per-round real/probe ticks/s; RSS = peak (VmHWM) max over rounds")  # fmt: skip
+    print(f"Lockstep bus, medians of {repeats} round(s) ({elapsed:.0f} s); ratios: median of "
+          f"per-round ratios (rounds in brackets); load average (1 min) during the run "
+          f"{min(load1):.1f}-{max(load1):.1f} on {machine['cores']} cores")  # fmt: skip
     print()
     print(format_table(summary))
     print()
-    t = targets["ratio_2_agents"]
-    print(
-        f"target real/probe ticks/s with 2 agents {t['target']}: "
-        f"{t['value'] if t['value'] is not None else '-'} -> "
-        f"{'MET' if t['met'] else 'NOT MET'}"
-    )
-    t = targets["agent_peak_rss"]
-    print(
-        f"target agent peak RSS {t['target']}: max {t['value_mb']} MB -> "
-        f"{'MET' if t['met'] else 'NOT MET'}"
-    )
+    for t in targets.values():
+        print(f"target {t['target']}: {t['value']} -> {'MET' if t['met'] else 'NOT MET'}")
 
     out = {
         "machine": machine,
+        "loadavg": loads,
         "settings": {
             "repeats": repeats,
             "quick": args.quick,
             "probe_seconds": probe_s,
             "probe_warmup": args.probe_warmup,
-            "probe_agents": list(probe_agents),
+            "fast_variant": args.fast_variant,
             "episodes": eps,
             "spec": str(args.spec),
         },
-        "payload_bytes": {n: payload_sizes(n) for n in sorted(set(probe_agents))},
+        "payload_bytes": {n: payload_sizes(n) for n in AGENTS},
         "rounds": rounds,
         "summary": summary,
         "targets": targets,

@@ -110,15 +110,26 @@ def _f(validator, doc: str = ""):
     return field(metadata={"check": validator, "doc": doc})
 
 
+def _optional(validator, doc: str = ""):
+    """A field a sender may leave out (or send as nil): it decodes as None."""
+    return field(default=None, metadata={"check": validator, "doc": doc, "optional": True})
+
+
+def _optional_uint(name: str, v: Any) -> int | None:
+    return None if v is None else _uint(name, v)
+
+
 # -- the messages ------------------------------------------------------------------------------
-_SCHEMAS: dict[type, tuple[tuple[str, Any], ...]] = {}
+_SCHEMAS: dict[type, tuple[tuple[str, Any, bool], ...]] = {}
 
 
-def _schema(cls: type) -> tuple[tuple[str, Any], ...]:
-    """(field name, validator) pairs of a message class, computed once."""
+def _schema(cls: type) -> tuple[tuple[str, Any, bool], ...]:
+    """(field name, validator, optional) of a message class, computed once."""
     s = _SCHEMAS.get(cls)
     if s is None:
-        s = _SCHEMAS[cls] = tuple((f.name, f.metadata["check"]) for f in fields(cls))
+        s = _SCHEMAS[cls] = tuple(
+            (f.name, f.metadata["check"], f.metadata.get("optional", False)) for f in fields(cls)
+        )
     return s
 
 
@@ -186,8 +197,11 @@ class Message:
         """Validate every field with its validator (the reference path; the hot messages
         have an inline fast path that accepts exactly the same maps)."""
         values = {}
-        for name, check in _schema(cls):
+        for name, check, optional in _schema(cls):
             if name not in body:
+                if optional:
+                    values[name] = None
+                    continue
                 raise MessageError("field", f"{cls.kind}: missing field {name!r}")
             values[name] = check(name, body[name])
         return cls._fill(values)
@@ -264,17 +278,23 @@ class Act(Message):
     max_bytes: ClassVar[int] = 1024
     tick: int = _f(_uint, "the tick of the observation this answers")
     action: int | None = _f(_optional_action, "action index; nil acknowledges an episode end")
+    saved: int | None = _optional(
+        _optional_uint,
+        "optional: episodes done at the newest checkpoint this agent has on disk (written "
+        "since its start or last rollback); absent: every checkpoint it acknowledged",
+    )
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Act:
         body = cls._body(payload)
-        tick, action = body.get("tick"), body.get("action", 0.5)
+        tick, action, saved = body.get("tick"), body.get("action", 0.5), body.get("saved")
         if (
             tick.__class__ is int
             and 0 <= tick < _I63
             and (action is None or (action.__class__ is int and 0 <= action < 65536))
+            and (saved is None or (saved.__class__ is int and 0 <= saved < _I63))
         ):
-            return cls._fill({"tick": tick, "action": action})
+            return cls._fill({"tick": tick, "action": action, "saved": saved})
         return cls._from_body(body)  # raises with the precise reason
 
     @classmethod

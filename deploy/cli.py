@@ -355,6 +355,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
+        "--mode",
+        choices=["peer", "client"],
+        default="peer",
+        help="Zenoh mode of world, agents and approximator: peer (default; they link "
+        "directly) or client (everything through the router, like robots that only reach it)",
+    )
+    p.add_argument(
         "--secure",
         action="store_true",
         help="mutual TLS and access control: a certificate per process (made in "

@@ -166,8 +166,13 @@ def up(
     approximator: bool = True,
     evaluate: str | None = None,
     resume: bool = False,
+    mode: str = "peer",
 ) -> dict:
     """Run ``spec`` distributed on this machine; returns the report (also written).
+
+    ``mode``: the Zenoh mode of world, agents and approximator: ``peer`` (they link directly
+    once the router introduced them) or ``client`` (everything through the router, as on a
+    robot network that only reaches the router).
 
     ``secure``: every process gets its own certificate and Zenoh config (mutual TLS, access
     control on the router, see :mod:`deploy.certs`), from ``certs`` (made by ``wolfpack
@@ -190,7 +195,11 @@ def up(
         listen = _tls_endpoint(listen)
         configs = _secure_configs(spec, run_dir, listen, certs)
     connect = _connect_endpoint(listen)
+    if mode not in ("peer", "client"):
+        raise ValueError(f"up runs its processes as Zenoh peers or clients, not {mode!r}")
     common = ["--run", run, "--runs-dir", str(runs_dir), "--connect", connect]
+    if mode == "client" and not configs:  # a secure run's configs are clients already
+        common += ["--mode", "client"]
 
     def conf(identity: str) -> list[str]:
         return configs.get(identity, [])
@@ -417,6 +426,7 @@ def up_from_args(args: argparse.Namespace) -> int:
             approximator=not getattr(args, "no_approximator", False),
             evaluate=getattr(args, "evaluate", None),
             resume=resume is not None,
+            mode=getattr(args, "mode", None) or "peer",
         )
     except ChildFailed as exc:
         print(f"wolfpack up: {exc}", file=sys.stderr)

@@ -8,6 +8,7 @@ leaves behind into the run directory.
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -45,6 +46,15 @@ def peak_rss_kib() -> int:
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
+def settle_heap() -> None:
+    """Before the first tick: move everything built so far (modules, the spec, the world) out
+    of the cyclic GC's reach, so that a full collection during the run walks only what the
+    run itself allocates (on this machine a full collection of a fresh process's ~25,000
+    objects takes 5-20 ms, a stall of every process waiting on this one)."""
+    gc.collect()
+    gc.freeze()
 
 
 def run_router(
@@ -129,6 +139,7 @@ def run_world(
             resume=resume,
         )
         try:
+            settle_heap()
             stats = server.run()
         finally:
             run_dir.write_stats(
@@ -199,6 +210,7 @@ def run_agent(
             restore=restore,
         )
         try:
+            settle_heap()
             stats = proc.run()
         finally:
             run_dir.write_stats("agent", agent_id, {**proc.stats(), "peak_rss_kib": peak_rss_kib()})

@@ -244,6 +244,7 @@ def test_session_config_from_flags_and_files(tmp_path):
             "terminated": json_like,
             "truncated": json_like,
             "action": json_like,
+            "saved": json_like,
         },
     ),
     st.sampled_from([Obs, Act]),
@@ -263,8 +264,41 @@ def test_fast_paths_accept_exactly_what_the_validators_accept(d, cls):
         assert cls.decode(payload) == expected
 
 
-@pytest.mark.parametrize("msg", [OBS, Act(3, 1), Act(3, None)], ids=str)
+@pytest.mark.parametrize("msg", [OBS, Act(3, 1), Act(3, None), Act(3, 2, 40)], ids=str)
 def test_fast_paths_on_valid_messages(msg):
     assert (
         type(msg).decode(msg.encode()) == msg == type(msg)._from_body(msgpack.unpackb(msg.encode()))
     )
+
+
+def test_an_act_without_saved_decodes_as_none_and_a_bad_saved_is_named():
+    legacy = msgpack.packb({"v": 1, "kind": "act", "tick": 7, "action": 2})
+    assert Act.decode(legacy) == Act(7, 2) and Act.decode(legacy).saved is None
+    assert Act.decode(Act(7, 2, 30).encode()).saved == 30
+    for bad, reason in ((-1, "range"), ("30", "field"), (1.5, "field")):
+        payload = msgpack.packb({"v": 1, "kind": "act", "tick": 7, "action": 2, "saved": bad})
+        with pytest.raises(MessageError) as exc:
+            Act.decode(payload)
+        assert exc.value.reason == reason
+
+
+def test_background_jobs_run_in_order_and_the_first_failure_is_kept():
+    from bus.background import Background
+
+    done, errors = [], []
+    bg = Background("test", errors.append)
+    for i in range(50):
+        bg.submit(done.append, i)
+    assert bg.flush(5.0) and done == list(range(50))
+
+    def fail():
+        raise OSError("cannot write x: Read-only file system")
+
+    bg.submit(fail)
+    bg.flush(5.0)
+    assert isinstance(bg.error, OSError) and errors == [bg.error]
+    with pytest.raises(OSError, match="Read-only"):
+        bg.submit(done.append, 99)
+    with pytest.raises(OSError, match="Read-only"):
+        bg.close(5.0)
+    assert done == list(range(50))

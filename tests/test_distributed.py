@@ -135,10 +135,14 @@ def foreign_agent(endpoint: str, run: str, agent_id: int, result: dict) -> None:
         z.declare_subscriber(f"{root}/world/episode", on_episode)
         token = z.liveliness().declare_token(f"{root}/alive/agent/{agent_id}")
         assert tenth.wait(120)
-        # agent 0 published a snapshot after 10 episodes; ask for it while the run goes on
-        for reply in z.get(f"{root}/agent/0/snapshot", timeout=10.0):
-            if reply.ok is not None:
-                result["snapshot"] = msgpack.unpackb(reply.ok.payload.to_bytes())
+        # agent 0 publishes a snapshot after 10 episodes, once it is on disk (its writer
+        # thread may be a few ms behind the episode's end); ask for it while the run goes on
+        deadline = time.monotonic() + 10
+        while "snapshot" not in result and time.monotonic() < deadline:
+            for reply in z.get(f"{root}/agent/0/snapshot", timeout=10.0):
+                if reply.ok is not None:
+                    result["snapshot"] = msgpack.unpackb(reply.ok.payload.to_bytes())
+            time.sleep(0.01)
         assert ended.wait(120)
         token.undeclare()
         assert episodes == len(result["episodes"])

@@ -12,12 +12,15 @@ Messages that fail validation, answer another tick, or come from unknown agents 
 logged and counted.  The session is given (I/O injected); this module never opens one.
 
 Recovery: every ``checkpoint_every`` episodes the world records a checkpoint (episodes done,
-next tick) through ``on_checkpoint``, after every agent has acknowledged the episode's end
-(and so has written its own).  When a lost agent comes back (liveliness), or when the world
-starts with ``resume``, it rolls the run back to its newest checkpoint: it pauses the ticks,
-asks every agent to roll back (a query on ``agent/<id>/control``; an older checkpoint if
-one lacks it), truncates the episode log through ``on_rollback`` and carries on from the
-checkpoint's tick.  A replayed tick carries the same bytes as the first time.
+next tick) through ``on_checkpoint``, once every agent has reported in an act's ``saved``
+that it wrote its own (an act without ``saved``, from an agent that writes before it
+acknowledges, counts at the acknowledgement).  Agents and world write on threads of their
+own (:class:`bus.background.Background`), never inside a tick.  When a lost agent comes
+back (liveliness), or when the world starts with ``resume``, it rolls the run back to its
+newest checkpoint: it pauses the ticks, asks every agent to roll back (a query on
+``agent/<id>/control``; an older checkpoint if one lacks it), truncates the episode log
+through ``on_rollback`` and carries on from the checkpoint's tick.  A replayed tick carries
+the same bytes as the first time.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from bus.background import Background
 from bus.drops import DropCounter
 from bus.keys import Keys
 from bus.messages import (
@@ -51,6 +55,9 @@ from world.episodes import EpisodeSummary, Lockstep
 log = logging.getLogger("wolfpack.world")
 
 
+STALL_SECONDS = 0.005  # a tick slower than this is counted as a stall in the stats
+
+
 class AgentLost(RuntimeError):
     """An expected agent did not join, or left the run and did not come back in time."""
 
@@ -63,6 +70,8 @@ class WorldStats:
     duplicates: int = 0
     seconds: float = 0.0
     tick_seconds: array = field(default_factory=lambda: array("d"))
+    stalls: int = 0  # ticks slower than STALL_SECONDS
+    stall_seconds: float = 0.0
     drops: dict = field(default_factory=dict)
     recoveries: list = field(default_factory=list)
 
@@ -80,6 +89,11 @@ class WorldStats:
             "seconds": round(self.seconds, 3),
             "ticks_per_second": round(self.ticks / self.seconds, 1) if self.seconds else None,
             "tick_latency_us": {"p50": pct(0.5), "p99": pct(0.99), "max": pct(1.0)},
+            "stalls": {
+                "over_us": round(STALL_SECONDS * 1e6),
+                "count": self.stalls,
+                "seconds": round(self.stall_seconds, 3),
+            },
             "drops": self.drops,
             "recoveries": self.recoveries,
         }
@@ -147,6 +161,11 @@ class WorldServer:
         self._rollback_wanted: str | None = None
         self._lost_at: float | None = None
         self._generation = 0
+        # checkpoint boundaries (episodes done, next tick) waiting for every agent's `saved`
+        self._unsaved: list[tuple[int, int]] = []
+        self._saved = dict.fromkeys(self.agent_ids, 0)
+        self._legacy_saved: set[int] = set()  # agents whose acts carry no `saved`
+        self._writer = Background("world checkpoints", self._write_failed)
 
     # -- callbacks (zenoh threads) -----------------------------------------------------------
     def _on_act(self, sample: zenoh.Sample) -> None:
@@ -174,6 +193,12 @@ class WorldServer:
             else:
                 self._actions[aid] = msg.action
                 self._pending.discard(aid)
+                saved = msg.saved
+                if saved is None:
+                    self._legacy_saved.add(aid)
+                elif saved > self._saved[aid]:
+                    self._saved[aid] = saved
+                    self._record_checkpoints()
                 if not self._pending:
                     self._complete_tick()
 
@@ -236,6 +261,7 @@ class WorldServer:
         try:
             self._wait_for_agents()
             self._serve(obs_pubs, state_pub, episode_pub)
+            self._writer.close()
             self._wait_for_agents_to_leave()
         finally:
             token.undeclare()
@@ -316,6 +342,9 @@ class WorldServer:
         lost_at, self._lost_at = self._lost_at, None
         log.warning("rolling back (%s)", cause)
         self._wait_for_agents(self.agent_timeout)
+        self._writer.flush()  # the checkpoints recorded so far are on disk
+        if self._writer.error is not None:
+            raise self._writer.error
         cps = self.checkpoints()
         candidates = sorted({**cps, 0: cps.get(0, 0)}.items(), reverse=True)  # newest first
         for episode, tick in candidates:
@@ -337,6 +366,8 @@ class WorldServer:
             self._loop = Lockstep(
                 self.env, self.info.episodes, start_episode=episode, start_tick=tick
             )
+            self._unsaved = []
+            self._saved = dict.fromkeys(self.agent_ids, episode)  # every agent holds it
             self.stats.episodes = episode
             now = time.monotonic()
             self._recovered(
@@ -418,8 +449,12 @@ class WorldServer:
         holds the lock; runs on the act callback's thread)."""
         try:
             stats = self.stats
-            stats.tick_seconds.append(time.perf_counter() - self._t_tick)
+            dt = time.perf_counter() - self._t_tick
+            stats.tick_seconds.append(dt)
             stats.ticks += 1
+            if dt > STALL_SECONDS:
+                stats.stalls += 1
+                stats.stall_seconds += dt
             loop = self._loop
             summary = loop.advance([self._actions[i] for i in self.agent_ids])
             if summary is not None:
@@ -427,7 +462,10 @@ class WorldServer:
                 every = self.checkpoint_every
                 done = summary.episode + 1
                 if every and done % every == 0 and not loop.finished and self.on_checkpoint:
-                    self.on_checkpoint(done, loop.tick)  # every agent holds its own by now
+                    self._unsaved.append((done, loop.tick))
+                    for aid in self._legacy_saved:  # it wrote before it acknowledged
+                        self._saved[aid] = max(self._saved[aid], done)
+                    self._record_checkpoints()
                 self._pubs[2].put(
                     EpisodeEnd(
                         summary.episode,
@@ -449,6 +487,21 @@ class WorldServer:
             log.exception("the world failed while stepping tick %d", self._tick)
             self._fatal = exc
             self._done.set()
+
+    def _record_checkpoints(self) -> None:
+        """Record (on the writer thread) every boundary that every agent has on disk (caller
+        holds the lock)."""
+        if not self._unsaved:
+            return
+        held = min(self._saved.values())
+        while self._unsaved and self._unsaved[0][0] <= held:
+            episode, tick = self._unsaved.pop(0)
+            self._writer.submit(self.on_checkpoint, episode, tick)
+
+    def _write_failed(self, exc: BaseException) -> None:
+        log.error("the world could not record a checkpoint: %s", exc)
+        self._fatal = exc
+        self._done.set()
 
     def _put_state(self, pub, views) -> None:
         v = views[0]
