@@ -5,7 +5,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.wolfpack-installed
 
-.PHONY: demo test lint format bench reproduce clean
+.PHONY: demo test lint format bench reproduce clean chromium
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -16,9 +16,15 @@ $(STAMP): pyproject.toml
 	touch $@
 
 demo: $(STAMP)
-	$(BIN)/wolfpack up --spec deploy/specs/grid-paper-trace.toml --evaluate bottom-row $(DEMO_ARGS)
+	$(BIN)/wolfpack up --spec deploy/specs/grid-paper-trace.toml --evaluate bottom-row --viewer $(DEMO_ARGS)
 
-test: $(STAMP)
+# The browser test needs Debian's chromium (CI runs as root on a clean machine).
+chromium:
+	@command -v chromium >/dev/null || { \
+	  echo "installing Debian's chromium for the browser test (apt-get)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }
+
+test: $(STAMP) chromium
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q

@@ -8,7 +8,9 @@ answered with the same bytes again (the world resends what got no answer); anyth
 that is not the next tick, fails validation or lies outside the observation space is
 dropped, logged and counted.  Every ``snapshots.every`` episodes, and at the end, the
 learner's snapshot is saved (through the injected ``save_snapshot``) and published on
-``agent/<id>/snapshot``, which is also a queryable answering with the latest one.
+``agent/<id>/snapshot``, which is also a queryable answering with the latest one.  Both are
+sent with congestion control DROP: they are for observers (the file is the durable copy), and
+a stalled observer must never hold up the tick in which a snapshot is taken.
 
 Those numbered snapshots are the agent's checkpoints.  They are written on a thread of their
 own (a write with fsync takes milliseconds; the tick goes on meanwhile), and every ``act``
@@ -41,6 +43,7 @@ log = logging.getLogger("wolfpack.agent")
 SaveSnapshot = Callable[[int, bytes, "int | None"], object]
 Restore = Callable[[int], WoLFPHC]
 """The learner as it was after ``episode`` episodes (0: a fresh one); raises if it has none."""
+_DROP = zenoh.CongestionControl.DROP
 
 
 class WorldLost(RuntimeError):
@@ -179,7 +182,7 @@ class AgentProcess:
         if latest is None:
             query.reply_err(b"no snapshot yet")
         else:
-            query.reply(self.keys.snapshot(self.agent_id), latest)
+            query.reply(self.keys.snapshot(self.agent_id), latest, congestion_control=_DROP)
 
     def _on_control(self, query: zenoh.Query) -> None:
         try:
@@ -246,7 +249,7 @@ class AgentProcess:
         s, k, i = self.session, self.keys, self.agent_id
         block = zenoh.CongestionControl.BLOCK
         self._act_pub = s.declare_publisher(k.act(i), congestion_control=block, express=True)
-        self._snapshot_pub = s.declare_publisher(k.snapshot(i), congestion_control=block)
+        self._snapshot_pub = s.declare_publisher(k.snapshot(i), congestion_control=_DROP)
         s.declare_subscriber(k.obs(i), self._on_obs)
         s.declare_subscriber(k.world_episode, self._on_episode)
         s.declare_queryable(k.snapshot(i), self._on_snapshot_query)

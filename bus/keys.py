@@ -10,6 +10,7 @@ Everything of run ``<run>`` lives under ``wolfpack/<run>/``::
     world/episode         one summary per finished episode
     world/info            queryable: spec, agent ids, observation and action spaces
     world/scene           queryable: the world's static description, for viewers
+    world/history         queryable: the map and the episode summaries so far (late viewers)
     alive/<role>/<id>     liveliness token of every process (role: world, agent, ...)
     approximator/fit      queryable of the approximator service: fit models on the snapshots
     approximator/act      queryable: actions for a batch of states
@@ -80,6 +81,10 @@ class Keys:
     @property
     def world_scene(self) -> str:
         return f"{self.root}/world/scene"
+
+    @property
+    def world_history(self) -> str:
+        return f"{self.root}/world/history"
 
     # liveliness
     def alive(self, role: str, ident: int | str) -> str:

@@ -14,7 +14,9 @@ grid's ``target``); every other kind is 1 (:data:`SCHEMA_VERSION`).
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
@@ -560,6 +562,89 @@ class Scene(Message):
     scene: dict = _f(_map, "the world's static description")
 
 
+HISTORY_PAGE = 1000
+"""Most episode summaries in one ``history`` reply; ask again with ``since`` for more."""
+
+
+def _episodes(name: str, v: Any) -> tuple[EpisodeEnd, ...]:
+    if v.__class__ is not list or len(v) > HISTORY_PAGE:
+        raise MessageError("field", f"{name} must be a list of at most {HISTORY_PAGE} maps")
+    out = []
+    for item in v:
+        if item.__class__ is not dict:
+            raise MessageError("field", f"{name} must hold episode maps")
+        v = item.get("v")
+        if v.__class__ is not int or v != EpisodeEnd.schema_version:
+            raise MessageError("version", f"{name}: an episode of schema version {v!r}")
+        if item.get("kind") != EpisodeEnd.kind:
+            raise MessageError("kind", f"{name}: expected episode maps, got {item.get('kind')!r}")
+        out.append(EpisodeEnd._from_body(item))
+    episodes = [e.episode for e in out]
+    if any(b != a + 1 for a, b in itertools.pairwise(episodes)):
+        raise MessageError("range", f"{name}: episodes must be consecutive")
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class History(Message):
+    """Reply of the ``world/history`` queryable: what an observer that attaches mid-run needs
+    to catch up, the summaries of the episodes so far (the picture of the world is
+    ``world/scene``'s).  Also published on ``world/history`` after each episode, holding just
+    that one, while anything subscribes.
+
+    Selector parameter ``since=<episode>`` (default 0): the reply holds the summaries of
+    episodes ``first, first + 1, ...`` (at most :data:`HISTORY_PAGE`), where ``first`` is
+    ``since``, or the oldest episode the world still holds if that is later (the world keeps
+    a bounded number, see ``retained_from``).  Ask again from ``first + len(records)`` while
+    that is below ``finished``."""
+
+    kind: ClassVar[str] = "history"
+    max_bytes: ClassVar[int] = 8 * 1024 * 1024
+    agents: tuple[int, ...] = _f(_agent_ids, "ids of the run's agents")
+    episodes: int = _f(_uint, "episodes in the run")
+    finished: int = _f(_uint, "episodes finished so far")
+    tick: int = _f(_uint, "the world's tick when it answered")
+    retained_from: int = _f(_uint, "oldest episode the world still holds")
+    first: int = _f(_uint, "episode number of records[0]")
+    records: tuple[EpisodeEnd, ...] = _f(_episodes, "episode messages, in order")
+
+    def __post_init__(self) -> None:
+        if self.records and self.records[0].episode != self.first:
+            raise ValueError("records[0] must be episode `first`")
+
+    @classmethod
+    def _from_body(cls, body: dict) -> History:
+        msg = super()._from_body(body)
+        if msg.records and msg.records[0].episode != msg.first:
+            raise MessageError("range", "history: records[0] is not episode `first`")
+        if msg.first + len(msg.records) > msg.finished or msg.finished > msg.episodes:
+            raise MessageError("range", "history: more episodes than finished, or than the run")
+        return msg
+
+    def encode(self) -> bytes:
+        return self.pack(
+            **{k: v for k, v in self.__dict__.items() if k != "records"},
+            records=[r.encode() for r in self.records],
+        )
+
+    @classmethod
+    def pack(cls, *, records: Sequence[bytes], **fields: Any) -> bytes:
+        """Encode with ``records`` given as encoded ``episode`` messages, spliced in as they
+        are (the world keeps the bytes it published, so answering costs no re-encoding)."""
+        if len(records) > HISTORY_PAGE:
+            raise MessageError("oversized", f"{len(records)} records > {HISTORY_PAGE}")
+        head = {"v": cls.schema_version, "kind": cls.kind, **fields}
+        packer = msgpack.Packer(use_bin_type=True)
+        parts = [packer.pack_map_header(len(head) + 1)]
+        for k, v in head.items():
+            parts += (packer.pack(k), packer.pack(v))
+        parts += (packer.pack("records"), packer.pack_array_header(len(records)), *records)
+        data = b"".join(parts)
+        if len(data) > cls.max_bytes:
+            raise MessageError("oversized", f"history of {len(data)} bytes > {cls.max_bytes}")
+        return data
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     Obs,
     Act,
@@ -576,4 +661,5 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Rollback,
     RolledBack,
     Scene,
+    History,
 )

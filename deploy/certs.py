@@ -62,7 +62,7 @@ def grants(identity: str) -> Grants:
     sub = (*PUBLIC_READ, "agent/*/snapshot")
     if identity == "world":
         return Grants(
-            put=("agent/*/obs", "world/state", "world/episode"),
+            put=("agent/*/obs", "world/state", "world/episode", "world/history"),
             subscribe=(*sub, "agent/*/act"),
             query=(*PUBLIC_QUERY, "agent/*/control"),
             serve=("world/info", "world/scene", "world/history"),

@@ -100,6 +100,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     result = train_local(spec, run_dir, progress=not args.no_progress)
     print(format_report(result.report, spec.world.build(spec.world_seed())))
     print(f"  run directory            {run_dir.path}")
+    if (run_dir.path / "report.md").is_file():
+        print(f"  report                   {run_dir.path / 'report.md'}")
     return 0
 
 
@@ -132,6 +134,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         join_timeout=args.join_timeout,
         agent_timeout=args.agent_timeout,
         resume=args.resume,
+        history_limit=args.history_episodes,
     )
     return 0
 
@@ -182,6 +185,40 @@ def cmd_approximator(args: argparse.Namespace) -> int:
 
     check_run_name(args.run)
     run_approximator(args.run, config_from_args(args), args.runs_dir)
+    return 0
+
+
+def cmd_viewer(args: argparse.Namespace) -> int:
+    import json
+    import os
+    import threading
+
+    from bus.session import config_from_args
+    from deploy.nodes import run_viewer
+    from viewer.sinks import Sinks
+
+    check_run_name(args.run)
+    serve_web = args.serve_web or (args.save is None and not args.connect_viewer)
+    sinks = Sinks(
+        save=args.save, serve_web=serve_web, web_port=args.web_port, grpc_port=args.grpc_port,
+        connect=tuple(args.connect_viewer), memory_limit=args.memory_limit,
+    )  # fmt: skip
+    exit_at_end = args.exit_at_end if args.exit_at_end is not None else not serve_web
+    conf = config_from_args(args)
+    if args.lease > 0:  # how soon a router gives up on this viewer if it stops answering
+        conf.insert_json5("transport/link/tx/lease", json.dumps(round(args.lease * 1000)))
+    ident = args.id or str(os.getpid())
+    stop = threading.Event()
+
+    def graceful(signum, frame) -> None:
+        stop.set()  # draw what has arrived, close the recording, exit 0
+
+    signal.signal(signal.SIGTERM, graceful)
+    signal.signal(signal.SIGINT, graceful)
+    run_viewer(
+        args.run, conf, sinks, args.runs_dir, ident=ident, join_timeout=args.join_timeout,
+        exit_at_end=exit_at_end, stop=stop, announce=lambda s: print(s, flush=True),
+    )  # fmt: skip
     return 0
 
 
@@ -272,6 +309,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(report["table"])
     if "png" in report:
         print(f"  paths drawn in {report['png']}")
+    if (run_dir.path / "report.json").is_file():
+        from deploy.local import write_run_report
+
+        write_run_report(run_dir, spec.world.build(spec.world_seed()))
+        print(f"  report                   {run_dir.path / 'report.md'}")
     return 0
 
 
@@ -381,6 +423,12 @@ def build_parser() -> argparse.ArgumentParser:
         "every process has, with its own spec",
     )
     p.add_argument(
+        "--viewer",
+        action="store_true",
+        help="also record the run with `wolfpack viewer` into runs/<NAME>/run.rrd "
+        "(open it with `rerun runs/<NAME>/run.rrd`)",
+    )
+    p.add_argument(
         "--child-log-level",
         default="INFO",
         choices=["DEBUG", "INFO", "WARNING", "ERROR"],
@@ -432,6 +480,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="continue the run in RUNS_DIR/NAME from its newest consistent checkpoint "
         "(every agent is rolled back to it), or from the start if it has none",
+    )
+    p.add_argument(
+        "--history-episodes",
+        type=int,
+        default=50_000,
+        metavar="N",
+        help="episode summaries world/history keeps for late viewers (default 50000, "
+        "about 8 MiB; older ones are forgotten)",
     )
     p.set_defaults(func=cmd_world)
 
@@ -488,6 +544,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs-dir", default="runs", type=Path, help="run directories (default ./runs)")
     add_session_args(p)
     p.set_defaults(func=cmd_approximator)
+
+    p = sub.add_parser(
+        "viewer",
+        help="watch a run in Rerun, live, from any host, at any time",
+        description="Attach to run NAME on the bus (any time: the history so far comes "
+        "from world/history) and stream it to Rerun: the map, agents, target and paths each "
+        "tick; returns, steps and deliveries per episode; visited states and a Q-value map per "
+        "agent at each snapshot; approximator answers with their latency. Sinks (several at "
+        "once): --save FILE.rrd, --serve-web (Rerun's web viewer served from here; the default "
+        "when no sink is given), --connect-viewer URL. It never slows or changes the run: it "
+        "subscribes only to what is published with congestion control DROP and connects as a "
+        "Zenoh client with a short lease. SIGTERM or Ctrl-C: close the recording and exit 0.",
+    )
+    p.add_argument("--run", metavar="NAME", required=True, help="the run to watch")
+    p.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the recording to a file")
+    p.add_argument(
+        "--serve-web", action="store_true", help="serve Rerun's web viewer here (URL printed)"
+    )
+    p.add_argument("--web-port", type=int, default=9090, help="web viewer port (default 9090)")
+    p.add_argument(
+        "--grpc-port", type=int, default=9876, help="port of the served gRPC stream (default 9876)"
+    )
+    p.add_argument(
+        "--connect-viewer", action="append", default=[], metavar="URL",
+        help="stream to a running Rerun viewer or gRPC server, e.g. "
+        "rerun+http://127.0.0.1:9876/proxy (repeatable)",
+    )  # fmt: skip
+    p.add_argument(
+        "--memory-limit", default="1GiB",
+        help="with --serve-web: data kept for browsers that connect later (default 1GiB)",
+    )  # fmt: skip
+    p.add_argument(
+        "--exit-at-end", action=argparse.BooleanOptionalAction, default=None,
+        help="exit once the run is over (default: yes, unless serving the web viewer)",
+    )  # fmt: skip
+    p.add_argument("--id", metavar="ID", help="this viewer's id, alive/viewer/<ID> (default pid)")
+    p.add_argument(
+        "--runs-dir", type=Path,
+        help="write viewer-<ID>.stats.json into RUNS_DIR/NAME/ (default: no stats file)",
+    )  # fmt: skip
+    _seconds(p, "--join-timeout", 120, "to wait for the run's world")
+    _seconds(p, "--lease", 1.0, "of silence after which the router drops this viewer (0: Zenoh's)")
+    add_session_args(p, default_mode="client")
+    p.set_defaults(func=cmd_viewer)
 
     p = sub.add_parser(
         "fit",

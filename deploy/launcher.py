@@ -25,7 +25,7 @@ from agents.robot import Robot
 from bus.keys import Keys
 from bus.messages import EpisodeEnd, MessageError
 from bus.session import make_config, open_session, payload_bytes
-from deploy.local import build_report, write_learning_plot
+from deploy.local import build_report, write_run_report
 from deploy.progress import TrainingProgress
 from deploy.report import format_report
 from deploy.rundir import RunDir
@@ -167,6 +167,7 @@ def up(
     evaluate: str | None = None,
     resume: bool = False,
     mode: str = "peer",
+    viewer: bool = False,
 ) -> dict:
     """Run ``spec`` distributed on this machine; returns the report (also written).
 
@@ -181,7 +182,11 @@ def up(
     ``approximator``: also start the approximator service (it caches the snapshots as the
     agents publish them).  ``evaluate`` (a start set, e.g. ``bottom-row``): after training,
     fit kernel and MLP over the bus and evaluate every method from those starts, the robots
-    asking ``approximator/act`` (``report["evaluation"]``)."""
+    asking ``approximator/act`` (``report["evaluation"]``).
+
+    ``viewer``: also start a viewer (``wolfpack viewer``) that records the run into
+    ``runs/<run>/run.rrd``; the world starts once it listens, so the recording has every tick.
+    A viewer that fails never fails the run (it is reported)."""
     run = spec.run.name
     run_dir = RunDir(runs_dir / run)
     run_dir.write_spec(spec.to_toml())
@@ -228,6 +233,12 @@ def up(
             argv = child_argv("approximator", *common, *conf("approximator"), log_level=log_level)
             sup.start("approximator", argv)
         resuming = ["--resume"] if resume else []
+        if viewer:
+            argv = child_argv(
+                "viewer", "--id", "0", "--save", str(run_dir.path / "run.rrd"), "--no-exit-at-end",
+                *common, *conf("viewer"), log_level=log_level,
+            )  # fmt: skip
+            _wait_for_viewer(sup.start("viewer", argv), connect, Keys(run), configs, write)
         sup.start("world", child_argv("world", "--spec", spec_file, *common, *conf("world"),
                                       *resuming, log_level=log_level))  # fmt: skip
         for i in range(spec.world.agents):
@@ -240,7 +251,7 @@ def up(
         viewer_conf = configs.get("viewer", [None, None])[1]
         with _Progress(connect, Keys(run), bar, viewer_conf):
             while not sup.all_exited(workers):
-                bad = sup.failed()
+                bad = sup.failed({c.name for c in sup.children} - {"viewer"})
                 if bad is not None:
                     _restart_or_fail(sup, bad, spec, write)
                 time.sleep(0.1)
@@ -253,6 +264,8 @@ def up(
     finally:
         if bar is not None:
             bar.close()
+        if viewer:
+            _stop_viewer(sup, write)
         sup.stop()
     seconds = time.perf_counter() - t0
     restarts = {c.name: c.restarts for c in sup.children if c.restarts}
@@ -262,8 +275,46 @@ def up(
     if evaluation is not None:
         report["evaluation"] = evaluation
     run_dir.write_json("report.json", report)
-    write_learning_plot(run_dir, run_dir.read_episodes(), report)
+    write_run_report(run_dir, spec.world.build(spec.world_seed()))
     return report
+
+
+def _wait_for_viewer(child: Child, connect: str, keys: Keys, configs, write, timeout=60.0):
+    """Until the viewer announces ``alive/viewer/0`` (it then listens to the run), or
+    ``timeout``; a viewer that dies or is slow is reported and the run goes on."""
+    conf_file = configs.get("viewer", [None, None])[1]
+    conf = make_config(conf_file) if conf_file else make_config(mode="client", connect=[connect])
+    deadline = time.monotonic() + timeout
+    with open_session(conf) as session:
+        while time.monotonic() < deadline:
+            if child.proc.poll() is not None:
+                write(f"wolfpack up: the viewer exited with code {child.proc.returncode}; "
+                      "the run goes on without it")  # fmt: skip
+                return
+            if any(r.ok is not None for r in session.liveliness().get(keys.alive("viewer", 0),
+                                                                       timeout=1.0)):  # fmt: skip
+                return
+            time.sleep(0.1)
+    write(f"wolfpack up: the viewer is not ready after {timeout:.0f}s; the run goes on")
+
+
+def _stop_viewer(sup: Supervisor, write, timeout: float = 60.0) -> None:
+    """SIGTERM the viewer first (it draws what has arrived and closes the recording), while
+    the router still carries its last messages; report it if it failed."""
+    for c in sup.children:
+        if c.name != "viewer" or c.proc is None:
+            continue
+        if c.proc.poll() is None:
+            c.proc.send_signal(signal.SIGTERM)
+            try:
+                c.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                write(f"[viewer] did not stop in {timeout:.0f}s; killing it")
+                c.proc.kill()
+                c.proc.wait()
+        if c.proc.returncode not in (0, None):
+            write(f"wolfpack up: the viewer exited with code {c.proc.returncode} "
+                  "(the run is not affected)")  # fmt: skip
 
 
 def _fit_and_evaluate(spec, run_dir, connect, starts, write, configs) -> dict:
@@ -424,6 +475,7 @@ def up_from_args(args: argparse.Namespace) -> int:
             secure=getattr(args, "secure", False),
             certs=getattr(args, "certs", None),
             approximator=not getattr(args, "no_approximator", False),
+            viewer=getattr(args, "viewer", False),
             evaluate=getattr(args, "evaluate", None),
             resume=resume is not None,
             mode=getattr(args, "mode", None) or "peer",
@@ -445,5 +497,8 @@ def up_from_args(args: argparse.Namespace) -> int:
         print(ev["table"])
         if "png" in ev:
             print(f"  paths drawn in {ev['png']}")
-    print(f"  run directory            {RunDir(args.runs_dir / spec.run.name).path}")
+    run_path = RunDir(args.runs_dir / spec.run.name).path
+    print(f"  run directory            {run_path}")
+    if (run_path / "report.md").is_file():
+        print(f"  report                   {run_path / 'report.md'}")
     return 0

@@ -109,25 +109,19 @@ def train_local(
         for r in robots:
             run_dir.write_snapshot(r.agent_id, r.snapshot())
         run_dir.write_json("report.json", report)
-        write_learning_plot(run_dir, records, report)
+        write_run_report(run_dir, eval_env)
     return LocalRun(report, robots, records)
 
 
-def write_learning_plot(run_dir: RunDir, records: list[dict], report: dict) -> None:
-    """``learning.png`` in the run directory, if matplotlib is installed."""
+def write_run_report(run_dir: RunDir, env=None) -> None:
+    """``report.md`` with its PNG plots (learning curves, greedy path, evaluations) in the run
+    directory, from what the run left there (:mod:`viewer.report`); ``env`` is the run's
+    world (for drawing on its map)."""
     try:
-        from viewer.plots import learning_curves
-    except ImportError:
+        from viewer.report import write_report
+    except ImportError:  # the viewer extra is not installed
         return
-    try:
-        learning_curves(
-            records,
-            run_dir.path / "learning.png",
-            title=f"{report['run']} ({report['mode']}, seed {report['seed']})",
-            optimum=report["greedy"]["optimal_steps"],
-        )
-    except ImportError:
-        log.info("matplotlib is not installed; no learning.png (pip install wolfpack[viewer])")
+    write_report(run_dir, env)
 
 
 def build_report(

@@ -25,6 +25,7 @@ from deploy.local import make_robot
 from deploy.rundir import RunDir
 from deploy.spec import RunSpec, SpecError, spec_from_dict
 from learner.wolf_phc import WoLFPHC
+from world.history import DEFAULT_LIMIT as DEFAULT_HISTORY
 from world.server import WorldServer
 from world.spaces import MultiDiscrete
 
@@ -109,6 +110,7 @@ def run_world(
     join_timeout: float = 120.0,
     agent_timeout: float = 30.0,
     resume: bool = False,
+    history_limit: int = DEFAULT_HISTORY,
 ) -> dict:
     """The world of ``spec``.  ``resume``: continue the run in ``runs_dir`` from its newest
     consistent checkpoint (rolling back every agent to it), or from its start if it has none."""
@@ -137,14 +139,14 @@ def run_world(
             on_rollback=episodes.truncate,
             on_recovery=run_dir.append_recovery,
             resume=resume,
+            history_limit=history_limit,
         )
         try:
             settle_heap()
             stats = server.run()
         finally:
-            run_dir.write_stats(
-                "world", 0, {**server.stats.to_dict(), "peak_rss_kib": peak_rss_kib()}
-            )
+            extra = {"history_queries": server.history_queries, "peak_rss_kib": peak_rss_kib()}
+            run_dir.write_stats("world", 0, {**server.stats.to_dict(), **extra})
     s = stats.to_dict()
     log.info(
         "run %s done: %d episodes, %d ticks, %.0f ticks/s, tick p50 %s us p99 %s us, "
@@ -241,3 +243,46 @@ def run_approximator(
             )
     log.info("approximator done: %s", stats)
     return stats
+
+
+def run_viewer(
+    run: str,
+    conf: zenoh.Config,
+    sinks,
+    runs_dir: Path | None,
+    *,
+    ident: str,
+    join_timeout: float = 120.0,
+    exit_at_end: bool = True,
+    stop: threading.Event | None = None,
+    announce=print,
+) -> dict:
+    """A viewer of ``run``: its recording goes to ``sinks`` (:class:`viewer.sinks.Sinks`);
+    with ``runs_dir`` it leaves ``viewer-<ident>.stats.json`` in the run directory (ticks
+    drawn and missed, drops, CPU seconds, peak RSS)."""
+    from viewer.bridge import ViewerBridge
+    from viewer.sinks import open_recording
+
+    keys = Keys(run)
+    cpu0 = time.process_time()
+    rec, notes = open_recording(run, sinks)
+    for note in notes:
+        announce(f"viewer {ident}: {note}")
+    bridge = None
+    try:
+        with open_session(conf) as session:
+            bridge = ViewerBridge(
+                session, keys, rec, ident=ident, join_timeout=join_timeout, exit_at_end=exit_at_end
+            )
+            bridge.run(stop)
+    finally:
+        rec.flush()
+        rec.disconnect()
+        if bridge is not None and runs_dir is not None:
+            stats = {
+                **bridge.stats.to_dict(),
+                "cpu_seconds": round(time.process_time() - cpu0, 3),
+                "peak_rss_kib": peak_rss_kib(),
+            }
+            RunDir(runs_dir / run).write_stats("viewer", ident, stats)
+    return bridge.stats.to_dict()

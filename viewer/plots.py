@@ -1,7 +1,9 @@
 """PNG plots of runs and studies (matplotlib, headless).
 
-``learning_curves`` draws one run's ``episodes.jsonl``: steps per episode (with the exact
-optimum), deliveries, and, for in-process runs, when the greedy joint policy delivers.
+``learning_curves`` draws one run's ``episodes.jsonl``: every agent's return and the steps
+per episode (with the exact optimum), deliveries, and, for in-process runs, when the greedy
+joint policy delivers; ``greedy_path`` the final greedy path on the map; ``method_summary``
+and ``evaluation_paths`` an evaluation's success rates, path ratios and delivered paths.
 """
 
 from __future__ import annotations
@@ -28,11 +30,39 @@ def _save(plt, fig, out: Path) -> Path:
     return out
 
 
+AGENT_COLOURS = ("tab:orange", "tab:blue", "tab:green", "tab:purple")
+
+
+def _moving_average(values: Sequence[float], width: int) -> list[float]:
+    out, acc = [], 0.0
+    for i, v in enumerate(values):
+        acc += v
+        if i >= width:
+            acc -= values[i - width]
+        out.append(acc / min(i + 1, width))
+    return out
+
+
 def learning_curves(records: Sequence[dict], out: Path, *, title: str, optimum: int | None):
-    """Steps per training episode, deliveries, and greedy-policy checks, as one PNG."""
+    """One run's learning curves as one PNG: every agent's return per episode (points, and a
+    moving average), and below the steps of each training episode with deliveries, the
+    greedy policy's path where it was checked, and the exact optimum."""
     plt = _pyplot()
     ep = [r["episode"] + 1 for r in records]
-    fig, ax = plt.subplots(figsize=(8, 4.2), dpi=110)
+    fig, (top, ax) = plt.subplots(2, 1, figsize=(8, 6.4), dpi=110, sharex=True,
+                                  gridspec_kw={"height_ratios": [2, 3]})  # fmt: skip
+    n_agents = len(records[0]["returns"]) if records else 0
+    width = max(1, min(50, len(records) // 20))
+    for i in range(n_agents):
+        ret = [r["returns"][i] for r in records]
+        c = AGENT_COLOURS[i % len(AGENT_COLOURS)]
+        top.scatter(ep, ret, s=4, color=c, alpha=0.25, lw=0)
+        label = f"agent {i}" + (f" ({width}-episode mean)" if width > 1 else "")
+        top.plot(ep, _moving_average(ret, width), color=c, lw=1.5, label=label)
+    top.set_ylabel("return")
+    top.set_title(title)
+    if n_agents:
+        top.legend(loc="lower right", fontsize=8)
     ax.plot(ep, [r["steps"] for r in records], color="0.6", lw=1, label="training episode steps")
     delivered = [(e, r["steps"]) for e, r in zip(ep, records, strict=True) if r["delivered"]]
     if delivered:
@@ -49,8 +79,69 @@ def learning_curves(records: Sequence[dict], out: Path, *, title: str, optimum: 
     ax.set_yscale("log")
     ax.set_xlabel("episode")
     ax.set_ylabel("steps")
-    ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
+    return _save(plt, fig, out)
+
+
+def _draw_map(plt, ax, layout) -> None:
+    ax.set_xlim(0.5, layout.width + 0.5)
+    ax.set_ylim(0.5, layout.height + 0.5)
+    ax.set_aspect("equal")
+    ax.axhspan(layout.home_row - 0.5, layout.home_row + 0.5, color="0.85", zorder=0)
+    for x, y in layout.obstacles:
+        ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, color="0.25", zorder=1))
+    ax.set_xticks(range(1, layout.width + 1))
+    ax.set_yticks(range(1, layout.height + 1))
+    ax.tick_params(labelsize=7)
+
+
+def greedy_path(layout, path: Sequence[Sequence[int]], out: Path, *, title: str):
+    """The greedy joint path on the map (the paper's Figure 4): each agent's route from its
+    start (circle) to where it delivers (square), the target's start and its carried route."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.2, 4.8), dpi=110)
+    _draw_map(plt, ax, layout)
+    tx, ty = layout.target
+    ax.add_patch(plt.Rectangle((tx - 0.4, ty - 0.4), 0.8, 0.8, color="tab:red", alpha=0.5,
+                               zorder=2, label="target"))  # fmt: skip
+    k = len(path[0]) // 3 if path else 0
+    offsets = {1: (1, 0), 2: (-1, 0), 3: (0, 1), 4: (0, -1)}
+    carried = [(o[0] + offsets[o[2]][0], o[1] + offsets[o[2]][1]) for o in path
+               if k and all(o[3 * i + 2] for i in range(k))]  # fmt: skip
+    if carried:
+        ax.plot(*zip(*carried, strict=True), color="tab:red", lw=4, alpha=0.6, zorder=3,
+                label="target carried")  # fmt: skip
+    for i in range(k):
+        jitter = (i - (k - 1) / 2) * 0.12
+        xs = [o[3 * i] + jitter for o in path]
+        ys = [o[3 * i + 1] + jitter for o in path]
+        c = AGENT_COLOURS[i % len(AGENT_COLOURS)]
+        ax.plot(xs, ys, color=c, lw=2, marker=".", zorder=4, label=f"agent {i}")
+        ax.scatter(xs[:1], ys[:1], s=80, color=c, marker="o", zorder=5)
+        ax.scatter(xs[-1:], ys[-1:], s=80, color=c, marker="s", zorder=5)
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="lower right", fontsize=7)
+    return _save(plt, fig, out)
+
+
+def method_summary(methods: Sequence[dict], out: Path, *, title: str):
+    """Success rate and mean path ratio to the exact optimum per method (an evaluation's
+    ``methods`` entries), side by side."""
+    plt = _pyplot()
+    names = [m["method"] for m in methods]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(8, 3.4), dpi=110)
+    a.bar(names, [m["success_rate"] or 0.0 for m in methods], color="tab:blue")
+    a.set_ylim(0, 1.05)
+    a.set_ylabel("success rate")
+    ratios = [m["mean_ratio"] or 0.0 for m in methods]
+    b.bar(names, ratios, color="tab:green")
+    b.axhline(1.0, color="tab:red", ls="--", lw=1, label="exact optimum")
+    b.set_ylabel("mean path / optimum (delivered)")
+    b.legend(fontsize=8)
+    for ax, vals in ((a, [m["success_rate"] or 0.0 for m in methods]), (b, ratios)):
+        for x, v in enumerate(vals):
+            ax.text(x, v, f"{v:.2f}", ha="center", va="bottom", fontsize=8)
+    fig.suptitle(title, fontsize=10)
     return _save(plt, fig, out)
 
 

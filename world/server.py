@@ -9,7 +9,10 @@ itself, so a tick costs no thread hand-off inside this process.
 no answer within ``resend_after`` seconds are sent again; agents
 answer a repeated tick with the same action, so loss or a slow start never changes a run.
 Messages that fail validation, answer another tick, or come from unknown agents are dropped,
-logged and counted.  The session is given (I/O injected); this module never opens one.
+logged and counted.  ``world/history`` answers observers that attach mid-run with the
+episode summaries so far (:mod:`world.history`, bounded) and, while something subscribes to
+it, carries each new episode to observers with congestion control DROP.  The session is
+given (I/O injected); this module never opens one.
 
 Recovery: every ``checkpoint_every`` episodes the world records a checkpoint (episodes done,
 next tick) through ``on_checkpoint``, once every agent has reported in an act's ``saved``
@@ -19,8 +22,8 @@ own (:class:`bus.background.Background`), never inside a tick.  When a lost agen
 back (liveliness), or when the world starts with ``resume``, it rolls the run back to its
 newest checkpoint: it pauses the ticks, asks every agent to roll back (a query on
 ``agent/<id>/control``; an older checkpoint if one lacks it), truncates the episode log
-through ``on_rollback`` and carries on from the checkpoint's tick.  A replayed tick carries
-the same bytes as the first time.
+through ``on_rollback`` (and its history) and carries on from the checkpoint's tick.  A
+replayed tick carries the same bytes as the first time.
 """
 
 from __future__ import annotations
@@ -38,8 +41,10 @@ from bus.background import Background
 from bus.drops import DropCounter
 from bus.keys import Keys
 from bus.messages import (
+    HISTORY_PAGE,
     Act,
     EpisodeEnd,
+    History,
     MessageError,
     Obs,
     Rollback,
@@ -51,6 +56,7 @@ from bus.messages import (
 from bus.session import payload_bytes
 from world.base import World
 from world.episodes import EpisodeSummary, Lockstep
+from world.history import DEFAULT_LIMIT, EpisodeHistory
 
 log = logging.getLogger("wolfpack.world")
 
@@ -119,6 +125,7 @@ class WorldServer:
         on_rollback: Callable[[int], None] | None = None,
         on_recovery: Callable[[dict], None] | None = None,
         resume: bool = False,
+        history_limit: int = DEFAULT_LIMIT,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -166,6 +173,8 @@ class WorldServer:
         self._saved = dict.fromkeys(self.agent_ids, 0)
         self._legacy_saved: set[int] = set()  # agents whose acts carry no `saved`
         self._writer = Background("world checkpoints", self._write_failed)
+        self.history = EpisodeHistory(history_limit)
+        self.history_queries = 0
 
     # -- callbacks (zenoh threads) -----------------------------------------------------------
     def _on_act(self, sample: zenoh.Sample) -> None:
@@ -238,6 +247,39 @@ class WorldServer:
     def _on_scene(self, query: zenoh.Query) -> None:
         query.reply(self.keys.world_scene, self._scene_bytes)
 
+    def _on_history(self, query: zenoh.Query) -> None:
+        """``world/history?since=N``: up to HISTORY_PAGE episode summaries from N on.  Runs
+        on the queryable's thread and holds only the history's own lock, briefly; the reply
+        is sent with congestion control DROP, so a stalled observer cannot hold it up."""
+        raw = query.parameters.get("since", "0")
+        try:
+            since = int(raw)
+            if since < 0:
+                raise ValueError
+        except (TypeError, ValueError):
+            self.drops.drop("history", "field", f"since={raw!r}")
+            query.reply_err(f"since must be an episode number, got {raw!r}".encode())
+            return
+        self.history_queries += 1
+        payload = self._history_payload(*self.history.page(since, HISTORY_PAGE))
+        query.reply(
+            self.keys.world_history, payload, congestion_control=zenoh.CongestionControl.DROP
+        )
+
+    def _history_payload(self, first: int, records: list, oldest: int, finished: int) -> bytes:
+        return History.pack(
+            agents=list(self.agent_ids),
+            episodes=self.info.episodes,
+            finished=finished,
+            tick=max(self._tick, 0),
+            retained_from=oldest,
+            first=first,
+            records=records,
+        )
+
+    def _on_history_matching(self, status: zenoh.MatchingStatus) -> None:
+        self._history_watched = status.matching
+
     # -- main loop ---------------------------------------------------------------------------
     def run(self) -> WorldStats:
         s, k = self.session, self.keys
@@ -253,9 +295,17 @@ class WorldServer:
         self._state_watched = state_pub.matching_status.matching
         state_pub.declare_matching_listener(self._on_state_matching)
         episode_pub = s.declare_publisher(k.world_episode, congestion_control=block)
+        # Observers also get each episode on world/history (DROP, and only while subscribed):
+        # world/episode is BLOCK, for the agents, and a stalled observer must not hold it up.
+        self._history_pub = s.declare_publisher(
+            k.world_history, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._history_watched = self._history_pub.matching_status.matching
+        self._history_pub.declare_matching_listener(self._on_history_matching)
         s.declare_subscriber(k.all_acts, self._on_act)
         s.declare_queryable(k.world_info, self._on_info)
         s.declare_queryable(k.world_scene, self._on_scene)
+        s.declare_queryable(k.world_history, self._on_history)
         s.liveliness().declare_subscriber(k.alive_role("agent"), self._on_alive, history=True)
         token = s.liveliness().declare_token(k.alive("world", 0))
         try:
@@ -363,6 +413,7 @@ class WorldServer:
         with self._lock:
             if self.on_rollback is not None:
                 self.on_rollback(episode)
+            self.history.truncate(episode)
             self._loop = Lockstep(
                 self.env, self.info.episodes, start_episode=episode, start_tick=tick
             )
@@ -466,16 +517,20 @@ class WorldServer:
                     for aid in self._legacy_saved:  # it wrote before it acknowledged
                         self._saved[aid] = max(self._saved[aid], done)
                     self._record_checkpoints()
-                self._pubs[2].put(
-                    EpisodeEnd(
-                        summary.episode,
-                        summary.steps,
-                        summary.returns,
-                        summary.delivered,
-                        self._tick,
-                        loop.finished,
-                    ).encode()
-                )
+                episode = EpisodeEnd(
+                    summary.episode,
+                    summary.steps,
+                    summary.returns,
+                    summary.delivered,
+                    self._tick,
+                    loop.finished,
+                ).encode()
+                self._pubs[2].put(episode)
+                self.history.append(summary.episode, episode)
+                if self._history_watched:
+                    e = summary.episode
+                    page = self._history_payload(e, [episode], self.history.retained_from, e + 1)
+                    self._history_pub.put(page)
                 if self.on_episode is not None:
                     self.on_episode(summary)
             if loop.finished:

@@ -1,0 +1,42 @@
+"""Rerun's web viewer, served by `wolfpack viewer --serve-web` on a real run, in a real
+browser: Debian's Chromium (software WebGL) must draw the run, not a blank or loading page."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from conftest import free_port
+from test_distributed import client_session
+from test_viewer import wait_token
+from webviewer import chromium, screenshot_when_drawn
+
+pytestmark = pytest.mark.multiprocess
+
+
+def test_the_web_viewer_draws_a_real_run_in_chromium(tmp_path, procs, router):
+    chromium()  # a clear failure if the test set-up did not install it
+    run = "browser"
+    web, grpc = free_port(), free_port()
+    viewer = procs.start(
+        "viewer", "viewer", "--run", run, "--connect", router, "--serve-web", "--web-port",
+        str(web), "--grpc-port", str(grpc), "--id", "web",
+    )  # fmt: skip
+    with client_session(router) as z:
+        wait_token(z, f"wolfpack/{run}/alive/viewer/web")
+    common = ["--run", run, "--runs-dir", str(tmp_path), "--connect", router]
+    procs.start("world", "world", "--spec", "grid-paper-trace", "--episodes", "40", *common)
+    for i in (0, 1):
+        procs.start(f"agent-{i}", "agent", "--id", str(i), *common)
+    assert procs.wait("world", 120) == 0, procs.log("world")
+    log = procs.log("viewer")
+    url = next(w for w in log.split() if w.startswith(f"http://127.0.0.1:{web}/?url="))
+    out = tmp_path / "web-viewer.png"
+    t0 = time.monotonic()
+    counts, drawn_after = screenshot_when_drawn(url, out, timeout=150)
+    assert drawn_after < 150, (
+        f"the web viewer did not draw the run in {time.monotonic() - t0:.0f}s: pixels of the "
+        f"run's colours {counts} (screenshot {out})"
+    )
+    assert viewer.poll() is None  # still serving (it keeps serving after the run)

@@ -1,0 +1,295 @@
+"""The Rerun viewer: messages in, a recording out (read back with Rerun's own reader), and a
+viewer on a real run over real Zenoh: recorded from tick 0 by `up --viewer`, attached late,
+stopped and killed mid-run, fed garbage, none of which changes the run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import rerun as rr
+import rerun.chunk
+
+from bus.messages import Answer, EpisodeEnd, SnapshotMsg, WorldState
+from deploy.local import train_local
+from deploy.rundir import RunDir
+from deploy.spec import load_spec
+from viewer import draw
+from viewer.blueprint import blueprint
+from viewer.worlds import HOME_CELL, PATH_CHUNK, UNVISITED_CELL, drawing_for
+
+import rrd
+from conftest import PAPER, free_port, run_wolfpack
+from test_distributed import assert_same_snapshots, client_session, train_locally
+
+WORLD = {"map", "grid", "agents", "target", "paths/0", "paths/1", "paths/0/recent"}
+
+
+def rollout(env, episodes: int, seed: int = 0) -> list[WorldState]:
+    """``state`` messages of random-action episodes, as the world would publish them."""
+    rng = np.random.default_rng(seed)
+    out, tick = [], 0
+    for ep in range(episodes):
+        obs, step, rewards, done = env.reset(), 0, (0.0, 0.0), (False, False)
+        while True:
+            out.append(WorldState(tick, ep, step, "grid", obs, rewards, *done, env.frame()))
+            tick += 1
+            if any(done) or step == 60:
+                break
+            r = env.step([int(a) for a in rng.integers(0, 5, 2)])
+            obs, rewards, done, step = (
+                r.observation,
+                r.rewards,
+                (r.terminated, r.truncated),
+                step + 1,
+            )
+    return out
+
+
+def test_messages_become_the_entities_and_timelines_the_viewer_shows(tmp_path):
+    spec = load_spec(PAPER.with_name("grid-paper-trace.toml")).with_overrides(episodes=60)
+    trained = train_local(spec)
+    env = spec.world.build(spec.world_seed())
+    drawing = drawing_for("grid", env.layout.to_dict(), [0, 1], env.observation_space)
+    out = tmp_path / "unit.rrd"
+    rec = rr.RecordingStream("wolfpack", recording_id="unit")
+    rec.set_sinks(rr.FileSink(str(out)))
+    rec.send_blueprint(blueprint(drawing))
+    drawing.log_static(rec)
+    draw.log_series_styles(rec, [0, 1])
+    states = rollout(env, 3)
+    for k in range(0, len(states), 37):  # batches that straddle episodes
+        draw.log_states(rec, drawing, states[k : k + 37])
+    episodes = [EpisodeEnd(e, 60, (1.0, 0.0), False, 61 * e + 60, e == 2) for e in range(3)]
+    draw.log_episodes(rec, [0, 1], episodes)
+    cells = {}
+    # the teammate holds the target (at (4, 4)) from its side: agent 0 left, agent 1 right
+    holding = {0: (5, 4, 2), 1: (3, 4, 1)}
+    for robot in trained.robots:
+        i = robot.agent_id
+        msg = SnapshotMsg(i, robot.learner.episodes, 1, robot.snapshot())
+        draw.log_snapshot(rec, msg, robot.learner, tick=states[-1].tick)
+        obs = (1, 1, 0, *holding[i]) if i == 0 else (*holding[i], 1, 1, 0)
+        frame = {"cells": [list(obs[:2]), list(obs[3:5])], "grasps": [obs[2], obs[5]],
+                 "target": [4, 4]}  # fmt: skip
+        state = WorldState(states[-1].tick, 2, 5, "grid", obs, (0.0, 0.0), False, False, frame)
+        draw.log_values(rec, drawing, i, robot.learner, state)
+        cells[i] = drawing.value_map(i, robot.learner, state)
+    answer = Answer("kernel", 1, ((2, 1, 0, 7, 1, 0),), ((3, 4),), 812.0)
+    draw.log_answers(rec, drawing, [answer], 1, states[-1].tick)
+    rec.flush()
+    rec.disconnect()
+
+    assert rrd.verify(out).returncode == 0, rrd.verify(out).stderr
+    assert rerun.chunk.RrdReader(out).blueprints(), "the first-screen blueprint is stored"
+    got = rrd.read(out)
+    for name in WORLD:
+        assert f"/world/{name}" in got, sorted(got)
+    agents = got["/world/agents"]
+    assert {"tick", "episode"} <= agents.timelines and "Points2D:positions" in agents.components
+    positions = agents.column("Points2D:positions")
+    assert len(positions) == len(states)
+    for st, pos in zip(states, positions, strict=True):  # cell (x, y) drawn at (x-.5, H-y+.5)
+        o = st.observation
+        assert pos == [[o[0] - 0.5, 7 - o[1] + 0.5], [o[3] - 0.5, 7 - o[4] + 0.5]]
+    labels = agents.column("Points2D:labels")
+    assert labels[0] == ["0 free", "1 free"]
+    # at each tick the two strips make the agent's whole path so far in that episode
+    head = got["/world/paths/0"]
+    heads = dict(zip(head.column("tick"), head.column("LineStrips2D:strips"), strict=True))
+    recent = got["/world/paths/0/recent"].column("LineStrips2D:strips")
+    assert len(heads) < len(states) / 8 and max(len(r[0]) for r in recent) == PATH_CHUNK
+    for st, rest, pos in zip(states, recent, positions, strict=True):
+        start = max(t for t in heads if t <= st.tick)
+        path = heads[start][0] + rest[0][1:]
+        assert len(path) == st.step + 1 and path[-1] == pytest.approx([pos[0][0] - 0.06, pos[0][1]])
+        assert states[start - states[0].tick].episode == st.episode
+    assert got["/world/target"].column("Points2D:labels")[0] == [""]
+    assert got["/reward/1"].column("Scalars:scalars")[1:] == [[s.rewards[1]] for s in states[1:]]
+    ret = got["/episode/return/0"]
+    assert ret.timelines >= {"episode", "tick"} and ret.column("Scalars:scalars") == [[1.0]] * 3
+    assert got["/episode/steps"].rows == 3 + 1  # the static style row and one per episode
+    assert got["/episode/delivered"].column("Scalars:scalars") == [[0.0]] * 3
+    for i in (0, 1):
+        assert got[f"/learner/states/{i}"].column("Scalars:scalars") == [
+            [float(trained.robots[i].learner.n_states)]
+        ]
+        img, origins, _, value_labels = cells[i]
+        assert len(origins) > 10  # cells whose state (teammate holding) was visited
+        for cx, cy in origins:  # each of them coloured by its value
+            assert tuple(img[int(cy), int(cx)]) not in (UNVISITED_CELL, HOME_CELL)
+        assert len({tuple(img[int(cy), int(cx)]) for cx, cy in origins}) > 5
+        assert "Image:buffer" in got[f"/q/{i}/values"].components
+        assert got[f"/q/{i}/policy"].column("Arrows2D:labels")[0] == value_labels
+    assert got["/approximator/latency_ms/kernel"].column("Scalars:scalars") == [[0.812]]
+    assert "answer" in got["/approximator/answers"].timelines
+
+
+def test_up_with_viewer_records_every_tick_and_writes_the_report(tmp_path):
+    t0 = time.monotonic()
+    port = free_port()
+    r = run_wolfpack(
+        "up", "--spec", str(PAPER), "--episodes", "20", "--seed", "4", "--run", "rec",
+        "--runs-dir", str(tmp_path), "--listen", f"tcp/127.0.0.1:{port}", "--no-progress",
+        "--no-approximator", "--viewer", cwd=tmp_path,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    print(f"up --viewer: {time.monotonic() - t0:.1f} s")
+    run = RunDir(tmp_path / "rec")
+    assert_same_snapshots(run, train_locally(tmp_path, "rec-local", 20, 4))  # unchanged
+    report = json.loads((run.path / "report.json").read_text())
+    stats = json.loads((run.path / "viewer-0.stats.json").read_text())
+    ticks = report["bus"]["ticks"]
+    assert stats["first_tick"] == 0 and stats["last_tick"] == ticks - 1  # started before tick 0
+    assert stats["ticks"] + stats["missed"] == ticks and stats["episodes"] == 20
+    assert stats["snapshots"] == 4 and stats["drops"] == {}
+    out = run.path / "run.rrd"
+    assert rrd.verify(out).returncode == 0
+    got = rrd.read(out)
+    assert len(got["/world/agents"].column("tick")) == stats["ticks"]
+    assert got["/episode/steps"].column("Scalars:scalars") == [
+        [float(e["steps"])] for e in run.read_episodes()
+    ]
+    for i in (0, 1):
+        states = got[f"/learner/states/{i}"]  # snapshots after episodes 10 and 20
+        assert states.column("episode") == [9, 19]
+    md = (run.path / "report.md").read_text()
+    for png in ("learning.png", "greedy-path.png"):
+        assert f"]({png})" in md and (run.path / png).stat().st_size > 10_000
+    assert "run.rrd" in md and "report.md" in r.stdout
+
+
+def _viewer(procs, name, run, endpoint, tmp_path, *extra):
+    return procs.start(
+        name, "viewer", "--run", run, "--connect", endpoint, "--id", name,
+        "--runs-dir", str(tmp_path), "--save", str(tmp_path / f"{name}.rrd"), *extra,
+    )  # fmt: skip
+
+
+def _flood(endpoint: str, run: str) -> None:
+    """Garbage on every key the viewer reads, from a foreign client."""
+    root = f"wolfpack/{run}"
+    frame = {"cells": [[2, 1], [7, 1]], "grasps": [0, 0], "target": [4, 4]}
+    good_state = WorldState(1, 0, 0, "grid", (2, 1, 0, 7, 1, 0), (0.0, 0.0), False, False, frame)
+    with client_session(endpoint) as z:
+        for key in ("world/state", "world/history", "agent/0/snapshot", "approximator/answers"):
+            for payload in (b"\xc1", msgpack.packb({"v": 9, "kind": "state"}), b"x" * 70_000):
+                z.put(f"{root}/{key}", payload)
+        bad = msgpack.unpackb(good_state.encode())
+        bad["observation"] = [99, 1, 0, 7, 1, 0]  # outside the grid
+        z.put(f"{root}/world/state", msgpack.packb(bad))
+        bad = msgpack.unpackb(good_state.encode())
+        bad["frame"]["cells"] = [[2, 1], [9, 1]]  # a frame off the grid
+        z.put(f"{root}/world/state", msgpack.packb(bad))
+        time.sleep(1.0)  # closing the session at once could drop what is still queued
+
+
+def slow_spec(tmp_path):
+    """The paper's grid with epsilon kept at 0.7: episodes stay long (about 350 steps), so a
+    50-episode run lasts long enough (about 8 s here) to attach, stop and kill viewers."""
+    text = PAPER.read_text().replace("epsilon_decay = 0.5", "epsilon_decay = 1.0")
+    text = text.replace("every = 10 ", "every = 5 ")
+    assert "epsilon_decay = 1.0" in text and "every = 5 " in text
+    path = tmp_path / "slow.toml"
+    path.write_text(text)
+    return path
+
+
+def wait_token(z, key: str, timeout: float = 30) -> None:
+    deadline = time.monotonic() + timeout
+    while not any(r.ok is not None for r in z.liveliness().get(key, timeout=1.0)):
+        assert time.monotonic() < deadline, f"no {key}"
+        time.sleep(0.1)
+
+
+def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs, router):
+    run, episodes, seed = "watched", 50, 5
+    spec = str(slow_spec(tmp_path))
+    common = ["--run", run, "--runs-dir", str(tmp_path), "--connect", router]
+    stopped = _viewer(procs, "stopped", run, router, tmp_path, "--exit-at-end")
+    killed = _viewer(procs, "killed", run, router, tmp_path, "--exit-at-end")
+    with client_session(router) as z:  # both subscribed before the first tick
+        for name in ("stopped", "killed"):
+            wait_token(z, f"wolfpack/{run}/alive/viewer/{name}")
+    procs.start("world", "world", "--spec", spec, "--seed", str(seed), "--episodes",
+                str(episodes), *common)  # fmt: skip
+    for i in (0, 1):
+        procs.start(f"agent-{i}", "agent", "--id", str(i), *common)
+    seen: list[int] = []
+    progressed = threading.Condition()
+
+    def on_episode(sample):
+        with progressed:
+            seen.append(msgpack.unpackb(sample.payload.to_bytes())["episode"])
+            progressed.notify_all()
+
+    def wait_episode(n: int, timeout: float = 60) -> None:
+        with progressed:
+            ok = progressed.wait_for(lambda: seen and seen[-1] >= n, timeout)
+        assert ok, f"episode {n} not reached: {seen[-1:]}\n{procs.log('world')}"
+
+    with client_session(router) as z:
+        z.declare_subscriber(f"wolfpack/{run}/world/episode", on_episode)
+        wait_episode(2)
+        os.kill(stopped.pid, signal.SIGSTOP)  # hung: its socket is never read again
+        wait_episode(5)
+        os.kill(killed.pid, signal.SIGKILL)
+        wait_episode(8)
+        _viewer(procs, "late", run, router, tmp_path, "--exit-at-end")
+        wait_token(z, f"wolfpack/{run}/alive/viewer/late")
+        # a client of any language can ask for the history (the README's contract)
+        replies = list(z.get(f"wolfpack/{run}/world/history?since=2", timeout=5.0))
+        page = msgpack.unpackb(replies[0].ok.payload.to_bytes())
+        assert page["kind"] == "history" and page["first"] == 2 and page["finished"] >= 9
+        assert [e["episode"] for e in page["records"]][:3] == [2, 3, 4]
+        assert page["agents"] == [0, 1] and page["episodes"] == episodes
+        time.sleep(1.0)  # the late viewer has the world's info and draws
+        _flood(router, run)
+        assert seen[-1] < episodes - 5, "the run ended before the checks; make it longer"
+        codes = {n: procs.wait(n, 120) for n in ("world", "agent-0", "agent-1")}
+        assert codes == {"world": 0, "agent-0": 0, "agent-1": 0}, procs.log("world")
+        assert procs.wait("late", 30) == 0, procs.log("late")
+    os.kill(stopped.pid, signal.SIGCONT)
+    stopped.send_signal(signal.SIGTERM)  # resumed, then asked to stop: closes its recording
+    assert procs.wait("stopped", 30) == 0, procs.log("stopped")
+    assert killed.wait(5) == -signal.SIGKILL
+
+    # the run is exactly what it is without any viewer
+    r = run_wolfpack("train", "--local", "--spec", spec, "--episodes", str(episodes), "--seed",
+                     str(seed), "--run", "alone", "--runs-dir", str(tmp_path), "--no-progress",
+                     cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert_same_snapshots(RunDir(tmp_path / run), RunDir(tmp_path / "alone"))
+
+    stats = json.loads((tmp_path / run / "viewer-late.stats.json").read_text())
+    assert stats["episodes"] == episodes and stats["first_tick"] > 0
+    for key in ("state/malformed", "state/version", "state/oversized", "state/range", "state/frame",
+                "history/malformed", "history/version", "snapshot/malformed", "snapshot/version",
+                "answer/malformed", "answer/version"):  # fmt: skip
+        assert stats["drops"].get(key, 0) >= 1, (key, stats["drops"])
+    got = rrd.read(tmp_path / "late.rrd")
+    # the whole episode history, although it attached after episode 15 ...
+    assert got["/episode/steps"].rows == episodes + 1
+    assert got["/episode/steps"].column("episode") == list(range(episodes))
+    # ... and the world from its first tick on
+    assert got["/world/agents"].column("tick")[0] == stats["first_tick"]
+    for name in ("late", "stopped"):
+        assert rrd.verify(tmp_path / f"{name}.rrd").returncode == 0, name
+
+
+@pytest.mark.parametrize("sinks", [[], ["--connect-viewer", "http://x"]], ids=["none", "bad"])
+def test_viewer_arguments_are_checked(tmp_path, sinks):
+    ports = ["--web-port", str(free_port()), "--grpc-port", str(free_port())]
+    r = run_wolfpack("viewer", "--run", "r", "--exit-at-end", "--join-timeout", "1", "--connect",
+                     f"tcp/127.0.0.1:{free_port()}", *ports, *sinks, cwd=tmp_path)  # fmt: skip
+    if sinks:
+        assert r.returncode == 2 and "rerun+http://" in r.stderr
+    else:  # no sink: it serves the web viewer, and says where; no router: a clear error
+        assert r.returncode == 1 and "web viewer: http://127.0.0.1:" in r.stdout
+        assert "could not open a Zenoh session" in r.stderr

@@ -1,0 +1,418 @@
+"""The viewer process: one run's bus traffic turned into a Rerun recording, live.
+
+It never slows or changes training.  What it takes from the bus, and how:
+
+* ``world/state``, ``world/history``, ``agent/*/snapshot`` and ``approximator/answers`` are
+  subscribed to: all are published with congestion control DROP (a full queue toward this
+  viewer drops them; it never blocks the world, an agent or the service).  They land in
+  bounded ring channels (``zenoh.handlers.RingChannel``), so a viewer that draws slowly loses
+  the oldest messages (counted) instead of queueing without bound or holding up Zenoh's
+  receive thread.
+* ``world/episode`` and the lockstep's ``agent/*/obs|act`` are **not** subscribed to: they
+  are published with BLOCK, and a stopped viewer (SIGSTOP) on their path would back-pressure
+  the world through Zenoh's queues.  Episode summaries come on ``world/history`` instead;
+  the ``world/history`` queryable fills what this viewer missed: everything before it
+  attached, and any episode whose publication was dropped.
+* The session is a Zenoh *client* with a short lease (1 s by default): it holds no routes for
+  others and a stopped viewer is cut off by its router a second after it stops answering.
+
+The session and the recording are given (I/O injected); all Rerun calls happen on the thread
+that calls :meth:`ViewerBridge.run`, through the plain functions of :mod:`viewer.draw`.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import rerun as rr
+import zenoh
+
+from bus.drops import DropCounter
+from bus.keys import Keys
+from bus.messages import (
+    Answer,
+    History,
+    MessageError,
+    Scene,
+    SnapshotMsg,
+    WorldInfo,
+    WorldState,
+)
+from bus.session import payload_bytes, query_one
+from learner.snapshot import SnapshotError
+from learner.wolf_phc import WoLFPHC
+from viewer import draw
+from viewer.blueprint import blueprint
+from viewer.worlds import drawing_for
+from world.spaces import MultiDiscrete
+
+log = logging.getLogger("wolfpack.viewer")
+
+STATE_RING = 4096
+"""world/state messages buffered between draws (about 2 s of a fast two-agent run)."""
+SNAPSHOT_RING = 8
+HISTORY_RING = 1024
+ANSWER_RING = 1024
+SAFETY_POLL = 2.0
+"""Seconds between world/history queries when no gap was seen (dropped publications)."""
+
+
+@dataclass
+class ViewerStats:
+    ticks: int = 0  # ticks drawn
+    missed: int = 0  # ticks between the first and the last drawn that were not drawn
+    first_tick: int | None = None
+    last_tick: int | None = None
+    episodes: int = 0
+    snapshots: int = 0
+    answers: int = 0
+    history_queries: int = 0
+    history_failures: int = 0
+    retained_from: int = 0
+    seconds: float = 0.0
+    drops: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+class ViewerBridge:
+    """Draw run ``keys`` into ``rec`` until the run ends (``exit_at_end``) or ``stop`` is set."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        rec: rr.RecordingStream,
+        *,
+        ident: str = "0",
+        poll: float = SAFETY_POLL,
+        draw_every: float = 0.1,
+        join_timeout: float = 120.0,
+        exit_at_end: bool = True,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.rec = rec
+        self.ident = ident
+        self.poll = poll
+        self.draw_every = draw_every
+        self.join_timeout = join_timeout
+        self.exit_at_end = exit_at_end
+        self.drops = DropCounter(log)
+        self.stats = ViewerStats()
+        self._results: queue.Queue = queue.Queue()
+        self._world_seen = threading.Event()
+        self._world_gone = threading.Event()
+        self._next_episode = 0
+        self._finished = 0
+        self._episodes_total: int | None = None
+        self._episode_ticks: dict[int, int] = {}
+        self._snapshot_versions: dict[int, int] = {}
+        self._gap = threading.Event()
+        self._learners: dict[int, WoLFPHC] = {}
+        self._values_drawn: dict[int, tuple] = {}
+        self._last_state: WorldState | None = None
+        self.drawing = None
+
+    # -- zenoh callbacks ----------------------------------------------------------------------
+    def _on_world_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._world_seen.set()
+            self._world_gone.clear()
+        elif self._world_seen.is_set():
+            self._world_gone.set()
+
+    # -- main ---------------------------------------------------------------------------------
+    def run(self, stop: threading.Event | None = None) -> ViewerStats:
+        stop = stop or threading.Event()
+        s, k = self.session, self.keys
+        t0 = time.monotonic()
+        ring = zenoh.handlers.RingChannel
+        subs = {
+            "state": s.declare_subscriber(k.world_state, ring(STATE_RING)),
+            "history": s.declare_subscriber(k.world_history, ring(HISTORY_RING)),
+            "snapshot": s.declare_subscriber(k.all_snapshots, ring(SNAPSHOT_RING)),
+            "answer": s.declare_subscriber(k.approximator_answers, ring(ANSWER_RING)),
+        }
+        s.liveliness().declare_subscriber(k.alive_role("world"), self._on_world_alive, history=True)
+        token = s.liveliness().declare_token(k.alive("viewer", self.ident))
+        log.info("viewer %s watching %s", self.ident, k.root)
+        try:
+            info = self._wait_for_world(stop)
+            if info is None:
+                return self.stats
+            self._start(info)
+            poller = threading.Thread(target=self._poll, args=(stop,), daemon=True)
+            poller.start()
+            self._loop(stop, subs)
+        finally:
+            stop.set()
+            token.undeclare()
+            self.stats.seconds = round(time.monotonic() - t0, 3)
+            self.stats.drops = self.drops.as_dict()
+            self.rec.flush()
+        return self.stats
+
+    def _wait_for_world(self, stop: threading.Event) -> WorldInfo | None:
+        """world/info, asked until it answers, ``join_timeout`` passes (TimeoutError) or
+        ``stop`` is set (None)."""
+        deadline = time.monotonic() + self.join_timeout
+        while not stop.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(
+                    f"no valid reply on {self.keys.world_info} within {self.join_timeout:g}s "
+                    "(is the run's world up, and --connect right?)"
+                )
+            try:
+                return query_one(self.session, self.keys.world_info, WorldInfo.decode,
+                                 timeout=min(1.0, left))  # fmt: skip
+            except TimeoutError:
+                continue
+        return None
+
+    def _start(self, info: WorldInfo) -> None:
+        """What the world says about itself: the drawing, the static map, the blueprint."""
+        self.info = info
+        self.agents = list(info.agents)
+        self._episodes_total = info.episodes
+        scene = query_one(self.session, self.keys.world_scene, Scene.decode, timeout=10.0)
+        self.state_space = MultiDiscrete.from_dict(scene.state_space)
+        space = MultiDiscrete.from_dict(info.observation_space)  # what each learner indexes
+        self.drawing = drawing_for(scene.world, scene.scene, self.agents, space)
+        first = self._history(0)
+        if first is None:
+            raise TimeoutError(f"no valid reply on {self.keys.world_history}")
+        self.rec.send_blueprint(blueprint(self.drawing))
+        self.drawing.log_static(self.rec)
+        draw.log_series_styles(self.rec, self.agents)
+        self._episodes(first)
+        if first.first + len(first.records) < first.finished:
+            self._gap.set()  # more pages to fetch: the poller does it
+        for reply in self.session.get(self.keys.all_snapshots, timeout=2.0):
+            if reply.ok is not None:  # the latest snapshot of each agent, if any yet
+                self._snapshot(payload_bytes(reply.ok))
+        log.info(
+            "viewer %s: %s world, agents %s, %d of %d episodes done",
+            self.ident, scene.world, self.agents, first.finished, info.episodes,
+        )  # fmt: skip
+
+    # -- episodes: polled from world/history ----------------------------------------------------
+    def _history(self, since: int) -> History | None:
+        self.stats.history_queries += 1
+        selector = f"{self.keys.world_history}?since={since}"
+        try:
+            replies = list(self.session.get(selector, timeout=2.0))
+        except Exception as exc:  # the session is closing
+            log.debug("history query failed: %s", exc)
+            replies = []
+        for reply in replies:
+            if reply.ok is None:
+                self.drops.drop("history", "error-reply", payload_bytes(reply.err)[:200])
+                continue
+            try:
+                return History.decode(payload_bytes(reply.ok))
+            except MessageError as exc:
+                self.drops.drop("history", exc.reason, exc)
+        self.stats.history_failures += 1
+        return None
+
+    def _poll(self, stop: threading.Event) -> None:
+        """Poller thread: when the draw loop saw a gap (and every SAFETY_POLL seconds), ask
+        world/history for what this viewer has not drawn; hand the pages to the draw loop."""
+        while not stop.is_set():
+            self._gap.wait(self.poll)
+            self._gap.clear()
+            since = self._next_episode
+            while not stop.is_set() and not self._world_gone.is_set():
+                page = self._history(since)
+                if page is None:
+                    break
+                self._results.put(page)
+                since = page.first + len(page.records)
+                if since >= page.finished or not page.records:
+                    break
+
+    def _episodes(self, page: History) -> None:
+        """Draw the page's episodes this viewer has not drawn; a page that starts beyond the
+        next episode (publications dropped, or before this viewer attached) asks the poller
+        to fill the gap from the queryable instead."""
+        n = len(self.agents)
+        self._finished = max(self._finished, page.finished)
+        self.stats.retained_from = page.retained_from
+        start = max(self._next_episode, page.retained_from)
+        if page.first > start:
+            self._gap.set()
+            return
+        records = []
+        for r in page.records:
+            if r.episode < self._next_episode:
+                continue  # already drawn
+            if len(r.returns) != n:
+                self.drops.drop(
+                    "history", "range", f"episode {r.episode}: {len(r.returns)} returns"
+                )
+                continue
+            records.append(r)
+        if not records:
+            return
+        draw.log_episodes(self.rec, self.agents, records)
+        for r in records:
+            self._episode_ticks[r.episode] = r.tick
+        self._next_episode = records[-1].episode + 1
+        self.stats.episodes += len(records)
+
+    # -- snapshots: subscribed (DROP) -----------------------------------------------------------
+    def _snapshot(self, payload: bytes) -> None:
+        try:
+            msg = SnapshotMsg.decode(payload)
+        except MessageError as exc:
+            self.drops.drop("snapshot", exc.reason, exc)
+            return
+        if msg.agent not in self.agents:
+            self.drops.drop("snapshot", "unknown-agent", f"agent {msg.agent}")
+            return
+        if msg.snapshot_version <= self._snapshot_versions.get(msg.agent, 0):
+            return  # already drawn (the query at attach and the publication overlap)
+        try:
+            learner = WoLFPHC.from_snapshot(msg.data)
+        except SnapshotError as exc:
+            self.drops.drop("snapshot", "malformed", f"agent {msg.agent}: {exc}")
+            return
+        self._snapshot_versions[msg.agent] = msg.snapshot_version
+        self._learners[msg.agent] = learner
+        tick = self._episode_ticks.get(msg.episode - 1)
+        draw.log_snapshot(self.rec, msg, learner, tick=tick)
+        self.stats.snapshots += 1
+        self._refresh_values()
+
+    def _refresh_values(self) -> None:
+        """Redraw each agent's value map whose Q-table or teammates changed since."""
+        state = self._last_state
+        for agent, learner in self._learners.items():
+            key = (id(learner), self.drawing.value_context(agent, state))
+            if self._values_drawn.get(agent) != key:
+                self._values_drawn[agent] = key
+                draw.log_values(self.rec, self.drawing, agent, learner, state)
+
+    # -- states: subscribed (DROP), drawn in batches --------------------------------------------
+    def _decode_state(self, payload: bytes) -> WorldState | None:
+        try:
+            st = WorldState.decode(payload)
+            self.state_space.index(st.observation)
+            if len(st.rewards) != len(self.agents):
+                raise MessageError("range", f"{len(st.rewards)} rewards")
+        except MessageError as exc:
+            self.drops.drop("state", exc.reason, exc)
+            return None
+        except ValueError as exc:
+            self.drops.drop("state", "range", exc)
+            return None
+        try:
+            self.drawing.check(st)  # the world's frame, read in one place per world kind
+        except ValueError as exc:
+            self.drops.drop("state", "frame", exc)
+            return None
+        last = self.stats.last_tick
+        if last is not None and st.tick <= last:
+            self.drops.drop("state", "stale-tick", f"tick {st.tick} after {last}")
+            return None
+        return st
+
+    def _draw_states(self, batch: list[WorldState]) -> None:
+        st = self.stats
+        missed = batch[-1].tick - batch[0].tick + 1 - len(batch)
+        if st.last_tick is None:
+            st.first_tick = batch[0].tick
+        else:
+            missed += batch[0].tick - st.last_tick - 1
+        draw.log_states(self.rec, self.drawing, batch)
+        st.ticks += len(batch)
+        st.last_tick = batch[-1].tick
+        self._last_state = batch[-1]
+        self._refresh_values()
+        if missed > 0:
+            st.missed += missed
+            draw.log_missed(self.rec, st.last_tick, batch[-1].episode, st.missed)
+
+    def _drain(self, subs: dict) -> None:
+        """Draw everything the ring channels and the poller hold now."""
+        batch: list[WorldState] = []
+        while (sample := subs["state"].try_recv()) is not None:
+            st = self._decode_state(payload_bytes(sample))
+            if st is None:
+                continue
+            if batch and st.tick <= batch[-1].tick:
+                self.drops.drop("state", "stale-tick", f"tick {st.tick}")
+                continue
+            batch.append(st)
+        if batch:
+            self._draw_states(batch)
+        while (sample := subs["history"].try_recv()) is not None:
+            try:
+                self._episodes(History.decode(payload_bytes(sample)))
+            except MessageError as exc:
+                self.drops.drop("history", exc.reason, exc)
+        while True:
+            try:
+                self._episodes(self._results.get_nowait())
+            except queue.Empty:
+                break
+        while (sample := subs["snapshot"].try_recv()) is not None:
+            self._snapshot(payload_bytes(sample))
+        answers = []
+        while (sample := subs["answer"].try_recv()) is not None:
+            try:
+                answers.append(Answer.decode(payload_bytes(sample)))
+            except MessageError as exc:
+                self.drops.drop("answer", exc.reason, exc)
+        if answers:
+            draw.log_answers(self.rec, self.drawing, answers, self.stats.answers + 1,
+                             self.stats.last_tick)  # fmt: skip
+            self.stats.answers += len(answers)
+
+    def _loop(self, stop: threading.Event, subs: dict) -> None:
+        end_seen_at = None
+        while True:
+            t_draw = time.monotonic()
+            self._drain(subs)
+            if stop.is_set():
+                log.info("viewer %s: stopped; %s", self.ident, self._summary())
+                return
+            over = self._episodes_total is not None and self._finished >= self._episodes_total
+            if not self.exit_at_end and (over or self._world_gone.is_set()) and not end_seen_at:
+                end_seen_at = time.monotonic()
+                log.info("viewer %s: the run is over (%s); still serving until stopped",
+                         self.ident, self._summary())  # fmt: skip
+            if self.exit_at_end and (over or self._world_gone.is_set()):
+                # let the last ticks and snapshots in flight arrive, then stop
+                end_seen_at = end_seen_at or time.monotonic()
+                if time.monotonic() - end_seen_at > 1.0:
+                    self._catch_up()
+                    self._drain(subs)
+                    why = "the run is over" if over else "the world left"
+                    log.info("viewer %s: %s; %s", self.ident, why, self._summary())
+                    return
+            stop.wait(max(0.0, self.draw_every - (time.monotonic() - t_draw)))
+
+    def _catch_up(self) -> None:
+        """One last look at world/history, if anything is missing (the world may be gone)."""
+        while self._next_episode < self._finished or not self._world_gone.is_set():
+            page = self._history(self._next_episode)
+            if page is None:
+                break
+            self._episodes(page)
+            if not page.records or self._next_episode >= page.finished:
+                break
+
+    def _summary(self) -> str:
+        st = self.stats
+        return (
+            f"{st.ticks} ticks drawn ({st.missed} missed), {st.episodes} episodes, "
+            f"{st.snapshots} snapshots, {self.drops.total} dropped"
+        )
