@@ -34,7 +34,17 @@ from agents.robot import Robot
 from bus.background import Background
 from bus.drops import DropCounter
 from bus.keys import Keys
-from bus.messages import Act, EpisodeEnd, MessageError, Obs, Rollback, RolledBack, SnapshotMsg
+from bus.messages import (
+    Act,
+    EpisodeEnd,
+    MessageError,
+    Obs,
+    ReplicatedAct,
+    ReplicatedObs,
+    Rollback,
+    RolledBack,
+    SnapshotMsg,
+)
 from bus.session import payload_bytes
 from learner.wolf_phc import WoLFPHC
 
@@ -64,7 +74,12 @@ class AgentProcess:
         save_snapshot: SaveSnapshot,
         world_timeout: float = 30.0,
         restore: Restore | None = None,
+        replicas: int = 1,
     ) -> None:
+        """``replicas`` > 1: the world plays that many copies of the task; every ``obs``
+        (version 2) carries them all and is answered with one action per replica
+        (``Robot.decide_many``); ``episodes`` and ``snapshot_every`` count the episodes of
+        every replica."""
         self.session = session
         self.keys = keys
         self.robot = robot
@@ -91,12 +106,15 @@ class AgentProcess:
         self._world_gone_at: float | None = None
         self._fatal: BaseException | None = None
         self._saved = 0  # the newest checkpoint on disk (episodes done); 0: the fresh start
+        self._episodes = episodes
+        self.replicas = replicas
+        self._handle = self._handle_replicated_obs if replicas > 1 else self._handle_obs
         self._writer = Background(f"agent {self.agent_id} snapshots", self._write_failed)
 
     # -- callbacks (zenoh threads) -----------------------------------------------------------
     def _on_obs(self, sample: zenoh.Sample) -> None:
         try:
-            self._handle_obs(payload_bytes(sample))
+            self._handle(payload_bytes(sample))
         except Exception as exc:  # a bug, not bad input: stop the process loudly
             log.exception("agent %d failed handling an observation", self.agent_id)
             self._fatal = exc
@@ -140,6 +158,66 @@ class AgentProcess:
             self._expected_tick = msg.tick + 1
             self._act_pub.put(reply)
             self.robot.learn()  # after the answer is on its way (see Robot.decide)
+
+    def _handle_replicated_obs(self, payload: bytes) -> None:
+        """:meth:`_handle_obs` for a replicated run: one observation per replica."""
+        try:
+            msg = ReplicatedObs.decode(payload)
+        except MessageError as exc:
+            self.drops.drop("obs", exc.reason, exc)
+            return
+        if msg.replicas != self.replicas:
+            self.drops.drop("obs", "field", f"{msg.replicas} replicas, the run has {self.replicas}")
+            return
+        index = self._space.index
+        try:
+            states = [
+                None if e is None else index(o)
+                for e, o in zip(msg.episode, msg.observation, strict=True)
+            ]
+        except ValueError as exc:
+            self.drops.drop("obs", "range", exc)
+            return
+        with self._lock:
+            if msg.tick == self._last_tick and self._last_reply is not None:
+                if payload != self._last_obs:
+                    self.drops.drop(
+                        "obs", "conflict", f"a different observation for tick {msg.tick}"
+                    )
+                    return
+                self.duplicates += 1
+                self._act_pub.put(self._last_reply)
+                return
+            if msg.tick != self._expected_tick:
+                why = "stale-tick" if msg.tick < self._expected_tick else "unexpected-tick"
+                self.drops.drop("obs", why, f"tick {msg.tick}, expected tick {self._expected_tick}")
+                return
+            robot = self.robot
+            actions = robot.decide_many(states, msg.reward, msg.terminated, msg.truncated)
+            ended = sum(
+                1
+                for e, t, u in zip(msg.episode, msg.terminated, msg.truncated, strict=True)
+                if e is not None and (t or u)
+            )
+            if ended:
+                robot.learn()  # a snapshot may be due: the tick's updates come first
+                for _ in range(ended):
+                    self._count_episode()
+            reply = ReplicatedAct(msg.tick, tuple(actions), self._saved).encode()
+            self._last_tick, self._last_reply, self._last_obs = msg.tick, reply, payload
+            self._expected_tick = msg.tick + 1
+            self._act_pub.put(reply)
+            robot.learn()  # after the answer is on its way (see Robot.decide_many)
+
+    def _count_episode(self) -> None:
+        """One more episode finished (replicated runs count them as they end)."""
+        self._episode += 1
+        done = self._episode
+        final = done == self._episodes
+        if done % self._every == 0 or final:
+            self._snapshot(done if done % self._every == 0 else None)
+        if final:
+            self._final_acked = True
 
     def _episode_finished(self, episode: int) -> None:
         self._episode = episode + 1
@@ -231,7 +309,8 @@ class AgentProcess:
         except MessageError as exc:
             self.drops.drop("episode", exc.reason, exc)
             return
-        if msg.final and msg.episode == self._final_episode and self._final_acked:
+        last = self.replicas > 1 or msg.episode == self._final_episode
+        if msg.final and last and self._final_acked:
             self._finished.set()
 
     def _on_world_alive(self, sample: zenoh.Sample) -> None:

@@ -43,6 +43,9 @@ class Robot:
         self.fallback = fallback
         self._prev: tuple[int, int] | None = None  # (state, action) awaiting its outcome
         self._deferred: tuple[int, int, float, int] | None = None  # an update decide() left
+        # replicated runs (decide_many): the same, per replica
+        self._prevs: list[tuple[int, int] | None] = []
+        self._deferred_many: list[tuple[int, int, float, int, int]] = []
 
     def observe(
         self,
@@ -95,12 +98,61 @@ class Robot:
         self._prev = (state, action)
         return action
 
+    def decide_many(
+        self,
+        states: Sequence[int | None],
+        rewards: Sequence[float],
+        terminated: Sequence[bool],
+        truncated: Sequence[bool],
+    ) -> list[int | None]:
+        """:meth:`decide` for a replicated run: entry r of each argument is replica r (state
+        None: the replica is idle this tick, answered None).  Replicas are taken in order,
+        each exactly as :meth:`decide` takes its one world, with the replica's own pending
+        step and eligibility trace (``slot`` r of the learner) and the shared tables.  The
+        updates it may leave for :meth:`learn` are applied there in replica order, so an
+        action may be drawn from tables that miss this tick's deferred updates of lower
+        replicas (never its own replica's); in-process and distributed runs do exactly this.
+        """
+        prevs = self._prevs
+        if len(prevs) != len(states):
+            if any(p is not None for p in prevs):
+                raise ValueError(f"{len(states)} replicas, this robot plays {len(prevs)}")
+            prevs = self._prevs = [None] * len(states)
+        learner = self.learner
+        actions: list[int | None] = []
+        for r, state in enumerate(states):
+            if state is None:
+                actions.append(None)
+                continue
+            term, trunc = terminated[r], truncated[r]
+            prev = prevs[r]
+            if prev is not None:
+                s, a = prev
+                if term or trunc or s == state:
+                    learner.update(s, a, rewards[r], state, term, r)
+                else:
+                    self._deferred_many.append((s, a, rewards[r], state, r))
+            if term or trunc:
+                prevs[r] = None
+                learner.end_episode(r)
+                actions.append(None)
+                continue
+            action = learner.act(state)
+            prevs[r] = (state, action)
+            actions.append(action)
+        return actions
+
     def learn(self) -> None:
-        """Apply the update :meth:`decide` left for later, if any."""
+        """Apply the updates :meth:`decide` (:meth:`decide_many`) left for later, if any."""
         d = self._deferred
         if d is not None:
             self._deferred = None
             self.learner.update(d[0], d[1], d[2], d[3], False)
+        if self._deferred_many:
+            update = self.learner.update
+            for s, a, reward, s2, r in self._deferred_many:
+                update(s, a, reward, s2, False, r)
+            self._deferred_many.clear()
 
     def knows(self, state: int) -> bool:
         """Whether the Q-table has learned anything at ``state`` (see ``ask``)."""
@@ -130,3 +182,5 @@ class Robot:
         self.learner = learner
         self._prev = None
         self._deferred = None
+        self._prevs = []
+        self._deferred_many = []

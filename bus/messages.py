@@ -135,6 +135,16 @@ def _schema(cls: type) -> tuple[tuple[str, Any, bool], ...]:
     return s
 
 
+_OPTIONALS: dict[type, tuple[str, ...]] = {}
+
+
+def _optional_fields(cls: type) -> tuple[str, ...]:
+    o = _OPTIONALS.get(cls)
+    if o is None:
+        o = _OPTIONALS[cls] = tuple(name for name, _, optional in _schema(cls) if optional)
+    return o
+
+
 class Message:
     """Base of every message: encode to / decode from msgpack bytes."""
 
@@ -143,12 +153,16 @@ class Message:
     schema_version: ClassVar[int] = SCHEMA_VERSION
     # earlier versions of this kind, and what changed since (for the error old peers get)
     retired: ClassVar[dict[int, str]] = {}
+    # other versions of this kind that this build speaks through another class
+    siblings: ClassVar[dict[int, str]] = {}
 
     def encode(self) -> bytes:
         # the instance dict holds exactly the fields, in order; msgpack packs tuples as arrays
-        data = msgpack.packb(
-            {"v": self.schema_version, "kind": self.kind, **self.__dict__}, use_bin_type=True
-        )
+        body = {"v": self.schema_version, "kind": self.kind, **self.__dict__}
+        for name in _optional_fields(type(self)):  # an optional field left unset is left out
+            if body[name] is None:
+                del body[name]
+        data = msgpack.packb(body, use_bin_type=True)
         if len(data) > self.max_bytes:
             raise MessageError(
                 "oversized", f"{self.kind} message of {len(data)} bytes > {self.max_bytes}"
@@ -184,7 +198,7 @@ class Message:
             )
         v = body.get("v")
         if v.__class__ is not int or v != cls.schema_version:
-            why = cls.retired.get(v) if v.__class__ is int else None
+            why = (cls.retired.get(v) or cls.siblings.get(v)) if v.__class__ is int else None
             raise MessageError(
                 "version",
                 f"{cls.kind}: schema version {v!r}, this build speaks {cls.schema_version}"
@@ -222,6 +236,9 @@ class Obs(Message):
 
     kind: ClassVar[str] = "obs"
     max_bytes: ClassVar[int] = 16 * 1024
+    siblings: ClassVar[dict[int, str]] = {
+        2: "carries every replica of a replicated run ([world] replicas > 1: ReplicatedObs)"
+    }
     tick: int = _f(_uint, "lockstep tick of the run, from 0, +1 per tick")
     episode: int = _f(_uint, "episode number, from 0")
     step: int = _f(_uint, "step within the episode, from 0")
@@ -278,6 +295,9 @@ class Act(Message):
 
     kind: ClassVar[str] = "act"
     max_bytes: ClassVar[int] = 1024
+    siblings: ClassVar[dict[int, str]] = {
+        2: "answers every replica of a replicated run ([world] replicas > 1: ReplicatedAct)"
+    }
     tick: int = _f(_uint, "the tick of the observation this answers")
     action: int | None = _f(_optional_action, "action index; nil acknowledges an episode end")
     saved: int | None = _optional(
@@ -305,6 +325,164 @@ class Act(Message):
         msg = cls.decode(payload)
         if msg.action is not None and msg.action >= n_actions:
             raise MessageError("range", f"action {msg.action} outside 0..{n_actions - 1}")
+        return msg
+
+
+# -- replicated worlds ([world] replicas = R > 1): one message per agent and tick ---------------
+MAX_REPLICAS = 1024
+
+
+def _replica_list(name: str, v: Any) -> list:
+    if v.__class__ is not list or not 1 <= len(v) <= MAX_REPLICAS:
+        raise MessageError("field", f"{name} must be a list of 1-{MAX_REPLICAS} entries")
+    return v
+
+
+def _optional_uints(name: str, v: Any) -> tuple[int | None, ...]:
+    return tuple(None if x is None else _uint(name, x) for x in _replica_list(name, v))
+
+
+def _uints(name: str, v: Any) -> tuple[int, ...]:
+    return tuple(_uint(name, x) for x in _replica_list(name, v))
+
+
+def _int_vectors(name: str, v: Any) -> tuple[tuple[int, ...], ...]:
+    return tuple(_ints(name, x) for x in _replica_list(name, v))
+
+
+def _replica_numbers(name: str, v: Any) -> tuple[float, ...]:
+    return tuple(_number(name, x) for x in _replica_list(name, v))
+
+
+def _bools(name: str, v: Any) -> tuple[bool, ...]:
+    return tuple(_bool(name, x) for x in _replica_list(name, v))
+
+
+def _optional_actions(name: str, v: Any) -> tuple[int | None, ...]:
+    return tuple(_optional_action(name, x) for x in _replica_list(name, v))
+
+
+def _same_lengths(kind: str, values: dict, names: tuple[str, ...]) -> None:
+    n = len(values[names[0]])
+    if any(len(values[k]) != n for k in names):
+        raise MessageError("field", f"{kind}: {', '.join(names)} must have one entry per replica")
+
+
+@dataclass(frozen=True)
+class ReplicatedObs(Message):
+    """world -> one agent, each tick of a replicated run: its observation in every replica
+    (``obs`` version 2; version 1 is the single-world :class:`Obs`).  Entry r of each list
+    is replica r; a replica with ``episode`` nil runs no episode this tick (it waits for a
+    checkpoint, or the run's last episodes): its ``observation`` is [] and it is answered nil."""
+
+    kind: ClassVar[str] = "obs"
+    max_bytes: ClassVar[int] = 1024 * 1024
+    schema_version: ClassVar[int] = 2
+    tick: int = _f(_uint, "lockstep tick of the run, from 0, +1 per tick")
+    episode: tuple[int | None, ...] = _f(_optional_uints, "per replica: its episode, nil: idle")
+    step: tuple[int, ...] = _f(_uints, "per replica: step within its episode")
+    observation: tuple[tuple[int, ...], ...] = _f(_int_vectors, "per replica: the observation")
+    reward: tuple[float, ...] = _f(_replica_numbers, "per replica: reward of the step into it")
+    terminated: tuple[bool, ...] = _f(_bools, "per replica: its episode ended at the goal")
+    truncated: tuple[bool, ...] = _f(_bools, "per replica: its episode hit the step limit")
+
+    _LISTS: ClassVar[tuple[str, ...]] = (
+        "episode", "step", "observation", "reward", "terminated", "truncated",
+    )  # fmt: skip
+
+    @property
+    def replicas(self) -> int:
+        return len(self.episode)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> ReplicatedObs:
+        body = cls._body(payload)
+        get = body.get
+        tick, episode, step, obs = get("tick"), get("episode"), get("step"), get("observation")
+        reward, terminated, truncated = get("reward"), get("terminated"), get("truncated")
+        # the validators' checks, inline: this message arrives every tick
+        if (
+            tick.__class__ is int
+            and 0 <= tick < _I63
+            and episode.__class__ is list
+            and 0 < (n := len(episode)) <= MAX_REPLICAS
+            and step.__class__ is list
+            and obs.__class__ is list
+            and reward.__class__ is list
+            and terminated.__class__ is list
+            and truncated.__class__ is list
+            and len(step) == n == len(obs) == len(reward) == len(terminated) == len(truncated)
+            and all(e is None or (e.__class__ is int and 0 <= e < _I63) for e in episode)
+            and all(s.__class__ is int and 0 <= s < _I63 for s in step)
+            and all(
+                o.__class__ is list
+                and len(o) <= MAX_VECTOR
+                and all(x.__class__ is int and -_I31 <= x < _I31 for x in o)
+                for o in obs
+            )
+            and all(
+                (x.__class__ is float or x.__class__ is int) and math.isfinite(x) for x in reward
+            )
+            and all(x.__class__ is bool for x in terminated)
+            and all(x.__class__ is bool for x in truncated)
+        ):
+            return cls._fill(
+                {
+                    "tick": tick,
+                    "episode": tuple(episode),
+                    "step": tuple(step),
+                    "observation": tuple(map(tuple, obs)),
+                    "reward": tuple(map(float, reward)),
+                    "terminated": tuple(terminated),
+                    "truncated": tuple(truncated),
+                }
+            )
+        return cls._from_body(body)  # raises with the precise reason
+
+    @classmethod
+    def _from_body(cls, body: dict) -> ReplicatedObs:
+        msg = super()._from_body(body)
+        _same_lengths(cls.kind, msg.__dict__, cls._LISTS)
+        return msg
+
+
+@dataclass(frozen=True)
+class ReplicatedAct(Message):
+    """agent -> world, each tick of a replicated run: its action in every replica (``act``
+    version 2; version 1 is :class:`Act`); nil where the replica's episode ended at this
+    tick or the replica is idle."""
+
+    kind: ClassVar[str] = "act"
+    max_bytes: ClassVar[int] = 64 * 1024
+    schema_version: ClassVar[int] = 2
+    tick: int = _f(_uint, "the tick of the observation this answers")
+    action: tuple[int | None, ...] = _f(_optional_actions, "per replica: action index or nil")
+    saved: int | None = _optional(_optional_uint, "as in act version 1")
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> ReplicatedAct:
+        body = cls._body(payload)
+        tick, action, saved = body.get("tick"), body.get("action"), body.get("saved")
+        if (
+            tick.__class__ is int
+            and 0 <= tick < _I63
+            and action.__class__ is list
+            and 0 < len(action) <= MAX_REPLICAS
+            and all(a is None or (a.__class__ is int and 0 <= a < 65536) for a in action)
+            and (saved is None or (saved.__class__ is int and 0 <= saved < _I63))
+        ):
+            return cls._fill({"tick": tick, "action": tuple(action), "saved": saved})
+        return cls._from_body(body)  # raises with the precise reason
+
+    @classmethod
+    def decode_for(cls, payload: bytes, n_actions: int, replicas: int) -> ReplicatedAct:
+        """Decode and check against the world's action space and replica count."""
+        msg = cls.decode(payload)
+        if len(msg.action) != replicas:
+            raise MessageError("field", f"{len(msg.action)} actions for {replicas} replicas")
+        for a in msg.action:
+            if a is not None and a >= n_actions:
+                raise MessageError("range", f"action {a} outside 0..{n_actions - 1}")
         return msg
 
 
@@ -342,6 +520,7 @@ class EpisodeEnd(Message):
     delivered: bool = _f(_bool)
     tick: int = _f(_uint, "the tick that ended the episode")
     final: bool = _f(_bool, "the last episode of the run")
+    replica: int | None = _optional(_optional_uint, "replicated runs: the replica that played it")
 
 
 @dataclass(frozen=True)
@@ -398,6 +577,9 @@ class WorldInfo(Message):
     action_space: dict = _f(_action_space, "{n: int, names: [...]}")
     episodes: int = _f(_uint, "episodes in the run")
     max_steps: int = _f(_uint, "step limit of an episode")
+    replicas: int | None = _optional(
+        _optional_uint, "copies of the task the world steps each tick (absent: 1; obs/act v2)"
+    )
 
 
 # -- the approximator service ------------------------------------------------------------------
@@ -648,6 +830,8 @@ class History(Message):
 ALL_MESSAGES: tuple[type[Message], ...] = (
     Obs,
     Act,
+    ReplicatedObs,
+    ReplicatedAct,
     WorldState,
     EpisodeEnd,
     SnapshotMsg,

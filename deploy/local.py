@@ -20,7 +20,7 @@ from deploy.rundir import RunDir
 from deploy.spec import RunSpec
 from learner.wolf_phc import WoLFPHC
 from world.base import World
-from world.episodes import EpisodeSummary, Lockstep
+from world.episodes import EpisodeSummary, Lockstep, ReplicatedLockstep
 from world.spaces import MultiDiscrete
 
 log = logging.getLogger("wolfpack.train")
@@ -63,15 +63,42 @@ def run_episodes(
             on_episode(summary)
 
 
+def run_replicated(
+    envs: Sequence[World],
+    robots: Sequence[Robot],
+    episodes: int,
+    drain_every: int,
+    on_episode: Callable[[EpisodeSummary], None] | None = None,
+) -> None:
+    """:func:`run_episodes` for a replicated run (``[world] replicas`` > 1): every tick each
+    robot decides in every replica (``Robot.decide_many``), then learns, as an agent
+    process does with one ``obs`` version 2 a tick."""
+    loop = ReplicatedLockstep(envs, episodes, drain_every=drain_every)
+    while not loop.finished:
+        actions = []
+        for robot, v in zip(robots, loop.views(), strict=True):
+            index = robot.space.index
+            states = [
+                None if e is None else index(o)
+                for e, o in zip(v.episode, v.observation, strict=True)
+            ]
+            actions.append(robot.decide_many(states, v.reward, v.terminated, v.truncated))
+            robot.learn()
+        for summary in loop.advance(actions):
+            if on_episode is not None:
+                on_episode(summary)
+
+
 def train_local(
     spec: RunSpec, run_dir: RunDir | None = None, *, progress: bool = False
 ) -> LocalRun:
     """Train ``spec`` in this process; write the run directory if one is given."""
-    env = spec.world.build(spec.world_seed())
+    replicas = spec.world.build_replicas(spec.world_seed())
+    env = replicas[0]
     eval_env = spec.world.build(spec.world_seed())
     robots = make_robots(spec, env.n_actions, env.observation_space)
     every_eval = spec.evaluation.every
-    every_snap = spec.snapshots.every
+    every_snap = spec.checkpoint_every
     if run_dir is not None:
         run_dir.write_spec(spec.to_toml())
         log = run_dir.episodes_writer()
@@ -81,7 +108,7 @@ def train_local(
 
     def on_episode(summary: EpisodeSummary) -> None:
         rec = summary.to_dict()
-        done = summary.episode + 1
+        done = len(records) + 1  # episodes finished (replicas finish them out of order)
         if every_eval and done % every_eval == 0:
             roll = greedy_rollout(eval_env, robots)
             rec["greedy_delivered"] = roll.delivered
@@ -96,7 +123,10 @@ def train_local(
             bar.episode(summary.steps, summary.returns, summary.delivered)
 
     try:
-        run_episodes(env, robots, spec.run.episodes, on_episode)
+        if len(replicas) > 1:
+            run_replicated(replicas, robots, spec.run.episodes, every_snap, on_episode)
+        else:
+            run_episodes(env, robots, spec.run.episodes, on_episode)
     finally:
         if bar is not None:
             bar.close()

@@ -98,6 +98,7 @@ def world_info(spec: RunSpec, env) -> WorldInfo:
         action_space={"n": env.n_actions, "names": list(env.action_names)},
         episodes=spec.run.episodes,
         max_steps=spec.world.max_steps,
+        replicas=spec.world.replicas,
     )
 
 
@@ -115,7 +116,8 @@ def run_world(
     """The world of ``spec``.  ``resume``: continue the run in ``runs_dir`` from its newest
     consistent checkpoint (rolling back every agent to it), or from its start if it has none."""
     keys = Keys(spec.run.name)
-    env = spec.world.build(spec.world_seed())
+    replicas = spec.world.build_replicas(spec.world_seed())
+    env = replicas[0]
     run_dir = RunDir(runs_dir / spec.run.name)
     keep = 0
     if resume:
@@ -133,13 +135,14 @@ def run_world(
             resend_after=resend_after,
             join_timeout=join_timeout,
             agent_timeout=agent_timeout,
-            checkpoint_every=spec.snapshots.every,
+            checkpoint_every=spec.checkpoint_every,
             on_checkpoint=run_dir.write_checkpoint,
             checkpoints=run_dir.read_checkpoints,
             on_rollback=episodes.truncate,
             on_recovery=run_dir.append_recovery,
             resume=resume,
             history_limit=history_limit,
+            replicas=replicas,
         )
         try:
             settle_heap()
@@ -206,10 +209,11 @@ def run_agent(
             keys,
             robot,
             episodes=info.episodes,
-            snapshot_every=spec.snapshots.every,
+            snapshot_every=spec.checkpoint_every,
             save_snapshot=run_dir.write_snapshot,
             world_timeout=world_timeout,
             restore=restore,
+            replicas=spec.world.replica_count,
         )
         try:
             settle_heap()

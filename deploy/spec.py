@@ -110,6 +110,12 @@ class RunSpec:
     supervision: SupervisionConfig = field(default_factory=SupervisionConfig)
 
     # -- derived --------------------------------------------------------------------------
+    @property
+    def checkpoint_every(self) -> int:
+        """Episodes between checkpoints: ``snapshots.every`` episodes of every replica
+        (``snapshots.every`` x ``world.replicas`` episodes of the run)."""
+        return self.snapshots.every * self.world.replica_count
+
     def world_seed(self) -> int:
         return derive_seed(self.run.seed, "world", 0)
 

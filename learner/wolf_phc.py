@@ -125,6 +125,8 @@ class WoLFPHC:
         self._pibar: list[list[float]] = []
         self._count: list[int] = []
         self._trace: dict[tuple[int, int], float] = {}
+        # replicated runs: the traces of replicas 1, 2, ... (replica 0's is _trace)
+        self._slot_traces: dict[int, dict[tuple[int, int], float]] = {}
         self.prior: Callable[[State], Sequence[float]] | None = None
         self._set_constants()
 
@@ -170,12 +172,20 @@ class WoLFPHC:
 
     # -- learning ---------------------------------------------------------------------------
     def update(
-        self, state: State, action: int, reward: float, next_state: State, done: bool
+        self,
+        state: State,
+        action: int,
+        reward: float,
+        next_state: State,
+        done: bool,
+        slot: int = 0,
     ) -> None:
         """One step of eqs. 11-15 for the transition (state, action, reward, next_state).
 
         ``done`` means the episode terminated at ``next_state`` (no bootstrap).  For a time-limit
-        truncation pass ``done=False``.
+        truncation pass ``done=False``.  ``slot``: the replica the transition comes from (a
+        replicated run interleaves the episodes of its replicas; each has its own eligibility
+        trace, the tables are shared).
         """
         if not 0 <= action < self.n_actions:
             raise ValueError(f"action {action!r} outside 0..{self.n_actions - 1}")
@@ -188,20 +198,20 @@ class WoLFPHC:
         else:
             rn = self._row.get(next_state)
             target = reward + self._gamma * (max(self._q[rn]) if rn is not None else 0.0)
-        if self._trace or self.config.trace_lambda > 0.0:
-            self._traced_q_update(r, action, target)
+        trace = self._trace if slot == 0 else self._slot_traces.setdefault(slot, {})
+        if trace or self.config.trace_lambda > 0.0:
+            self._traced_q_update(r, action, target, trace)
         else:
             q[action] = self._keep * q[action] + self._alpha * target  # eq. 11
         self._move_policy(r)
         if done:
-            self._trace.clear()
+            trace.clear()
 
-    def _traced_q_update(self, r: int, action: int, target: float) -> None:
+    def _traced_q_update(self, r: int, action: int, target: float, trace: dict) -> None:
         """eq. 11 with a replacing eligibility trace: every recently visited pair moves by
         alpha * e * TD error, the current one exactly as eq. 11."""
         q = self._q[r]
         td = target - q[action]
-        trace = self._trace
         for k in [k for k in trace if k[0] == r]:
             del trace[k]  # replacing traces: the state's other actions are reset
         decay = self._gamma * self.config.trace_lambda
@@ -255,9 +265,14 @@ class WoLFPHC:
         self._count.append(0)
         return r
 
-    def end_episode(self) -> None:
-        """Close an episode: clear traces, decay epsilon (the per-episode reading of lambda)."""
-        self._trace.clear()
+    def end_episode(self, slot: int = 0) -> None:
+        """Close an episode (of replica ``slot``): clear its trace, decay epsilon (the
+        per-episode reading of lambda; every finished episode decays it, whichever replica
+        played it)."""
+        if slot == 0:
+            self._trace.clear()
+        else:
+            self._slot_traces.pop(slot, None)
         self.episodes += 1
         c = self.config
         self.epsilon = max(c.epsilon_min, self.epsilon * c.epsilon_decay)
@@ -303,7 +318,11 @@ class WoLFPHC:
 
     # -- snapshots --------------------------------------------------------------------------
     def to_snapshot(self) -> bytes:
-        """Everything needed to resume this learner exactly, as versioned msgpack bytes."""
+        """Everything needed to resume this learner exactly, as versioned msgpack bytes.
+        Replicated runs take snapshots between episodes, where every replica's trace is
+        empty (ValueError otherwise: replica traces are not part of the format)."""
+        if any(self._slot_traces.values()):
+            raise ValueError("a replica's episode is in progress: snapshots are taken between")
         trace = sorted(self._trace.items())
         return pack_snapshot(
             n_actions=self.n_actions,

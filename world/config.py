@@ -13,6 +13,7 @@ from world.base import World
 from world.grid import MAX_AGENTS, GridTransport, load_layout, random_layout
 
 KINDS = ("grid", "arena")
+MAX_REPLICAS = 1024  # bus.messages.MAX_REPLICAS
 # Keys that only one kind reads, and each kind's defaults for the shared ones.
 _ONLY = {
     "obstacles": "grid",
@@ -67,6 +68,7 @@ class WorldConfig:
     bearing_noise: float | None = None
     substeps: int | None = None
     collision_reward: float | None = None
+    replicas: int | None = None  # copies of the task stepped each tick (None: 1, the paper's)
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -83,6 +85,13 @@ class WorldConfig:
         for key in _FLOATS:  # TOML writes 1 for 1.0: keep digests independent of that
             if getattr(self, key) is not None:
                 object.__setattr__(self, key, float(getattr(self, key)))
+        if self.replicas is not None:
+            if not 1 <= self.replicas <= MAX_REPLICAS:
+                raise ValueError(
+                    f"world.replicas must be in 1..{MAX_REPLICAS}, got {self.replicas}"
+                )
+            if self.replicas == 1:  # the default, spelled out: same spec, same digest
+                object.__setattr__(self, "replicas", None)
         top = _MAX_AGENTS[self.kind]
         if not 1 <= self.agents <= top:
             raise ValueError(f"world.agents must be in 1..{top}, got {self.agents}")
@@ -115,6 +124,15 @@ class WorldConfig:
         if self.kind == "arena":
             return _arena().load_arena(self.layout)
         return load_layout(self.layout)
+
+    @property
+    def replica_count(self) -> int:
+        return self.replicas or 1
+
+    def build_replicas(self, seed: int) -> list[World]:
+        """One world per replica, all alike (a world's episodes depend on its seed and the
+        episode number, and every replica plays other episodes)."""
+        return [self.build(seed) for _ in range(self.replica_count)]
 
     def build(self, seed: int) -> World:
         """The world this config describes, its randomness (if any) drawn from ``seed``."""

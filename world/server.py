@@ -32,7 +32,7 @@ import logging
 import threading
 import time
 from array import array
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import zenoh
@@ -47,6 +47,8 @@ from bus.messages import (
     History,
     MessageError,
     Obs,
+    ReplicatedAct,
+    ReplicatedObs,
     Rollback,
     RolledBack,
     Scene,
@@ -55,7 +57,7 @@ from bus.messages import (
 )
 from bus.session import payload_bytes
 from world.base import World
-from world.episodes import EpisodeSummary, Lockstep
+from world.episodes import AgentView, EpisodeSummary, Lockstep, ReplicatedLockstep
 from world.history import DEFAULT_LIMIT, EpisodeHistory
 
 log = logging.getLogger("wolfpack.world")
@@ -126,10 +128,18 @@ class WorldServer:
         on_recovery: Callable[[dict], None] | None = None,
         resume: bool = False,
         history_limit: int = DEFAULT_LIMIT,
+        replicas: Sequence[World] = (),
     ) -> None:
+        """``replicas``: a replicated run's worlds (``env`` first); every tick steps each
+        (``world.episodes.ReplicatedLockstep``, episodes drained every ``checkpoint_every``)
+        and every agent gets one ``obs`` version 2 carrying all of them."""
         self.session = session
         self.keys = keys
         self.env = env
+        self.replicas = list(replicas) if len(replicas) > 1 else [env]
+        if self.replicas[0] is not env:
+            raise ValueError("a replicated run's first world is env")
+        self._replicated = len(self.replicas) > 1
         self.info = info
         self.agent_ids = list(info.agents)
         self.on_episode = on_episode
@@ -184,7 +194,12 @@ class WorldServer:
             self.drops.drop("act", "unknown-agent", key)
             return
         try:
-            msg = Act.decode_for(payload_bytes(sample), self._n_actions)
+            if self._replicated:
+                msg = ReplicatedAct.decode_for(
+                    payload_bytes(sample), self._n_actions, len(self.replicas)
+                )
+            else:
+                msg = Act.decode_for(payload_bytes(sample), self._n_actions)
         except MessageError as exc:
             self.drops.drop("act", exc.reason, f"agent {aid}: {exc}")
             return
@@ -196,8 +211,14 @@ class WorldServer:
                 self.drops.drop("act", why, f"agent {aid} tick {msg.tick}, world at {self._tick}")
             elif aid not in self._pending:
                 self.stats.duplicates += 1
-            elif (msg.action is None) != self._tick_done:
-                want = "an acknowledgement (nil)" if self._tick_done else "an action"
+            elif self._nil_pattern(msg.action) != self._tick_done:
+                want = (
+                    f"nil exactly at replicas {[r for r, d in enumerate(self._tick_done) if d]}"
+                    if self._replicated
+                    else "an acknowledgement (nil)"
+                    if self._tick_done
+                    else "an action"
+                )
                 self.drops.drop("act", "protocol", f"agent {aid} tick {msg.tick}: expected {want}")
             else:
                 self._actions[aid] = msg.action
@@ -346,7 +367,7 @@ class WorldServer:
         if self._resume:
             self._rollback_wanted = "resume"
         else:
-            self._loop = Lockstep(self.env, self.info.episodes)
+            self._loop = self._make_loop(0, 0)
             with self._lock:
                 self._publish_tick()
         seen = -1
@@ -414,9 +435,7 @@ class WorldServer:
             if self.on_rollback is not None:
                 self.on_rollback(episode)
             self.history.truncate(episode)
-            self._loop = Lockstep(
-                self.env, self.info.episodes, start_episode=episode, start_tick=tick
-            )
+            self._loop = self._make_loop(episode, tick)
             self._unsaved = []
             self._saved = dict.fromkeys(self.agent_ids, episode)  # every agent holds it
             self.stats.episodes = episode
@@ -474,8 +493,25 @@ class WorldServer:
                 time.sleep(0.1)
         return refused
 
+    def _make_loop(self, episode: int, tick: int) -> Lockstep | ReplicatedLockstep:
+        if self._replicated:
+            return ReplicatedLockstep(
+                self.replicas, self.info.episodes, drain_every=self.checkpoint_every,
+                start_episode=episode, start_tick=tick,
+            )  # fmt: skip
+        return Lockstep(self.env, self.info.episodes, start_episode=episode, start_tick=tick)
+
+    def _nil_pattern(self, action):
+        """Where an act answers nil: a bool (one world) or one per replica."""
+        if self._replicated:
+            return tuple(a is None for a in action)
+        return action is None
+
     def _publish_tick(self) -> None:
         """Send the current tick's observations (caller holds the lock)."""
+        if self._replicated:
+            self._publish_replicated_tick()
+            return
         views = self._loop.views()
         v0 = views[0]
         self._tick = v0.tick
@@ -495,6 +531,30 @@ class WorldServer:
         if self._state_watched:
             self._put_state(state_pub, views)
 
+    def _publish_replicated_tick(self) -> None:
+        loop = self._loop
+        views = loop.views()
+        self._tick = loop.tick
+        # nil is due where an episode ends and where a replica is idle
+        self._tick_done = tuple(
+            e is None or d for e, d in zip(views[0].episode, loop.ending(), strict=True)
+        )
+        self._pending = set(self.agent_ids)
+        self._actions = {}
+        self._payloads = {
+            i: ReplicatedObs(*v).encode() for i, v in zip(self.agent_ids, views, strict=True)
+        }
+        obs_pubs, state_pub, _ = self._pubs
+        self._t_tick = time.perf_counter()
+        for i in self.agent_ids:
+            obs_pubs[i].put(self._payloads[i])
+        if self._state_watched and views[0].episode[0] is not None:
+            v = views[0]
+            self._put_state(state_pub, [AgentView(
+                v.tick, v.episode[0], v.step[0], v.observation[0], v.reward[0],
+                v.terminated[0], v.truncated[0],
+            )])  # fmt: skip
+
     def _complete_tick(self) -> None:
         """Every answer is in: step, report a finished episode, publish the next tick (caller
         holds the lock; runs on the act callback's thread)."""
@@ -507,11 +567,15 @@ class WorldServer:
                 stats.stalls += 1
                 stats.stall_seconds += dt
             loop = self._loop
-            summary = loop.advance([self._actions[i] for i in self.agent_ids])
-            if summary is not None:
+            ended = loop.advance([self._actions[i] for i in self.agent_ids])
+            if ended is None:
+                ended = ()
+            elif not self._replicated:
+                ended = (ended,)
+            for summary in ended:
                 stats.episodes += 1
                 every = self.checkpoint_every
-                done = summary.episode + 1
+                done = stats.episodes
                 if every and done % every == 0 and not loop.finished and self.on_checkpoint:
                     self._unsaved.append((done, loop.tick))
                     for aid in self._legacy_saved:  # it wrote before it acknowledged
@@ -523,13 +587,16 @@ class WorldServer:
                     summary.returns,
                     summary.delivered,
                     self._tick,
-                    loop.finished,
+                    loop.finished and summary is ended[-1],
+                    summary.replica,
                 ).encode()
                 self._pubs[2].put(episode)
-                self.history.append(summary.episode, episode)
+                # the history numbers episodes as they finish (replicas finish out of order)
+                self.history.append(done - 1, episode)
                 if self._history_watched:
-                    e = summary.episode
-                    page = self._history_payload(e, [episode], self.history.retained_from, e + 1)
+                    page = self._history_payload(
+                        done - 1, [episode], self.history.retained_from, done
+                    )
                     self._history_pub.put(page)
                 if self.on_episode is not None:
                     self.on_episode(summary)
