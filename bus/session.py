@@ -2,6 +2,13 @@
 
 Multicast scouting is off unless asked for (``--multicast``): processes find each other
 through the endpoints they are given, typically one router per site.
+
+Zenoh's shared-memory transport is off too (unless a config file turns it on): with it, every
+process that puts a payload of 3 KiB or more creates a 16 MiB pool, and every process on the
+same host that receives such payloads maps the pools of all its senders.  An agent mapped
+three of them (48 MiB of its 121 MiB) under a flood of large messages; wolfpack's large
+messages (snapshots) are rare and its per-tick ones are far below 3 KiB, so the copy over
+loopback costs nothing that matters.
 """
 
 from __future__ import annotations
@@ -45,6 +52,8 @@ def make_config(
         conf.insert_json5("mode", json.dumps(mode))
     if config_file is None or multicast:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    if config_file is None:
+        conf.insert_json5("transport/shared_memory/enabled", "false")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if listen:

@@ -296,7 +296,7 @@ def zenoh_config(
             "mode": "router",
             "listen": {"endpoints": [router_endpoint]},
             "scouting": {"multicast": {"enabled": False}},
-            "transport": {"link": {"tls": tls}},
+            "transport": {"link": {"tls": tls}, "shared_memory": {"enabled": False}},
             "access_control": access_rules(run, identities),
         }
     tls |= {"connect_certificate_base64": _b64(cert_pem),
@@ -305,7 +305,7 @@ def zenoh_config(
         "mode": "client",
         "connect": {"endpoints": [router_endpoint]},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"tls": tls}},
+        "transport": {"link": {"tls": tls}, "shared_memory": {"enabled": False}},
     }
 
 

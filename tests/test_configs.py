@@ -21,6 +21,7 @@ def test_configs_parse_with_the_documented_mode(name, mode):
     conf = json.loads(str(make_config(CONFIGS / f"{name}.json5")))
     assert conf["mode"] == mode
     assert conf["scouting"]["multicast"]["enabled"] is False
+    assert conf["transport"]["shared_memory"]["enabled"] is False  # no 16 MiB pools mapped
     override = json.loads(str(make_config(CONFIGS / f"{name}.json5", connect=["tcp/10.0.0.9:1"])))
     assert override["connect"]["endpoints"] == ["tcp/10.0.0.9:1"]
 
