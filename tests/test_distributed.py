@@ -317,7 +317,9 @@ def test_bad_input_on_every_key_is_dropped_counted_and_changes_nothing(tmp_path)
     for i in range(2):
         agent = json.loads((fuzzed.path / f"agent-{i}.stats.json").read_text())["drops"]
         for reason in ("malformed", "stale-tick", "unexpected-tick", "range", "version",
-                       "oversized", "field", "kind", "conflict"):  # fmt: skip
+                       "oversized", "field", "kind"):  # fmt: skip
+            # "conflict" needs a bad observation to land between an agent's answer and the
+            # world's next tick, which a live run only sometimes allows: see the next test
             assert agent.get(f"obs/{reason}", 0) > 0, agent
         for reason in ("malformed", "version"):
             assert agent.get(f"rollback/{reason}", 0) > 0, agent
@@ -373,3 +375,43 @@ def test_ctrl_c_stops_every_process_cleanly(tmp_path):
     assert up.returncode == 130
     _, alive = psutil.wait_procs(children, timeout=15)
     assert not alive
+
+
+def test_an_agent_drops_a_conflicting_observation_and_answers_a_resend_again():
+    """An agent that has answered tick t drops a different observation for tick t
+    ("conflict") and answers the world's resend of the same bytes with the same reply; the
+    obs handler runs on a real Zenoh session whose act publisher we watch."""
+    from agents.process import AgentProcess
+    from bus.keys import Keys
+    from bus.messages import Act, Obs
+    from deploy.local import make_robot
+    from deploy.spec import load_spec
+
+    spec = load_spec(PAPER)
+    env = spec.world.build(0)
+    robot = make_robot(spec, 0, env.n_actions, env.observation_space)
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{free_port()}"]))
+    keys = Keys("conflict")
+    replies: list[bytes] = []
+    with zenoh.open(conf) as session:
+        session.declare_subscriber(keys.act(0), lambda s: replies.append(s.payload.to_bytes()))
+        proc = AgentProcess(session, keys, robot, episodes=1, snapshot_every=1,
+                            save_snapshot=lambda *a: None)  # fmt: skip
+        proc._act_pub = session.declare_publisher(keys.act(0))
+        env.reset(episode=0)
+        seen = tuple(int(v) for v in env.observations()[0])
+        obs = Obs(0, 0, 0, seen, 0.0, False, False).encode()
+        other = Obs(0, 0, 0, seen, -1.0, False, False).encode()
+        proc._handle_obs(obs)
+        proc._handle_obs(other)  # a different observation for the tick it answered
+        proc._handle_obs(obs)  # the world's resend
+        deadline = time.monotonic() + 5
+        while len(replies) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    drops = proc.stats()["drops"]
+    assert drops == {"obs/conflict": 1}, drops
+    assert proc.duplicates == 1
+    assert len(replies) == 2 and replies[0] == replies[1]
+    assert Act.decode(replies[0]).tick == 0
