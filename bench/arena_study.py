@@ -19,7 +19,11 @@ Per seed (one subprocess each, ``--jobs`` at a time), for each configuration:
    snapshots; they answer the states a robot's table never visited).
 
 Configurations: ``paper`` is the spec as it is (every robot observes the joint 16 values of
-eq. 25); ``local`` gives each robot its own 8 values and its teammate's grasp flag.
+eq. 25); ``local`` gives each robot its own 8 values and its teammate's grasp flag; the
+``-explore`` variants keep epsilon at 0.1 at least (Table 4's decay, 0.8 x 0.7^episode,
+leaves no exploration after about 15 episodes).  The three tests are also run with
+``wolfpack eval``'s loop escape (a robot seeing an observation again for the k-th time in an
+episode shifts its greedy action by k), reported apart: it is not the paper's policy.
 
 Writes ``bench/out/arena_study.json``, prints the tables, and draws
 ``docs/arena_learning.png`` (share of the three tests delivered per check) and, when any
@@ -45,11 +49,15 @@ ROOT = Path(__file__).resolve().parent.parent
 SPEC = ROOT / "deploy" / "specs" / "arena-paper.toml"
 OUT = ROOT / "bench" / "out" / "arena_study.json"
 DOCS = ROOT / "docs"
+# configuration: ([world] overrides, [learner] overrides)
 CONFIGS = {
-    "paper": {},
-    "local": {"observation": "local"},
+    "paper": ({}, {}),
+    "local": ({"observation": "local"}, {}),
+    "paper-explore": ({}, {"epsilon_min": 0.1}),
+    "local-explore": ({"observation": "local"}, {"epsilon_min": 0.1}),
 }
 METHODS = ("qtable", "kernel", "mlp")
+ESCAPE = "qtable+escape"  # the Q-tables with wolfpack eval's loop escape (not eq. 26)
 
 
 # -- one seed (in a child process) -------------------------------------------------------------
@@ -57,14 +65,16 @@ def run_seed(config: str, seed: int, episodes: int, check_every: int) -> dict:
     from agents.evaluate import greedy_rollout
     from approximator.data import from_snapshots
     from approximator.models import build_model
-    from deploy.evaluation import ModelFallback, evaluate
+    from deploy.evaluation import ModelFallback, escape_rollout, evaluate
     from deploy.local import make_robots, run_episodes
     from deploy.spec import load_spec
 
     spec = load_spec(SPEC)
+    world, learner = CONFIGS[config]
     spec = replace(
         spec,
-        world=replace(spec.world, **CONFIGS[config]),
+        world=replace(spec.world, **world),
+        learner=replace(spec.learner, **learner),
         evaluation=replace(spec.evaluation, every=0),
     ).with_overrides(seed=seed, episodes=episodes, name=f"study-{config}-{seed}")
     env = spec.world.build(spec.world_seed())
@@ -82,39 +92,44 @@ def run_seed(config: str, seed: int, episodes: int, check_every: int) -> dict:
         done = summary.episode + 1
         if done % check_every == 0:
             rolls = [greedy_rollout(check_env, robots, s) for s in tests]
+            escaped = [escape_rollout(check_env, robots, s) for s in tests]
             checks.append(
                 {
                     "episode": done,
                     "delivered": [r.delivered for r in rolls],
                     "steps": [r.steps for r in rolls],
                     "outcomes": [r.outcome for r in rolls],
+                    "escape_delivered": [r.delivered for r in escaped],
+                    "escape_steps": [r.steps for r in escaped],
                 }
             )
 
     run_episodes(env, robots, episodes, on_episode)
     train_seconds = time.perf_counter() - t0
     first_all = next((c["episode"] for c in checks if all(c["delivered"])), None)
+    first_escape = next((c["episode"] for c in checks if all(c["escape_delivered"])), None)
     snaps = {r.agent_id: r.snapshot() for r in robots}
 
     evaluation: dict = {}
     delivered_frames = None
     data = from_snapshots(snaps, env.observation_space)
     models = {}
-    for method in METHODS[1:]:
+    for method in ("kernel", "mlp"):
         model = build_model(method)
         model.fit(data, env.observation_space)
         models[method] = model
     for set_name in ("tests", "random"):
         starts = list(check_env.evaluation_starts()[set_name])
-        for method in METHODS:
+        for method in (*METHODS, ESCAPE):
             factory = None
-            if method != "qtable":
+            if method in models:
                 cache: dict = {}
 
                 def factory(agent_id, col, model=models[method], cache=cache):
                     return ModelFallback(model, col, cache)
 
-            res = evaluate(check_env, snaps, method, starts, fallback_factory=factory)
+            res = evaluate(check_env, snaps, method, starts, fallback_factory=factory,
+                           escape=method == ESCAPE)  # fmt: skip
             d = res.to_dict()
             d.pop("fallback_failures", None)
             d["delivered_each"] = list(res.outcomes)
@@ -135,6 +150,7 @@ def run_seed(config: str, seed: int, episodes: int, check_every: int) -> dict:
         "states": [r.learner.n_states for r in robots],
         "checks": checks,
         "episodes_until_tests_deliver": first_all,
+        "episodes_until_tests_deliver_escape": first_escape,
         "evaluation": evaluation,
         "delivered_frames": delivered_frames,
         "scene": env.scene(),
@@ -155,25 +171,24 @@ def child(job: dict) -> dict:
 def summarise(results: list[dict], configs: list[str]) -> str:
     lines = []
     lines.append(
-        "| configuration | seeds | training episodes until the three tests deliver (Q-table) "
-        "| training episodes: collision / step limit / delivered (last 500) | states per robot |"
+        "| configuration | seeds | training episodes until the three tests deliver: greedy "
+        "Q-tables (eq. 26) | with the loop escape | training episodes: collision / step limit "
+        "/ delivered (last 500) | states per robot |"
     )
-    lines.append("|---|---:|---|---|---:|")
+    lines.append("|---|---:|---|---|---|---:|")
     for c in configs:
         rs = [r for r in results if r["config"] == c]
-        firsts = [r["episodes_until_tests_deliver"] for r in rs]
-        got = sorted(f for f in firsts if f is not None)
-        first = (
-            f"{statistics.median(got):g} ({len(got)}/{len(rs)} seeds)" if got else
-            f"never within {rs[0]['episodes']} ({len(rs)}/{len(rs)} seeds)"
-        )  # fmt: skip
+        first = _median_first([r["episodes_until_tests_deliver"] for r in rs], rs[0]["episodes"])
+        first_escape = _median_first(
+            [r["episodes_until_tests_deliver_escape"] for r in rs], rs[0]["episodes"]
+        )
         last = [r["outcomes_last_500"] for r in rs]
         tot = {k: sum(x.get(k, 0) for x in last) for k in ("collision", "step-limit", "delivered")}
         n = sum(tot.values()) or 1
         states = statistics.median(max(r["states"]) for r in rs)
         share = {k: 100 * v / n for k, v in tot.items()}
         lines.append(
-            f"| {c} | {len(rs)} | {first} | {share['collision']:.0f} % / "
+            f"| {c} | {len(rs)} | {first} | {first_escape} | {share['collision']:.0f} % / "
             f"{share['step-limit']:.0f} % / {share['delivered']:.1f} % | {states:,.0f} |"
         )
     lines.append("")
@@ -185,7 +200,7 @@ def summarise(results: list[dict], configs: list[str]) -> str:
     for c in configs:
         rs = [r for r in results if r["config"] == c]
         for set_name in ("tests", "random"):
-            for m in METHODS:
+            for m in (*METHODS, ESCAPE):
                 ev = [r["evaluation"][f"{set_name}/{m}"] for r in rs]
                 delivered = sum(e["delivered"] for e in ev)
                 total = sum(e["starts"] for e in ev)
@@ -200,6 +215,13 @@ def summarise(results: list[dict], configs: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _median_first(firsts: list, episodes: int) -> str:
+    got = sorted(f for f in firsts if f is not None)
+    if not got:
+        return f"never within {episodes} (0/{len(firsts)} seeds)"
+    return f"{statistics.median(got):g} ({len(got)}/{len(firsts)} seeds)"
+
+
 def plot(results: list[dict], configs: list[str]) -> list[Path]:
     try:
         from viewer.plots import _pyplot, _save, arena_episode
@@ -212,14 +234,13 @@ def plot(results: list[dict], configs: list[str]) -> list[Path]:
         if not rs or not rs[0]["checks"]:
             continue
         xs = [ch["episode"] for ch in rs[0]["checks"]]
-        ys = [
-            statistics.mean(sum(r["checks"][k]["delivered"]) / 3 for r in rs)
-            for k in range(len(xs))
-        ]
-        ax.plot(xs, ys, lw=1.8, marker=".", label=f"{c} ({len(rs)} seeds)")
+        for key, style in (("delivered", "-"), ("escape_delivered", ":")):
+            ys = [statistics.mean(sum(r["checks"][k][key]) / 3 for r in rs) for k in range(len(xs))]
+            label = f"{c} ({len(rs)} seeds)" + (", loop escape" if style == ":" else "")
+            ax.plot(xs, ys, ls=style, lw=1.6, marker=".", label=label)
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("training episodes")
-    ax.set_ylabel("share of Table 2's three tests delivered (greedy Q-tables)")
+    ax.set_ylabel("Table 2's tests delivered (greedy Q-tables)")
     ax.set_title("Khepera arena: WoLF-PHC (Table 4), random training starts")
     ax.legend(fontsize=8)
     out = [_save(plt, fig, DOCS / "arena_learning.png")]

@@ -257,6 +257,13 @@ class _Queries:
     def angle(body: pymunk.Body) -> float:
         return lib.cpBodyGetAngle(body._body)
 
+    @staticmethod
+    def drive(body: pymunk.Body, v: tuple[float, float], w: float) -> None:
+        """``body.velocity = v; body.angular_velocity = w`` (pymunk's setters check types
+        in a Python ``__setattr__`` on every call)."""
+        lib.cpBodySetVelocity(body._body, v)
+        lib.cpBodySetAngularVelocity(body._body, w)
+
 
 class Arena(World):
     """The arena task as a simultaneous-move environment (see the module docstring)."""
@@ -515,7 +522,7 @@ class Arena(World):
         carrying, held = self._carrying, self._held
         # a holding robot does nothing until every robot holds
         moving = [carrying or not held[i] for i in range(n)]
-        space, robots, controls = self._space, self._robots, self._controls
+        space, robots = self._space, self._robots
         for i in range(n):
             self._command(i, actions[i] if moving[i] else STAND)
         for _ in range(self.substeps):
@@ -531,9 +538,9 @@ class Arena(World):
                 self._touched = []
                 if all(held):
                     self._carrying = True
-        for body in (*robots, *controls, self._box):  # every action ends at rest
-            body.velocity = (0.0, 0.0)
-            body.angular_velocity = 0.0
+        drive = self._fast.drive
+        for body in (*robots, self._box):  # every action ends at rest (the control bodies
+            drive(body, (0.0, 0.0), 0.0)  # get their next command before anything moves)
         self._t += 1
         if self._crashed:
             self._outcome = COLLISION
@@ -564,11 +571,10 @@ class Arena(World):
         else:
             v = (0.0, 0.0)
             w = -self._omega if action == TURN_CW else (self._omega if action == TURN_CCW else 0.0)
-        control.velocity = v
-        control.angular_velocity = w
+        drive = self._fast.drive
+        drive(control, v, w)
         if not self._held[i]:  # a holder moves with the box: the joints carry it
-            body.velocity = v
-            body.angular_velocity = w
+            drive(body, v, w)
 
     def _box_in_goal(self) -> bool:
         x, y = self._box.position
@@ -579,7 +585,8 @@ class Arena(World):
     def _sense(self) -> None:
         """Every robot's 8 values; the joint and per-agent observations."""
         fast, rays, r, n = self._fast, self._rays, ROBOT_RADIUS, self.n_agents
-        cast, reach = fast.ray, r + FAR_MM
+        query, cp_space, info = lib.cpSpaceSegmentQueryFirst, fast._space, fast._ray
+        reach = r + FAR_MM
         noise, bnoise = self.sensor_noise, self.bearing_noise
         z = self._rng.normal(size=(n, 7)).tolist() if noise or bnoise else None
         bx, by = fast.position(self._box)
@@ -593,10 +600,11 @@ class Arena(World):
             th = fast.angle(body)
             flt = self._filters[i]
             seen = []
-            for a in rays:
+            for a in rays:  # the ray casts of _Queries.ray, inline: 5 a robot every step
                 c, s = math.cos(th + a), math.sin(th + a)
-                alpha = cast((px + r * c, py + r * s), (px + reach * c, py + reach * s), flt)
-                seen.append(alpha * FAR_MM if alpha is not None else math.inf)
+                start, end = (px + r * c, py + r * s), (px + reach * c, py + reach * s)
+                hit = query(cp_space, start, end, 0.0, flt, info)
+                seen.append(info.alpha * FAR_MM if hit else math.inf)
             if z is None:
                 row = [0 if mm < NEAR_MM else (1 if mm < FAR_MM else 2) for mm in seen]
             else:
