@@ -153,7 +153,7 @@ class AgentProcess:
             action = self.robot.decide(state, msg.reward, msg.terminated, msg.truncated)
             if msg.done:
                 self._episode_finished(msg.episode)
-            reply = Act(msg.tick, action, self._saved).encode()
+            reply = Act.pack(msg.tick, action, self._saved)
             self._last_tick, self._last_reply, self._last_obs = msg.tick, reply, payload
             self._expected_tick = msg.tick + 1
             self._act_pub.put(reply)

@@ -312,6 +312,9 @@ def run_real(
         "p50_us": lat["p50"],
         "p99_us": lat["p99"],
         "max_us": lat["max"],
+        "mean_us": round(w["seconds"] / w["ticks"] * 1e6, 1) if w["ticks"] else None,
+        "stalls": w.get("stalls", {}).get("count"),
+        "seconds_in_stalls": w.get("stalls", {}).get("seconds"),
         "resends": w["resends"],
         "drops": sum(w["drops"].values()),
         "drops_by_reason": w["drops"],
@@ -370,6 +373,13 @@ def summarise(rounds: list[dict]) -> dict:
             "p50_us": median(r["p50_us"] for r in runs),
             "p99_us": median(r["p99_us"] for r in runs),
             "max_us": median(r["max_us"] for r in runs),
+            "period_us": median(1e6 / r["ticks_per_second"] for r in runs),
+            "stalls_per_10k": median(
+                r["stalls"] / r["ticks"] * 1e4 for r in runs if r.get("stalls") is not None
+            ),
+            "stall_share": median(
+                r["seconds_in_stalls"] / r["seconds"] for r in runs if r.get("stalls") is not None
+            ),
             "resends": sum(r["resends"] for r in runs),
             "drops": sum(r["drops"] for r in runs),
             "peak_rss_kib": {
@@ -397,10 +407,11 @@ ROW_NAMES = {
 
 def format_table(summary: dict) -> str:
     head = (
-        "| run | agents | ticks/s | p50 us | p99 us | max us | vs fastest probe "
-        "| vs probe of its topology | resends | drops | peak RSS world / agent / router MiB |"
+        "| run | agents | ticks/s | mean tick us | p50 us | p99 us | max us | ticks > 5 ms "
+        "(per 10k; share of the time) | vs fastest probe | vs probe of its topology "
+        "| resends | drops | peak RSS world / agent / router MiB |"
     )
-    lines = [head, "|---|---:|---:|---:|---:|---:|---|---|---:|---:|---|"]
+    lines = [head, "|---|---:|---:|---:|---:|---:|---:|---|---|---|---:|---:|---|"]
     configs, ratios = summary["configs"], summary["ratios"]
 
     def rr(key: str) -> str:
@@ -421,9 +432,13 @@ def format_table(summary: dict) -> str:
                 vs_fast, vs_own = rr(f"client/fast-{n}"), rr(f"client/probe-client-{n}")
             name = ROW_NAMES[row] + (f" (`{c['label']}`)" if c["kind"] == "probe" else "")
             rss = c["peak_rss_kib"]
+            stalls = "-"
+            if c["stalls_per_10k"] is not None:
+                stalls = f"{c['stalls_per_10k']:.1f} ({c['stall_share']:.1%})"
             lines.append(
-                f"| {name} | {n} | {c['ticks_per_second']:,.0f} | {c['p50_us']:,.0f} "
-                f"| {c['p99_us']:,.0f} | {c['max_us']:,.0f} | {vs_fast} | {vs_own} "
+                f"| {name} | {n} | {c['ticks_per_second']:,.0f} | {c['period_us']:,.0f} "
+                f"| {c['p50_us']:,.0f} | {c['p99_us']:,.0f} | {c['max_us']:,.0f} | {stalls} "
+                f"| {vs_fast} | {vs_own} "
                 f"| {c['resends']} | {c['drops']} "
                 f"| {mib(rss['world'])} / {mib(rss['agent'])} / {mib(rss['router'])} |"
             )

@@ -22,6 +22,8 @@ from typing import Any, ClassVar
 
 import msgpack
 
+_packb = msgpack.packb
+
 SCHEMA_VERSION = 1  # the version of every kind that never changed
 _I63 = 2**63
 _I31 = 2**31
@@ -251,6 +253,25 @@ class Obs(Message):
     def done(self) -> bool:
         return self.terminated or self.truncated
 
+    @staticmethod
+    def pack(
+        tick: int,
+        episode: int,
+        step: int,
+        observation: tuple[int, ...],
+        reward: float,
+        terminated: bool,
+        truncated: bool,
+    ) -> bytes:
+        """``Obs(...).encode()`` without building the message (the world's hot path): the
+        same bytes, for values the world itself produced (no validation, no size check)."""
+        return _packb(
+            {"v": 1, "kind": "obs", "tick": tick, "episode": episode, "step": step,
+             "observation": observation, "reward": reward, "terminated": terminated,
+             "truncated": truncated},
+            use_bin_type=True,
+        )  # fmt: skip
+
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Obs:
         body = cls._body(payload)
@@ -305,6 +326,14 @@ class Act(Message):
         "optional: episodes done at the newest checkpoint this agent has on disk (written "
         "since its start or last rollback); absent: every checkpoint it acknowledged",
     )
+
+    @staticmethod
+    def pack(tick: int, action: int | None, saved: int | None) -> bytes:
+        """``Act(tick, action, saved).encode()`` without building the message (an agent's
+        hot path): the same bytes, for values the agent itself produced."""
+        if saved is None:
+            return _packb({"v": 1, "kind": "act", "tick": tick, "action": action})
+        return _packb({"v": 1, "kind": "act", "tick": tick, "action": action, "saved": saved})
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Act:

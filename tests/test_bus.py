@@ -302,3 +302,22 @@ def test_background_jobs_run_in_order_and_the_first_failure_is_kept():
     with pytest.raises(OSError, match="Read-only"):
         bg.close(5.0)
     assert done == list(range(50))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.integers(0, 2**63 - 1),
+    st.integers(0, 2**63 - 1),
+    st.integers(0, 2**40),
+    st.lists(st.integers(-(2**31), 2**31 - 1), min_size=1, max_size=20).map(tuple),
+    st.floats(allow_nan=False, allow_infinity=False) | st.integers(-5, 5).map(float),
+    st.booleans(),
+    st.booleans(),
+    st.none() | st.integers(0, 65535),
+    st.none() | st.integers(0, 2**63 - 1),
+)
+def test_hot_path_packers_give_the_bytes_of_encode(tick, ep, step, obs, r, term, trunc, a, saved):
+    assert Obs.pack(tick, ep, step, obs, r, term, trunc) == Obs(
+        tick, ep, step, obs, r, term, trunc
+    ).encode()
+    assert Act.pack(tick, a, saved) == Act(tick, a, saved).encode()

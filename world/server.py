@@ -518,12 +518,17 @@ class WorldServer:
         self._tick_done = v0.done
         self._pending = set(self.agent_ids)
         self._actions = {}
-        self._payloads = {
-            i: Obs(
-                v.tick, v.episode, v.step, v.observation, v.reward, v.terminated, v.truncated
-            ).encode()
-            for i, v in zip(self.agent_ids, views, strict=True)
-        }
+        # agents that observe the same (the grid's joint observation, equal rewards) get the
+        # same bytes: encode each distinct observation once
+        payloads, by_view = {}, {}
+        pack = Obs.pack
+        for i, v in zip(self.agent_ids, views, strict=True):
+            key = (v.observation, v.reward)
+            p = by_view.get(key)
+            if p is None:
+                p = by_view[key] = pack(*v)
+            payloads[i] = p
+        self._payloads = payloads
         obs_pubs, state_pub, _ = self._pubs
         self._t_tick = time.perf_counter()
         for i in self.agent_ids:
