@@ -317,7 +317,8 @@ def test_background_jobs_run_in_order_and_the_first_failure_is_kept():
     st.none() | st.integers(0, 2**63 - 1),
 )
 def test_hot_path_packers_give_the_bytes_of_encode(tick, ep, step, obs, r, term, trunc, a, saved):
-    assert Obs.pack(tick, ep, step, obs, r, term, trunc) == Obs(
-        tick, ep, step, obs, r, term, trunc
-    ).encode()
+    assert (
+        Obs.pack(tick, ep, step, obs, r, term, trunc)
+        == Obs(tick, ep, step, obs, r, term, trunc).encode()
+    )
     assert Act.pack(tick, a, saved) == Act(tick, a, saved).encode()
