@@ -15,6 +15,7 @@ from bus.messages import (
     ReplicatedObs,
     Scene,
     SnapshotMsg,
+    StateBatch,
     WorldInfo,
     WorldState,
 )
@@ -32,6 +33,7 @@ __all__ = [
     "ReplicatedObs",
     "Scene",
     "SnapshotMsg",
+    "StateBatch",
     "WorldInfo",
     "WorldState",
 ]

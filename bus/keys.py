@@ -7,6 +7,7 @@ Everything of run ``<run>`` lives under ``wolfpack/<run>/``::
     agent/<id>/snapshot   agent <id>'s latest Q-table snapshot (published, and queryable)
     agent/<id>/control    queryable on agent <id>: the world's rollback to a checkpoint
     world/state           full world state each tick, for viewers
+    world/states          the same states, batched (every 50 ms), for viewers
     world/episode         one summary per finished episode
     world/info            queryable: spec, agent ids, observation and action spaces
     world/scene           queryable: the world's static description, for viewers
@@ -69,6 +70,10 @@ class Keys:
     @property
     def world_state(self) -> str:
         return f"{self.root}/world/state"
+
+    @property
+    def world_states(self) -> str:
+        return f"{self.root}/world/states"
 
     @property
     def world_episode(self) -> str:

@@ -856,6 +856,51 @@ class History(Message):
         return data
 
 
+STATE_BATCH = 256
+"""Most ``state`` messages in one ``states`` batch."""
+
+
+def _world_states(name: str, v: Any) -> tuple[WorldState, ...]:
+    if v.__class__ is not list or not v or len(v) > STATE_BATCH:
+        raise MessageError("field", f"{name} must be a list of 1 to {STATE_BATCH} maps")
+    out = []
+    for item in v:
+        if item.__class__ is not dict:
+            raise MessageError("field", f"{name} must hold state maps")
+        ver = item.get("v")
+        if ver.__class__ is not int or ver != WorldState.schema_version:
+            raise MessageError("version", f"{name}: a state of schema version {ver!r}")
+        if item.get("kind") != WorldState.kind:
+            raise MessageError("kind", f"{name}: expected state maps, got {item.get('kind')!r}")
+        out.append(WorldState._from_body(item))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class StateBatch(Message):
+    """world -> viewers on ``world/states``: the ``state`` messages of the last few ticks (at
+    most :data:`STATE_BATCH`, or 50 ms of them) in one message.  The same states as
+    ``world/state``'s, for observers that draw every tick: one message every 50 ms costs a
+    subscriber, the router and the world far less than one per tick."""
+
+    kind: ClassVar[str] = "states"
+    max_bytes: ClassVar[int] = 8 * 1024 * 1024
+    records: tuple[WorldState, ...] = _f(_world_states, "state messages, in tick order")
+
+    def encode(self) -> bytes:
+        return self.pack([r.encode() for r in self.records])
+
+    @classmethod
+    def pack(cls, records: Sequence[bytes]) -> bytes:
+        """Encode from encoded ``state`` messages, spliced in as they are."""
+        if not 0 < len(records) <= STATE_BATCH:
+            raise MessageError("oversized", f"{len(records)} states in a batch, 1-{STATE_BATCH}")
+        packer = msgpack.Packer(use_bin_type=True)
+        head = packer.pack_map_header(3) + packer.pack("v") + packer.pack(cls.schema_version)
+        head += packer.pack("kind") + packer.pack(cls.kind) + packer.pack("records")
+        return b"".join([head, packer.pack_array_header(len(records)), *records])
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     Obs,
     Act,
@@ -875,4 +920,5 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     RolledBack,
     Scene,
     History,
+    StateBatch,
 )

@@ -30,7 +30,13 @@ from pathlib import Path
 
 from bus.keys import PREFIX, check_run
 
-PUBLIC_READ = ("world/episode", "world/state", "world/history", "approximator/answers")
+PUBLIC_READ = (
+    "world/episode",
+    "world/state",
+    "world/states",
+    "world/history",
+    "approximator/answers",
+)
 """Keys of a run every identity may subscribe to (besides public queryables)."""
 PUBLIC_QUERY = (
     "world/info",
@@ -62,7 +68,7 @@ def grants(identity: str) -> Grants:
     sub = (*PUBLIC_READ, "agent/*/snapshot")
     if identity == "world":
         return Grants(
-            put=("agent/*/obs", "world/state", "world/episode", "world/history"),
+            put=("agent/*/obs", "world/state", "world/states", "world/episode", "world/history"),
             subscribe=(*sub, "agent/*/act"),
             query=(*PUBLIC_QUERY, "agent/*/control"),
             serve=("world/info", "world/scene", "world/history"),

@@ -265,7 +265,7 @@ def run_viewer(
     with ``runs_dir`` it leaves ``viewer-<ident>.stats.json`` in the run directory (ticks
     drawn and missed, drops, CPU seconds, peak RSS)."""
     from viewer.bridge import ViewerBridge
-    from viewer.sinks import open_recording
+    from viewer.sinks import finalize_recording, open_recording
 
     keys = Keys(run)
     cpu0 = time.process_time()
@@ -282,6 +282,8 @@ def run_viewer(
     finally:
         rec.flush()
         rec.disconnect()
+        if sinks.save is not None:
+            finalize_recording(sinks.save)
         if bridge is not None and runs_dir is not None:
             stats = {
                 **bridge.stats.to_dict(),

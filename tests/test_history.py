@@ -1,10 +1,11 @@
-"""world/history without a network: the bounded store and the ``history`` message."""
+"""world/history without a network: the bounded store and the ``history`` message; and the
+``states`` batches of world/states."""
 
 import msgpack
 import pytest
 
-from bus import EpisodeEnd, History, MessageError
-from bus.messages import HISTORY_PAGE
+from bus import EpisodeEnd, History, MessageError, StateBatch, WorldState
+from bus.messages import HISTORY_PAGE, STATE_BATCH
 from world.history import EpisodeHistory
 
 
@@ -66,9 +67,9 @@ def test_episodes_must_come_in_order():
         EpisodeHistory(0)
 
 
-def reason(payload: bytes) -> str:
+def reason(payload: bytes, cls=History) -> str:
     with pytest.raises(MessageError) as e:
-        History.decode(payload)
+        cls.decode(payload)
     return e.value.reason
 
 
@@ -114,3 +115,22 @@ def test_a_rollback_truncates_and_a_resume_starts_where_the_run_does():
     fresh.append(40, episode(40).encode())
     r = reply(fresh, 0)
     assert (r.retained_from, r.first, r.finished) == (40, 40, 41) and r.records == (episode(40),)
+
+
+def test_state_batches_carry_the_states_and_refuse_bad_ones():
+    frame = {"cells": [[2, 1], [7, 1]], "grasps": [0, 0], "target": [4, 4]}
+    states = [WorldState(t, 0, t, "grid", (2, 1, 0, 7, 1, 0), (0.0, 0.0), False, False, frame)
+              for t in range(3)]  # fmt: skip
+    batch = StateBatch.decode(StateBatch.pack([s.encode() for s in states]))
+    assert batch.records == tuple(states) and StateBatch.decode(batch.encode()) == batch
+    one = msgpack.unpackb(states[0].encode())
+
+    def packed(*items):
+        return msgpack.packb({"v": 1, "kind": "states", "records": list(items)})
+
+    assert reason(packed(), StateBatch) == "field"  # empty
+    assert reason(packed(dict(one, v=1)), StateBatch) == "version"  # a retired state version
+    assert reason(packed(dict(one, kind="obs")), StateBatch) == "kind"
+    assert reason(packed(dict(one, tick=-1)), StateBatch) == "range"
+    with pytest.raises(MessageError):
+        StateBatch.pack([states[0].encode()] * (STATE_BATCH + 1))

@@ -165,8 +165,8 @@ def test_access_rules_deny_by_default_and_name_each_identity():
     }
     assert puts["agent-1"] == ["wolfpack/r1/agent/1/act", "wolfpack/r1/agent/1/snapshot"]
     assert puts["world"] == [
-        "wolfpack/r1/agent/*/obs", "wolfpack/r1/world/state", "wolfpack/r1/world/episode",
-        "wolfpack/r1/world/history",
+        "wolfpack/r1/agent/*/obs", "wolfpack/r1/world/state", "wolfpack/r1/world/states",
+        "wolfpack/r1/world/episode", "wolfpack/r1/world/history",
     ]  # fmt: skip
     assert puts["approximator"] == ["wolfpack/r1/approximator/**"]
     assert "viewer" not in puts

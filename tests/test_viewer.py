@@ -15,19 +15,22 @@ import numpy as np
 import pytest
 import rerun as rr
 import rerun.chunk
+import zenoh
 
-from bus.messages import Answer, EpisodeEnd, SnapshotMsg, WorldState
+from bus.messages import Answer, EpisodeEnd, SnapshotMsg, StateBatch, WorldState
 from deploy.local import train_local
 from deploy.rundir import RunDir
 from deploy.spec import load_spec
 from viewer import draw
 from viewer.blueprint import blueprint
+from viewer.qtable import QTable
 from viewer.worlds import HOME_CELL, PATH_CHUNK, UNVISITED_CELL, drawing_for
 
 import rrd
 from conftest import PAPER, free_port, run_wolfpack
 from test_distributed import assert_same_snapshots, client_session, train_locally
 
+BLOCK = zenoh.CongestionControl.BLOCK
 WORLD = {"map", "grid", "agents", "target", "paths/0", "paths/1", "paths/0/recent"}
 
 
@@ -152,7 +155,7 @@ def test_up_with_viewer_records_every_tick_and_writes_the_report(tmp_path):
     out = run.path / "run.rrd"
     assert rrd.verify(out).returncode == 0
     got = rrd.read(out)
-    assert len(got["/world/agents"].column("tick")) == stats["ticks"]
+    assert len(got["/world/agents"].column("Points2D:positions")) == stats["ticks"]
     assert got["/episode/steps"].column("Scalars:scalars") == [
         [float(e["steps"])] for e in run.read_episodes()
     ]
@@ -178,15 +181,15 @@ def _flood(endpoint: str, run: str) -> None:
     frame = {"cells": [[2, 1], [7, 1]], "grasps": [0, 0], "target": [4, 4]}
     good_state = WorldState(1, 0, 0, "grid", (2, 1, 0, 7, 1, 0), (0.0, 0.0), False, False, frame)
     with client_session(endpoint) as z:
-        for key in ("world/state", "world/history", "agent/0/snapshot", "approximator/answers"):
+        for key in ("world/states", "world/history", "agent/0/snapshot", "approximator/answers"):
             for payload in (b"\xc1", msgpack.packb({"v": 9, "kind": "state"}), b"x" * 70_000):
-                z.put(f"{root}/{key}", payload)
+                z.put(f"{root}/{key}", payload, congestion_control=BLOCK)  # a burst, not lost
         bad = msgpack.unpackb(good_state.encode())
         bad["observation"] = [99, 1, 0, 7, 1, 0]  # outside the grid
-        z.put(f"{root}/world/state", msgpack.packb(bad))
-        bad = msgpack.unpackb(good_state.encode())
-        bad["frame"]["cells"] = [[2, 1], [9, 1]]  # a frame off the grid
-        z.put(f"{root}/world/state", msgpack.packb(bad))
+        off = msgpack.unpackb(good_state.encode())
+        off["frame"]["cells"] = [[2, 1], [9, 1]]  # a frame off the grid
+        batch = StateBatch.pack([msgpack.packb(bad), msgpack.packb(off)])
+        z.put(f"{root}/world/states", batch, congestion_control=BLOCK)
         time.sleep(1.0)  # closing the session at once could drop what is still queued
 
 
@@ -269,7 +272,7 @@ def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs,
 
     stats = json.loads((tmp_path / run / "viewer-late.stats.json").read_text())
     assert stats["episodes"] == episodes and stats["first_tick"] > 0
-    for key in ("state/malformed", "state/version", "state/oversized", "state/range", "state/frame",
+    for key in ("state/malformed", "state/version", "state/range", "state/frame",
                 "history/malformed", "history/version", "snapshot/malformed", "snapshot/version",
                 "answer/malformed", "answer/version"):  # fmt: skip
         assert stats["drops"].get(key, 0) >= 1, (key, stats["drops"])
@@ -293,3 +296,15 @@ def test_viewer_arguments_are_checked(tmp_path, sinks):
     else:  # no sink: it serves the web viewer, and says where; no router: a clear error
         assert r.returncode == 1 and "web viewer: http://127.0.0.1:" in r.stdout
         assert "could not open a Zenoh session" in r.stderr
+
+
+def test_the_viewers_q_table_reads_a_snapshot_as_the_learner_does():
+    spec = load_spec(PAPER.with_name("grid-paper-trace.toml")).with_overrides(episodes=30)
+    for robot in train_local(spec).robots:
+        table, learner = QTable(robot.snapshot()), robot.learner
+        assert table.n_states == learner.n_states and table.epsilon == learner.epsilon
+        for s in learner.states():
+            assert table.has_state(s)
+            assert table.greedy_action(s) == learner.greedy_action(s)  # eq. 26, its tie-breaks
+            assert list(table.q_values(s)) == list(learner.q_values(s))
+        assert not table.has_state(-1) and table.greedy_action(-1) == learner.greedy_action(-1)

@@ -2,12 +2,13 @@
 
 It never slows or changes training.  What it takes from the bus, and how:
 
-* ``world/state``, ``world/history``, ``agent/*/snapshot`` and ``approximator/answers`` are
-  subscribed to: all are published with congestion control DROP (a full queue toward this
-  viewer drops them; it never blocks the world, an agent or the service).  They land in
-  bounded ring channels (``zenoh.handlers.RingChannel``), so a viewer that draws slowly loses
-  the oldest messages (counted) instead of queueing without bound or holding up Zenoh's
-  receive thread.
+* ``world/states`` (the per-tick states, batched every 50 ms: one message, not 20-100, for
+  the world, the router and this process to handle), ``world/history``, ``agent/*/snapshot``
+  and ``approximator/answers`` are subscribed to: all are published with congestion control
+  DROP (a full queue toward this viewer drops them; it never blocks the world, an agent or
+  the service).  They land in bounded ring channels (``zenoh.handlers.RingChannel``), so a
+  viewer that draws slowly loses the oldest messages (counted) instead of queueing without
+  bound or holding up Zenoh's receive thread.
 * ``world/episode`` and the lockstep's ``agent/*/obs|act`` are **not** subscribed to: they
   are published with BLOCK, and a stopped viewer (SIGSTOP) on their path would back-pressure
   the world through Zenoh's queues.  Episode summaries come on ``world/history`` instead;
@@ -39,26 +40,30 @@ from bus.messages import (
     MessageError,
     Scene,
     SnapshotMsg,
+    StateBatch,
     WorldInfo,
     WorldState,
 )
 from bus.session import payload_bytes, query_one
 from learner.snapshot import SnapshotError
-from learner.wolf_phc import WoLFPHC
 from viewer import draw
 from viewer.blueprint import blueprint
+from viewer.qtable import QTable
 from viewer.worlds import drawing_for
 from world.spaces import MultiDiscrete
 
 log = logging.getLogger("wolfpack.viewer")
 
-STATE_RING = 4096
-"""world/state messages buffered between draws (about 2 s of a fast two-agent run)."""
+STATE_RING = 256
+"""world/states batches buffered between draws (20 a second: about 12 s)."""
 SNAPSHOT_RING = 8
 HISTORY_RING = 1024
 ANSWER_RING = 1024
 SAFETY_POLL = 2.0
 """Seconds between world/history queries when no gap was seen (dropped publications)."""
+VALUES_EVERY = 1.0
+"""Seconds between redraws of an agent's value map while only its teammates move (a new
+Q-table redraws it at once)."""
 
 
 @dataclass
@@ -91,7 +96,7 @@ class ViewerBridge:
         *,
         ident: str = "0",
         poll: float = SAFETY_POLL,
-        draw_every: float = 0.1,
+        draw_every: float = 0.25,
         join_timeout: float = 120.0,
         exit_at_end: bool = True,
     ) -> None:
@@ -114,7 +119,8 @@ class ViewerBridge:
         self._episode_ticks: dict[int, int] = {}
         self._snapshot_versions: dict[int, int] = {}
         self._gap = threading.Event()
-        self._learners: dict[int, WoLFPHC] = {}
+        self._learners: dict[int, QTable] = {}
+        self._values_at: dict[int, float] = {}
         self._values_drawn: dict[int, tuple] = {}
         self._last_state: WorldState | None = None
         self.drawing = None
@@ -134,7 +140,7 @@ class ViewerBridge:
         t0 = time.monotonic()
         ring = zenoh.handlers.RingChannel
         subs = {
-            "state": s.declare_subscriber(k.world_state, ring(STATE_RING)),
+            "state": s.declare_subscriber(k.world_states, ring(STATE_RING)),
             "history": s.declare_subscriber(k.world_history, ring(HISTORY_RING)),
             "snapshot": s.declare_subscriber(k.all_snapshots, ring(SNAPSHOT_RING)),
             "answer": s.declare_subscriber(k.approximator_answers, ring(ANSWER_RING)),
@@ -280,7 +286,7 @@ class ViewerBridge:
         if msg.snapshot_version <= self._snapshot_versions.get(msg.agent, 0):
             return  # already drawn (the query at attach and the publication overlap)
         try:
-            learner = WoLFPHC.from_snapshot(msg.data)
+            learner = QTable(msg.data)
         except SnapshotError as exc:
             self.drops.drop("snapshot", "malformed", f"agent {msg.agent}: {exc}")
             return
@@ -291,19 +297,34 @@ class ViewerBridge:
         self.stats.snapshots += 1
         self._refresh_values()
 
-    def _refresh_values(self) -> None:
-        """Redraw each agent's value map whose Q-table or teammates changed since."""
+    def _refresh_values(self, *, force: bool = False) -> None:
+        """Redraw each agent's value map: at once for a new Q-table, at most every
+        VALUES_EVERY seconds while only its teammates (or the target) move."""
         state = self._last_state
+        now = time.monotonic()
         for agent, learner in self._learners.items():
+            drawn = self._values_drawn.get(agent)
             key = (id(learner), self.drawing.value_context(agent, state))
-            if self._values_drawn.get(agent) != key:
+            if drawn == key:
+                continue
+            new_table = drawn is None or drawn[0] != key[0]
+            if new_table or force or now - self._values_at.get(agent, 0.0) >= VALUES_EVERY:
                 self._values_drawn[agent] = key
+                self._values_at[agent] = now
                 draw.log_values(self.rec, self.drawing, agent, learner, state)
 
     # -- states: subscribed (DROP), drawn in batches --------------------------------------------
-    def _decode_state(self, payload: bytes) -> WorldState | None:
+    def _decode_states(self, payload: bytes) -> list[WorldState]:
+        """The valid states of one world/states batch; what fails is dropped and counted."""
         try:
-            st = WorldState.decode(payload)
+            batch = StateBatch.decode(payload)
+        except MessageError as exc:
+            self.drops.drop("state", exc.reason, exc)
+            return []
+        return [st for st in map(self._check_state, batch.records) if st is not None]
+
+    def _check_state(self, st: WorldState) -> WorldState | None:
+        try:
             self.state_space.index(st.observation)
             if len(st.rewards) != len(self.agents):
                 raise MessageError("range", f"{len(st.rewards)} rewards")
@@ -344,13 +365,11 @@ class ViewerBridge:
         """Draw everything the ring channels and the poller hold now."""
         batch: list[WorldState] = []
         while (sample := subs["state"].try_recv()) is not None:
-            st = self._decode_state(payload_bytes(sample))
-            if st is None:
-                continue
-            if batch and st.tick <= batch[-1].tick:
-                self.drops.drop("state", "stale-tick", f"tick {st.tick}")
-                continue
-            batch.append(st)
+            for st in self._decode_states(payload_bytes(sample)):
+                if batch and st.tick <= batch[-1].tick:
+                    self.drops.drop("state", "stale-tick", f"tick {st.tick}")
+                    continue
+                batch.append(st)
         if batch:
             self._draw_states(batch)
         while (sample := subs["history"].try_recv()) is not None:
@@ -382,6 +401,7 @@ class ViewerBridge:
             t_draw = time.monotonic()
             self._drain(subs)
             if stop.is_set():
+                self._refresh_values(force=True)
                 log.info("viewer %s: stopped; %s", self.ident, self._summary())
                 return
             over = self._episodes_total is not None and self._finished >= self._episodes_total
@@ -395,6 +415,7 @@ class ViewerBridge:
                 if time.monotonic() - end_seen_at > 1.0:
                     self._catch_up()
                     self._drain(subs)
+                    self._refresh_values(force=True)
                     why = "the run is over" if over else "the world left"
                     log.info("viewer %s: %s; %s", self.ident, why, self._summary())
                     return

@@ -29,7 +29,7 @@ import numpy as np
 import rerun as rr
 
 from bus.messages import Answer, EpisodeEnd, SnapshotMsg, WorldState
-from learner.wolf_phc import WoLFPHC
+from viewer.qtable import QValues
 from viewer.worlds import METHOD_COLORS, agent_color
 
 
@@ -90,7 +90,7 @@ def log_episodes(rec: rr.RecordingStream, agents: Sequence[int], records: Sequen
     )
 
 
-def log_snapshot(rec: rr.RecordingStream, msg: SnapshotMsg, learner: WoLFPHC, *, tick: int | None):
+def log_snapshot(rec: rr.RecordingStream, msg: SnapshotMsg, learner: QValues, *, tick: int | None):
     """One agent's snapshot: its visited states and exploration rate, at the last episode it
     learned from (``msg.episode - 1``) and, if known, that episode's last tick.  (Its value
     map is drawn by :func:`log_values`.)"""
@@ -105,7 +105,7 @@ def log_snapshot(rec: rr.RecordingStream, msg: SnapshotMsg, learner: WoLFPHC, *,
 
 
 def log_values(
-    rec: rr.RecordingStream, drawing, agent: int, learner: WoLFPHC, state: WorldState | None
+    rec: rr.RecordingStream, drawing, agent: int, learner: QValues, state: WorldState | None
 ) -> None:
     """Agent ``agent``'s value map from its latest Q-table, teammates fixed where they are in
     ``state``, at that state's tick (or without a time before any state was drawn)."""

@@ -42,7 +42,10 @@ def open_recording(run: str, sinks: Sinks) -> tuple[rr.RecordingStream, list[str
     out, notes = [], []
     if sinks.save is not None:
         sinks.save.parent.mkdir(parents=True, exist_ok=True)
-        out.append(rr.FileSink(str(sinks.save)))
+        # Streamed without a footer: a footer's per-chunk index stays in memory as long as the
+        # sink lives (about 30 MiB per 1,000 grid episodes here, without bound for a long
+        # run); finalize_recording adds it when the viewer stops.
+        out.append(rr.FileSink(str(sinks.save), write_footer=False))
         notes.append(f"recording to {sinks.save}")
     server = None
     if sinks.serve_web:
@@ -58,3 +61,44 @@ def open_recording(run: str, sinks: Sinks) -> tuple[rr.RecordingStream, list[str
         notes.append(f"web viewer: http://127.0.0.1:{sinks.web_port}/?url={quote(uri, safe='')}")
         notes.append(f"native viewer: rerun --connect {uri}")
     return rec, notes
+
+
+FINALIZE_MAX_BYTES = 2**30
+"""Recordings larger than this are left without a footer (adding one loads the file)."""
+
+
+def finalize_recording(path: Path) -> bool:
+    """Give a streamed recording its footer (chunk manifest), which ``rerun rrd verify`` and
+    fast random access want: ``rerun rrd merge`` rewrites it, chunks unchanged (about 2 s
+    for a 2,000-episode grid run).  Returns False, and says why, when the file is left as
+    streamed (still a valid recording for the Rerun viewer)."""
+    import shutil
+    import subprocess
+    import sys
+
+    exe = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
+    if not path.is_file():
+        return False
+    size = path.stat().st_size
+    if exe is None or size > FINALIZE_MAX_BYTES:
+        why = "no rerun CLI" if exe is None else f"{size / 2**30:.1f} GiB"
+        log.warning(
+            "%s is left without a footer (%s); `rerun rrd merge %s -o OUT.rrd` adds one",
+            path,
+            why,
+            path,
+        )
+        return False
+    tmp = path.with_name(path.name + ".merging")
+    r = subprocess.run(
+        [exe, "rrd", "merge", str(path), "-o", str(tmp)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    if r.returncode != 0 or not tmp.is_file():
+        tmp.unlink(missing_ok=True)
+        log.warning("could not add a footer to %s: %s", path, r.stderr.strip()[-300:])
+        return False
+    tmp.replace(path)
+    return True

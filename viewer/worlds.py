@@ -38,7 +38,7 @@ import rerun.blueprint as rrb
 from rerun.components import LineStrip2DBatch
 
 from bus.messages import WorldState
-from learner.wolf_phc import WoLFPHC
+from viewer.qtable import QValues
 from world.spaces import MultiDiscrete
 
 AGENT_COLORS = ((235, 120, 20), (30, 110, 230), (30, 165, 70), (165, 55, 205))
@@ -108,6 +108,7 @@ class GridDrawing:
         self._offsets = [(k - (n - 1) / 2) * 0.12 for k in range(n)]
         self._paths = [np.empty((0, 2), dtype=np.float32) for _ in range(n)]
         self._heads = [0] * n  # points in each agent's last logged head strip
+        self._grasps: tuple[int, ...] | None = None  # the grasps last labelled
         self._episode: int | None = None
 
     # -- the grid's frame: the one place a ``state`` message is read -------------------------
@@ -200,29 +201,44 @@ class GridDrawing:
             rr.TimeColumn("tick", sequence=[s.tick for s in states]),
             rr.TimeColumn("episode", sequence=[s.episode for s in states]),
         ]
-        labels = [
-            f"{i} {GRASP[g] if 0 <= g < len(GRASP) else g}"
-            for row in grasp.tolist()
-            for i, g in zip(self.agents, row, strict=True)
-        ]
         rec.send_columns(
             "world/agents",
             indexes=indexes,
-            columns=rr.Points2D.columns(positions=xy.reshape(-1, 2), labels=labels).partition(
-                [n] * b
-            ),
+            columns=rr.Points2D.columns(positions=xy.reshape(-1, 2)).partition([n] * b),
         )
         target = np.array([s.frame["target"] for s in states], dtype=np.float32).reshape(b, 2)
-        carried = (grasp != 0).all(axis=1)
         rec.send_columns(
             "world/target",
             indexes=indexes,
             columns=rr.Points2D.columns(
-                positions=np.stack([target[:, 0] - 0.5, self.height - target[:, 1] + 0.5], 1),
-                colors=[CARRIED_COLOR if c else TARGET_COLOR for c in carried.tolist()],
-                labels=["carried" if c else "" for c in carried.tolist()],
+                positions=np.stack([target[:, 0] - 0.5, self.height - target[:, 1] + 0.5], 1)
             ),
         )
+        # grasps change a few times an episode: their labels and the target's colour are
+        # logged only on the ticks where they change (latest-at carries them in between)
+        changed = []
+        for r, row in enumerate(grasp.tolist()):
+            if tuple(row) != self._grasps:
+                self._grasps = tuple(row)
+                changed.append(r)
+        if changed:
+            rows = grasp[changed].tolist()
+            at = [
+                rr.TimeColumn("tick", sequence=[states[r].tick for r in changed]),
+                rr.TimeColumn("episode", sequence=[states[r].episode for r in changed]),
+            ]
+            names = [
+                [f"{i} {GRASP[g]}" for i, g in zip(self.agents, row, strict=True)] for row in rows
+            ]
+            labels = [name for row in names for name in row]
+            agents = rr.Points2D.columns(labels=labels).partition([n] * len(rows))
+            rec.send_columns("world/agents", indexes=at, columns=agents)
+            carried = [all(row) for row in rows]
+            target = rr.Points2D.columns(
+                colors=[CARRIED_COLOR if c else TARGET_COLOR for c in carried],
+                labels=["carried" if c else "" for c in carried],
+            )
+            rec.send_columns("world/target", indexes=at, columns=target)
         self._log_paths(rec, indexes, states, xy)
         rewards = np.array([s.rewards for s in states], dtype=np.float64).reshape(b, -1)
         for k, i in enumerate(self.agents):
@@ -279,7 +295,7 @@ class GridDrawing:
 
     # -- value maps -----------------------------------------------------------------------------
     def value_map(
-        self, agent: int, learner: WoLFPHC, state: WorldState | None
+        self, agent: int, learner: QValues, state: WorldState | None
     ) -> tuple[np.ndarray, list, list, list]:
         """(image, arrow origins, arrow vectors, labels): max_a Q of agent ``agent`` over each
         of its own cells (free, not holding), every teammate fixed where it is in ``state``
@@ -338,7 +354,7 @@ class GridDrawing:
         return (mates, tuple(state.frame["target"]))
 
     def log_values(
-        self, rec: rr.RecordingStream, agent: int, learner: WoLFPHC, state: WorldState | None
+        self, rec: rr.RecordingStream, agent: int, learner: QValues, state: WorldState | None
     ) -> int:
         """Log agent ``agent``'s value map, its teammates and the target at the recording's
         current time; returns the number of cells it covers."""
@@ -623,7 +639,7 @@ class ArenaDrawing:
             obs = list(state.observation)
         return obs, (5 if self.local else 8 * k + 5)
 
-    def value_map(self, agent: int, learner: WoLFPHC, state: WorldState | None):
+    def value_map(self, agent: int, learner: QValues, state: WorldState | None):
         """(image 9 x 9, cell centres, greedy actions): max_a Q over robot ``agent``'s own
         d (rows, 0 on top) and p (columns), the rest of its observation as in ``state``."""
         obs, at = self._own(agent, state)
@@ -658,7 +674,7 @@ class ArenaDrawing:
         obs, at = self._own(agent, state)
         return tuple(obs[:at] + obs[at + 2 :])
 
-    def log_values(self, rec, agent: int, learner: WoLFPHC, state: WorldState | None) -> int:
+    def log_values(self, rec, agent: int, learner: QValues, state: WorldState | None) -> int:
         img, centres, actions, values = self.value_map(agent, learner, state)
         rec.log(f"q/{agent}/values", rr.Image(img, magnification_filter="Nearest", draw_order=0.0))
         if centres:

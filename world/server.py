@@ -5,8 +5,9 @@ One tick: publish each agent's observation on ``agent/<id>/obs`` (and the world'
 Any :class:`world.base.World` is served; ``world/scene`` answers with its static description.
 The callback that receives a tick's last answer steps the world and publishes the next tick
 itself, so a tick costs no thread hand-off inside this process.
-``world/state`` is encoded only while something subscribes to it.  Observations that get
-no answer within ``resend_after`` seconds are sent again; agents
+``world/state`` is encoded only while something subscribes to it; ``world/states`` carries
+the same states in batches of 50 ms, for viewers (one message per batch, not per tick).
+Observations that get no answer within ``resend_after`` seconds are sent again; agents
 answer a repeated tick with the same action, so loss or a slow start never changes a run.
 Messages that fail validation, answer another tick, or come from unknown agents are dropped,
 logged and counted.  ``world/history`` answers observers that attach mid-run with the
@@ -42,6 +43,7 @@ from bus.drops import DropCounter
 from bus.keys import Keys
 from bus.messages import (
     HISTORY_PAGE,
+    STATE_BATCH,
     Act,
     EpisodeEnd,
     History,
@@ -52,6 +54,7 @@ from bus.messages import (
     Rollback,
     RolledBack,
     Scene,
+    StateBatch,
     WorldInfo,
     WorldState,
 )
@@ -61,6 +64,11 @@ from world.episodes import AgentView, EpisodeSummary, Lockstep, ReplicatedLockst
 from world.history import DEFAULT_LIMIT, EpisodeHistory
 
 log = logging.getLogger("wolfpack.world")
+
+STATE_BATCH_SECONDS = 0.05
+"""world/states: a batch is published once its first state is this old (or it is full)."""
+STATE_BATCH_BYTES = 1 << 20
+"""... or once its states hold this many bytes (far below ``StateBatch.max_bytes``)."""
 
 
 STALL_SECONDS = 0.005  # a tick slower than this is counted as a stall in the stats
@@ -185,6 +193,10 @@ class WorldServer:
         self._writer = Background("world checkpoints", self._write_failed)
         self.history = EpisodeHistory(history_limit)
         self.history_queries = 0
+        self._batch: list[bytes] = []  # encoded states not yet published on world/states
+        self._batch_since = 0.0
+        self._batch_bytes = 0
+        self._states_watched = False
 
     # -- callbacks (zenoh threads) -----------------------------------------------------------
     def _on_act(self, sample: zenoh.Sample) -> None:
@@ -301,6 +313,9 @@ class WorldServer:
     def _on_history_matching(self, status: zenoh.MatchingStatus) -> None:
         self._history_watched = status.matching
 
+    def _on_states_matching(self, status: zenoh.MatchingStatus) -> None:
+        self._states_watched = status.matching
+
     # -- main loop ---------------------------------------------------------------------------
     def run(self) -> WorldStats:
         s, k = self.session, self.keys
@@ -323,6 +338,12 @@ class WorldServer:
         )
         self._history_watched = self._history_pub.matching_status.matching
         self._history_pub.declare_matching_listener(self._on_history_matching)
+        # ... and the states batched: one message per 50 ms costs far less than one per tick
+        self._states_pub = s.declare_publisher(
+            k.world_states, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._states_watched = self._states_pub.matching_status.matching
+        self._states_pub.declare_matching_listener(self._on_states_matching)
         s.declare_subscriber(k.all_acts, self._on_act)
         s.declare_queryable(k.world_info, self._on_info)
         s.declare_queryable(k.world_scene, self._on_scene)
@@ -379,6 +400,8 @@ class WorldServer:
                 stall = None
                 continue
             with self._lock:
+                if self._batch and time.perf_counter() - self._batch_since >= STATE_BATCH_SECONDS:
+                    self._flush_states()  # ticks are slow: do not hold states back
                 if self._tick != seen:  # progress since the last look
                     seen = self._tick
                     if stall is not None and time.monotonic() - stall[0] > 1.0:
@@ -533,8 +556,32 @@ class WorldServer:
         self._t_tick = time.perf_counter()
         for i in self.agent_ids:
             obs_pubs[i].put(self._payloads[i])
-        if self._state_watched:
-            self._put_state(state_pub, views)
+        self._publish_state(state_pub, views)
+
+    def _publish_state(self, state_pub, views) -> None:
+        """The tick's state on world/state and into the world/states batch, for whichever
+        has a subscriber (caller holds the lock)."""
+        if self._state_watched or self._states_watched:
+            state = self._encode_state(views)
+            if self._state_watched:
+                state_pub.put(state)
+            if self._states_watched:
+                self._batch.append(state)
+                self._batch_bytes += len(state)
+                if len(self._batch) == 1:
+                    self._batch_since = self._t_tick
+                if (
+                    len(self._batch) >= STATE_BATCH
+                    or self._batch_bytes >= STATE_BATCH_BYTES
+                    or self._t_tick - self._batch_since >= STATE_BATCH_SECONDS
+                ):
+                    self._flush_states()
+
+    def _flush_states(self) -> None:
+        """Publish the batched states on world/states (caller holds the lock)."""
+        if self._batch:
+            batch, self._batch, self._batch_bytes = self._batch, [], 0
+            self._states_pub.put(StateBatch.pack(batch))
 
     def _publish_replicated_tick(self) -> None:
         loop = self._loop
@@ -553,9 +600,9 @@ class WorldServer:
         self._t_tick = time.perf_counter()
         for i in self.agent_ids:
             obs_pubs[i].put(self._payloads[i])
-        if self._state_watched and views[0].episode[0] is not None:
+        if views[0].episode[0] is not None:
             v = views[0]
-            self._put_state(state_pub, [AgentView(
+            self._publish_state(state_pub, [AgentView(
                 v.tick, v.episode[0], v.step[0], v.observation[0], v.reward[0],
                 v.terminated[0], v.truncated[0],
             )])  # fmt: skip
@@ -607,6 +654,7 @@ class WorldServer:
                     self.on_episode(summary)
             if loop.finished:
                 self._pending = set()
+                self._flush_states()
                 self._done.set()
             else:
                 self._publish_tick()
@@ -630,21 +678,19 @@ class WorldServer:
         self._fatal = exc
         self._done.set()
 
-    def _put_state(self, pub, views) -> None:
+    def _encode_state(self, views) -> bytes:
         v = views[0]
-        pub.put(
-            WorldState(
-                v.tick,
-                v.episode,
-                v.step,
-                self.env.kind,
-                self._loop.observation,
-                self._loop.rewards,
-                v.terminated,
-                v.truncated,
-                self.env.frame(),
-            ).encode()
-        )
+        return WorldState(
+            v.tick,
+            v.episode,
+            v.step,
+            self.env.kind,
+            self._loop.observation,
+            self._loop.rewards,
+            v.terminated,
+            v.truncated,
+            self.env.frame(),
+        ).encode()
 
     def _check_agents(self) -> None:
         now = time.monotonic()
