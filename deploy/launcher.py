@@ -9,6 +9,7 @@ children are the same commands a user would start by hand on several machines.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import signal
@@ -271,7 +272,7 @@ def up(
     restarts = {c.name: c.restarts for c in sup.children if c.restarts}
     if restarts:
         run_dir.write_json("restarts.json", restarts)
-    report = report_from_run(spec, run_dir, seconds)
+    report = report_from_run(spec, run_dir, seconds, whole_run_served=not restarts and not resume)
     if evaluation is not None:
         report["evaluation"] = evaluation
     run_dir.write_json("report.json", report)
@@ -377,8 +378,12 @@ def _restart_or_fail(sup: Supervisor, child: Child, spec: RunSpec, write) -> Non
     sup.restart(child, argv)
 
 
-def report_from_run(spec: RunSpec, run_dir: RunDir, seconds: float) -> dict:
-    """The report of a finished distributed run, from what its processes left on disk."""
+def report_from_run(
+    spec: RunSpec, run_dir: RunDir, seconds: float, *, whole_run_served: bool = True
+) -> dict:
+    """The report of a finished distributed run, from what its processes left on disk;
+    ``seconds``: the wall clock of the whole ``up``; ``whole_run_served``: one world process
+    served every tick (no restart, no resume), so its stats time the training."""
     env = spec.world.build(spec.world_seed())
     robots = [
         Robot(i, WoLFPHC.from_snapshot(run_dir.read_snapshot(i)), env.observation_space)
@@ -386,12 +391,16 @@ def report_from_run(spec: RunSpec, run_dir: RunDir, seconds: float) -> dict:
     ]
     records = run_dir.read_episodes()
     steps = sum(r["steps"] for r in records)
-    report = build_report(spec, env, robots, records, steps, seconds, mode="distributed")
     world_stats = run_dir.path / "world-0.stats.json"
-    if world_stats.is_file():
-        import json
-
-        report["bus"] = json.loads(world_stats.read_text())
+    bus = json.loads(world_stats.read_text()) if world_stats.is_file() else None
+    # training speed over the world's serving time, not the whole of ``up`` (start-up,
+    # joining, fits, evaluation), unless that world's stats do not cover every tick
+    serving = bus.get("seconds") if bus and whole_run_served else None
+    training_seconds = serving or seconds
+    report = build_report(spec, env, robots, records, steps, training_seconds, mode="distributed")
+    report["wall_seconds"] = round(seconds, 3)
+    if bus is not None:
+        report["bus"] = bus
     return report
 
 

@@ -48,7 +48,12 @@ def format_report(report: dict, env: World | None = None) -> str:
     lines = [
         f"run {report['run']}  ({report['agents']} agents, {report['episodes']} episodes, "
         f"seed {report['seed']}, {report['mode']})",
-        f"  training steps           {t['steps']:,}  ({t['steps_per_second']:,.0f} steps/s)",
+        f"  training steps           {t['steps']:,}  ({t['steps_per_second']:,.0f} steps/s"
+        + (
+            f" over {t['seconds']:.1f} s of training; {report['wall_seconds']:.1f} s in all)"
+            if "wall_seconds" in report
+            else ")"
+        ),
         f"  deliveries in training   {t['deliveries']}/{report['episodes']}",
     ]
     first = conv.get("episodes_to_first_greedy_delivery")

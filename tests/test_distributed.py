@@ -85,6 +85,8 @@ def test_up_gives_the_same_snapshots_as_local_training(tmp_path):
     report = json.loads((dist.path / "report.json").read_text())
     assert report["mode"] == "distributed"
     assert report["bus"]["ticks"] == report["training"]["steps"] + 20
+    # training speed is timed by the world's serving seconds, not the whole of `up`
+    assert report["training"]["seconds"] == report["bus"]["seconds"] < report["wall_seconds"]
     assert_clean_world(report["bus"])
 
 
