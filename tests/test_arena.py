@@ -475,3 +475,14 @@ def test_wolfpack_eval_runs_table_2s_tests_with_every_method(tmp_path):
     assert "kernel" in r.stdout and "/3" in r.stdout
     r = run_wolfpack("eval", "--starts", "bottom-row", *common, cwd=tmp_path)
     assert r.returncode == 2 and "has no start set" in r.stderr
+
+
+def test_arena_layout_errors_are_clear(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no built-in arena layout 'nope'; built-ins:"):
+        load_arena("nope")
+    with pytest.raises(FileNotFoundError, match="arena layout file not found"):
+        load_arena(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("width = [1800, \n")
+    with pytest.raises(ValueError, match=r"arena layout file .*bad\.toml"):
+        load_arena(bad)

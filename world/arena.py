@@ -50,10 +50,8 @@ from __future__ import annotations
 
 import bisect
 import math
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +60,7 @@ import pymunk
 from pymunk._chipmunk import ffi, lib
 
 from world.base import DELIVERED, STEP_LIMIT, Observation, Start, StepResult, World
+from world.layout_files import builtin_names, read_layout_toml
 from world.spaces import MultiDiscrete
 
 FORWARD, TURN_CW, TURN_CCW, STAND = range(4)
@@ -185,28 +184,12 @@ def _rect(v: Sequence[float], what: str) -> Rect:
 
 
 def builtin_arenas() -> list[str]:
-    files = resources.files("world") / "arenas"
-    return sorted(p.name.removesuffix(".toml") for p in files.iterdir() if p.name.endswith(".toml"))
+    return builtin_names("arenas")
 
 
 def load_arena(name_or_path: str | Path) -> ArenaLayout:
     """A built-in arena by name (``paper``) or an arena TOML file by path."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise FileNotFoundError(f"arena layout file not found: {p}")
-        text = p.read_text()
-    else:
-        res = resources.files("world") / "arenas" / f"{name_or_path}.toml"
-        if not res.is_file():
-            raise FileNotFoundError(
-                f"no built-in arena {str(name_or_path)!r}; built-ins: {builtin_arenas()}"
-            )
-        text = res.read_text()
-    try:
-        return ArenaLayout.from_dict(tomllib.loads(text))
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"arena layout {name_or_path}: {exc}") from exc
+    return ArenaLayout.from_dict(read_layout_toml(name_or_path, "arenas", "arena layout"))
 
 
 def distance_bin(mm: float) -> int:

@@ -27,14 +27,13 @@ from __future__ import annotations
 
 import itertools
 import random
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from world.base import DELIVERED, STEP_LIMIT, Observation, Start, StepResult, World
+from world.layout_files import builtin_names, read_layout_toml
 from world.spaces import MultiDiscrete
 
 LEFT, RIGHT, DOWN, UP, STAND = range(5)
@@ -147,27 +146,15 @@ def _cell(c: Sequence[int], where: str = "cell") -> tuple[int, int]:
 
 
 def builtin_layouts() -> list[str]:
-    files = resources.files("world") / "layouts"
-    return sorted(p.name.removesuffix(".toml") for p in files.iterdir() if p.name.endswith(".toml"))
+    return builtin_names("layouts")
 
 
 def load_layout(name_or_path: str | Path) -> Layout:
     """A built-in layout by name (``paper``) or a layout TOML file by path."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise FileNotFoundError(f"layout file not found: {p}")
-        text = p.read_text()
-    else:
-        res = resources.files("world") / "layouts" / f"{name_or_path}.toml"
-        if not res.is_file():
-            raise FileNotFoundError(
-                f"no built-in layout {str(name_or_path)!r}; built-ins: {builtin_layouts()}"
-            )
-        text = res.read_text()
+    table = read_layout_toml(name_or_path, "layouts", "layout")
     try:
-        return Layout.from_dict(tomllib.loads(text))
-    except (tomllib.TOMLDecodeError, ValueError) as exc:
+        return Layout.from_dict(table)
+    except ValueError as exc:
         raise ValueError(f"layout file {name_or_path}: {exc}") from None
 
 
