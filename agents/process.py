@@ -19,17 +19,31 @@ once every agent holds it.  The world may roll the run back to one (a query on
 ``agent/<id>/control`` with a ``rollback``): the agent takes the learner of that episode
 boundary from the injected ``restore``, expects the checkpoint's tick next and replies
 ``rolled-back``.
+
+Evaluation (``evaluation``: ``world/info`` announces one): after its last training episode
+the agent stays.  The world's ``evaluate`` query on ``agent/<id>/control`` is answered
+``evaluating`` once the final snapshot is on disk and published (the approximator fits on
+it); from then on every ``eval_obs`` is answered with an ``eval_act``: the greedy action of
+eq. 26 in every lane (:class:`agents.evaluate.GreedyLanes`, learning nothing), where the
+table does not know the state the answer of ``approximator/act`` (through the injected
+``make_ask``, one query a tick, at most the ``evaluate``'s timeout), the table's own where
+that query fails, counted by reason in the stats.  Evaluation ticks are handled on the main
+thread (a query may wait), not in the subscriber's callback.  The agent leaves on
+``world/evaluation``.
 """
 
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 
 import zenoh
 
+from agents.evaluate import Ask, GreedyLanes
 from agents.robot import Robot
 from bus.background import Background
 from bus.drops import DropCounter
@@ -37,6 +51,11 @@ from bus.keys import Keys
 from bus.messages import (
     Act,
     EpisodeEnd,
+    EvalAct,
+    EvalObs,
+    Evaluate,
+    Evaluating,
+    EvaluationResult,
     MessageError,
     Obs,
     ReplicatedAct,
@@ -53,6 +72,9 @@ log = logging.getLogger("wolfpack.agent")
 SaveSnapshot = Callable[[int, bytes, "int | None"], object]
 Restore = Callable[[int], WoLFPHC]
 """The learner as it was after ``episode`` episodes (0: a fresh one); raises if it has none."""
+MakeAsk = Callable[[str, float], Ask]
+"""This agent's ask of ``approximator/act`` for a method, each query waiting at most the
+given seconds (``agents.evaluate.Ask``)."""
 _DROP = zenoh.CongestionControl.DROP
 
 
@@ -75,11 +97,14 @@ class AgentProcess:
         world_timeout: float = 30.0,
         restore: Restore | None = None,
         replicas: int = 1,
+        evaluation: bool = False,
+        make_ask: MakeAsk | None = None,
     ) -> None:
         """``replicas`` > 1: the world plays that many copies of the task; every ``obs``
         (version 2) carries them all and is answered with one action per replica
         (``Robot.decide_many``); ``episodes`` and ``snapshot_every`` count the episodes of
-        every replica."""
+        every replica.  ``evaluation``: stay after training for the world's evaluation,
+        asking the approximator through ``make_ask`` (None: the table alone)."""
         self.session = session
         self.keys = keys
         self.robot = robot
@@ -110,9 +135,19 @@ class AgentProcess:
         self.replicas = replicas
         self._handle = self._handle_replicated_obs if replicas > 1 else self._handle_obs
         self._writer = Background(f"agent {self.agent_id} snapshots", self._write_failed)
+        self._stay = evaluation
+        self.make_ask = make_ask
+        self._eval: GreedyLanes | None = None
+        self._eval_msg: Evaluate | None = None
+        self._eval_queue: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        self._asks: dict[str, Ask] = {}
+        self.eval_stats = {"ticks": 0, "answered": 0, "fallbacks": Counter()}
 
     # -- callbacks (zenoh threads) -----------------------------------------------------------
     def _on_obs(self, sample: zenoh.Sample) -> None:
+        if self._eval is not None:  # the main thread answers evaluation ticks
+            self._eval_queue.put(payload_bytes(sample))
+            return
         try:
             self._handle(payload_bytes(sample))
         except Exception as exc:  # a bug, not bad input: stop the process loudly
@@ -263,9 +298,13 @@ class AgentProcess:
             query.reply(self.keys.snapshot(self.agent_id), latest, congestion_control=_DROP)
 
     def _on_control(self, query: zenoh.Query) -> None:
+        payload = payload_bytes(query)
         try:
-            msg = Rollback.decode(payload_bytes(query))
+            msg = Rollback.decode(payload)
         except MessageError as exc:
+            if exc.reason == "kind":  # not a rollback: the other control query?
+                self._on_evaluate(query, payload)
+                return
             self.drops.drop("rollback", exc.reason, exc)
             query.reply_err(f"not a rollback: {exc}".encode())
             return
@@ -303,6 +342,110 @@ class AgentProcess:
         log.info("agent %d rolled back to episode %d (tick %d, rollback %d)", self.agent_id,
                  msg.episode, msg.tick, msg.generation)  # fmt: skip
 
+    # -- the evaluation phase ----------------------------------------------------------------
+    def _on_evaluate(self, query: zenoh.Query, payload: bytes) -> None:
+        try:
+            msg = Evaluate.decode(payload)
+        except MessageError as exc:
+            self.drops.drop("control", exc.reason, exc)
+            query.reply_err(f"not a rollback or an evaluate: {exc}".encode())
+            return
+        if not self._final_acked:
+            self.drops.drop("evaluate", "protocol", "training is not over")
+            query.reply_err(f"agent {self.agent_id}: its training is not over".encode())
+            return
+        self._writer.flush()  # the final snapshot is on disk and published: models fit on it
+        with self._lock:
+            if self._eval_msg is None or self._eval_msg.generation != msg.generation:
+                self.robot.ask = msg.ask
+                self._asks = {}
+                if self.make_ask is not None:
+                    self._asks = {
+                        m: self.make_ask(m, msg.timeout) for m in msg.methods if m != "qtable"
+                    }
+                self._eval_msg = msg
+                self._expected_tick = msg.tick
+                self._last_tick, self._last_reply, self._last_obs = -1, None, None
+                self._eval = GreedyLanes(
+                    self.robot, self.robot.learner.n_actions, escape=msg.escape
+                )
+                log.info(
+                    "agent %d: evaluating %s from %d %s starts (ask %s, timeout %g s)",
+                    self.agent_id,
+                    list(msg.methods),
+                    msg.n_starts,
+                    msg.starts,
+                    msg.ask,
+                    msg.timeout,
+                )
+            learner = self.robot.learner
+            reply = Evaluating(self.agent_id, msg.generation, learner.episodes, learner.n_states)
+        query.reply(self.keys.control(self.agent_id), reply.encode())
+
+    def _handle_eval_obs(self, payload: bytes) -> None:
+        """Answer one evaluation tick (main thread)."""
+        try:
+            msg = EvalObs.decode(payload)
+        except MessageError as exc:
+            self.drops.drop("eval-obs", exc.reason, exc)
+            return
+        ev = self._eval_msg
+        if msg.lanes != ev.lanes or msg.method not in ev.methods:
+            self.drops.drop(
+                "eval-obs",
+                "field",
+                f"{msg.lanes} lanes of {msg.method}: the evaluation has "
+                f"{ev.lanes} of {list(ev.methods)}",
+            )
+            return
+        index = self._space.index
+        try:
+            for s, o in zip(msg.start, msg.observation, strict=True):
+                if s is not None:
+                    index(o)
+        except ValueError as exc:
+            self.drops.drop("eval-obs", "range", exc)
+            return
+        with self._lock:
+            if msg.tick == self._last_tick and self._last_reply is not None:
+                if payload != self._last_obs:
+                    self.drops.drop(
+                        "eval-obs", "conflict", f"a different observation for tick {msg.tick}"
+                    )
+                    return
+                self.duplicates += 1
+                self._act_pub.put(self._last_reply)
+                return
+            if msg.tick != self._expected_tick:
+                why = "stale-tick" if msg.tick < self._expected_tick else "unexpected-tick"
+                self.drops.drop(
+                    "eval-obs", why, f"tick {msg.tick}, expected tick {self._expected_tick}"
+                )
+                return
+        nil = tuple(s is None or d for s, d in zip(msg.start, msg.done, strict=True))
+        actions, answered, failures = self._eval.decide(
+            msg.step, msg.observation, nil, self._asks.get(msg.method)
+        )
+        reply = EvalAct(msg.tick, tuple(actions), answered, failures).encode()
+        with self._lock:
+            self._last_tick, self._last_reply, self._last_obs = msg.tick, reply, payload
+            self._expected_tick = msg.tick + 1
+            st = self.eval_stats
+            st["ticks"] += 1
+            st["answered"] += answered
+            st["fallbacks"].update(failures)
+        self._act_pub.put(reply)
+
+    def _on_evaluation(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = EvaluationResult.decode(payload_bytes(sample))
+        except MessageError as exc:
+            self.drops.drop("evaluation", exc.reason, exc)
+            return
+        if msg.error:
+            log.warning("agent %d: the evaluation failed: %s", self.agent_id, msg.error)
+        self._finished.set()  # the run is over (an agent that joined after training, too)
+
     def _on_episode(self, sample: zenoh.Sample) -> None:
         try:
             msg = EpisodeEnd.decode(payload_bytes(sample))
@@ -310,7 +453,7 @@ class AgentProcess:
             self.drops.drop("episode", exc.reason, exc)
             return
         last = self.replicas > 1 or msg.episode == self._final_episode
-        if msg.final and last and self._final_acked:
+        if msg.final and last and self._final_acked and not self._stay:
             self._finished.set()
 
     def _on_world_alive(self, sample: zenoh.Sample) -> None:
@@ -331,16 +474,24 @@ class AgentProcess:
         self._snapshot_pub = s.declare_publisher(k.snapshot(i), congestion_control=_DROP)
         s.declare_subscriber(k.obs(i), self._on_obs)
         s.declare_subscriber(k.world_episode, self._on_episode)
+        if self._stay:
+            s.declare_subscriber(k.world_evaluation, self._on_evaluation)
         s.declare_queryable(k.snapshot(i), self._on_snapshot_query)
         s.declare_queryable(k.control(i), self._on_control)
         s.liveliness().declare_subscriber(k.alive_role("world"), self._on_world_alive)
         token = s.liveliness().declare_token(k.alive("agent", i))
         log.info("agent %d joined %s", i, k.root)
         try:
-            while not self._finished.wait(0.5):
-                gone = self._world_gone_at
-                if gone is not None and time.monotonic() - gone > self.world_timeout:
-                    raise WorldLost(f"the world left {k.root} and has not come back")
+            while not self._finished.is_set():
+                try:
+                    payload = self._eval_queue.get(timeout=0.5)
+                except queue.Empty:
+                    gone = self._world_gone_at
+                    if gone is not None and time.monotonic() - gone > self.world_timeout:
+                        why = f"the world left {k.root} and has not come back"
+                        raise WorldLost(why) from None
+                    continue
+                self._handle_eval_obs(payload)
             if self._fatal is not None:
                 raise self._fatal
             self._writer.close()  # the final snapshot is on disk before the agent leaves
@@ -359,4 +510,9 @@ class AgentProcess:
             "duplicates": self.duplicates,
             "rollbacks": self.rollbacks,
             "drops": self.drops.as_dict(),
+            **(
+                {"evaluation": {**self.eval_stats, "fallbacks": dict(self.eval_stats["fallbacks"])}}
+                if self._eval_msg is not None
+                else {}
+            ),
         }

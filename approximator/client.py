@@ -87,3 +87,23 @@ class BusFallback:
             return None
         self.answered += 1
         return int(action)
+
+
+def bus_ask(client: ApproximatorClient, agent_id: int, method: str, *, timeout: float = 0.1):
+    """``agents.evaluate.GreedyLanes``' ask over the bus: one ``approximator/act`` query for
+    a batch of states, waiting at most ``timeout``; this agent's column of the answer, or
+    ``AskFailed`` with the reason (``timeout``, or the service's error reply's)."""
+    from agents.evaluate import AskFailed
+
+    def ask(observations: Sequence[Sequence[int]]) -> list[int]:
+        try:
+            res = client.act(observations, method, timeout=timeout)
+        except ServiceError as exc:
+            raise AskFailed(exc.reason, str(exc)) from None
+        try:
+            col = res.agents.index(agent_id)
+        except ValueError:
+            raise AskFailed("unknown-agent", f"the service answers for {res.agents}") from None
+        return [row[col] for row in res.actions]
+
+    return ask

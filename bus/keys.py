@@ -12,6 +12,7 @@ Everything of run ``<run>`` lives under ``wolfpack/<run>/``::
     world/info            queryable: spec, agent ids, observation and action spaces
     world/scene           queryable: the world's static description, for viewers
     world/history         queryable: the map and the episode summaries so far (late viewers)
+    world/evaluation      the results of the evaluation phase, once it is over
     alive/<role>/<id>     liveliness token of every process (role: world, agent, ...)
     approximator/fit      queryable of the approximator service: fit models on the snapshots
     approximator/act      queryable: actions for a batch of states
@@ -90,6 +91,10 @@ class Keys:
     @property
     def world_history(self) -> str:
         return f"{self.root}/world/history"
+
+    @property
+    def world_evaluation(self) -> str:
+        return f"{self.root}/world/evaluation"
 
     # liveliness
     def alive(self, role: str, ident: int | str) -> str:

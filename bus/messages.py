@@ -9,7 +9,11 @@ version; a change that old readers would misread gets a new version of that kind
 a version this build no longer speaks is refused with what changed.
 
 Versions: ``state`` is 2 (world-agnostic since the arena: the world's ``frame`` replaced the
-grid's ``target``); every other kind is 1 (:data:`SCHEMA_VERSION`).
+grid's ``target``); ``obs`` and ``act`` have a version 2 for replicated runs beside version 1;
+every other kind is 1 (:data:`SCHEMA_VERSION`).  The evaluation phase added kinds of its own
+(``evaluate``, ``evaluating``, ``eval_obs``, ``eval_act``, ``evaluation``) and the optional
+``info.evaluation``, so no reader of an older kind can misread them: a build without them
+drops them as of an unknown kind.
 """
 
 from __future__ import annotations
@@ -591,6 +595,11 @@ def _agent_ids(name: str, v: Any) -> tuple[int, ...]:
     return ids
 
 
+def _optional_announcement(name: str, v: Any) -> dict | None:
+    """``info.evaluation`` (see :func:`_announcement`, with the evaluation's messages)."""
+    return None if v is None else _announcement(name, v)
+
+
 @dataclass(frozen=True)
 class WorldInfo(Message):
     """Reply of the ``world/info`` queryable: what an agent needs to join the run."""
@@ -608,6 +617,9 @@ class WorldInfo(Message):
     max_steps: int = _f(_uint, "step limit of an episode")
     replicas: int | None = _optional(
         _optional_uint, "copies of the task the world steps each tick (absent: 1; obs/act v2)"
+    )
+    evaluation: dict | None = _optional(  # noqa: RUF009 (a field spec, as _f)
+        _optional_announcement, "the evaluation after training (absent: none); agents stay"
     )
 
 
@@ -901,6 +913,200 @@ class StateBatch(Message):
         return b"".join([head, packer.pack_array_header(len(records)), *records])
 
 
+# -- the evaluation phase ------------------------------------------------------------------------
+EVAL_METHODS = ("qtable", *APPROX_METHODS)
+MAX_LANES = MAX_BATCH  # starts played at once: at most one approximator/act batch a tick
+ASK_MODES = ("unvisited", "uninformed")
+
+
+def _eval_method(name: str, v: Any) -> str:
+    s = _str(name, v)
+    if s not in EVAL_METHODS:
+        raise MessageError("range", f"{name} {s!r} is not one of {list(EVAL_METHODS)}")
+    return s
+
+
+def _eval_methods(name: str, v: Any) -> tuple[str, ...]:
+    if v.__class__ is not list or not 1 <= len(v) <= len(EVAL_METHODS):
+        raise MessageError("field", f"{name} must be a list of 1-{len(EVAL_METHODS)} methods")
+    out = tuple(_eval_method(name, m) for m in v)
+    if len(set(out)) != len(out):
+        raise MessageError("range", f"{name} names a method twice")
+    return out
+
+
+def _lanes(name: str, v: Any) -> int:
+    n = _uint(name, v)
+    if not 1 <= n <= MAX_LANES:
+        raise MessageError("range", f"{name} = {n} outside [1, {MAX_LANES}]")
+    return n
+
+
+def _ask_mode(name: str, v: Any) -> str:
+    s = _str(name, v)
+    if s not in ASK_MODES:
+        raise MessageError("range", f"{name} {s!r} is not one of {list(ASK_MODES)}")
+    return s
+
+
+def _query_timeout(name: str, v: Any) -> float:
+    t = _number(name, v)
+    if not 0 < t <= 60:
+        raise MessageError("range", f"{name} = {t} s outside (0, 60]")
+    return t
+
+
+def _announcement(name: str, v: Any) -> dict:
+    """``info.evaluation``: what the evaluation after training will be."""
+    d = _map(name, v)
+    return {
+        "starts": _str(f"{name}.starts", d.get("starts")),
+        "n_starts": _uint(f"{name}.n_starts", d.get("n_starts")),
+        "methods": list(_eval_methods(f"{name}.methods", d.get("methods"))),
+        "lanes": _lanes(f"{name}.lanes", d.get("lanes")),
+    }
+
+
+def _lane_list(name: str, v: Any) -> list:
+    if v.__class__ is not list or not 1 <= len(v) <= MAX_LANES:
+        raise MessageError("field", f"{name} must be a list of 1-{MAX_LANES} entries")
+    return v
+
+
+def _counts(name: str, v: Any) -> dict[str, int]:
+    d = _map(name, v)
+    if len(d) > 64:
+        raise MessageError("field", f"{name} must hold at most 64 reasons")
+    return {_str(f"{name} key", k): _uint(f"{name}[{k!r}]", n) for k, n in d.items()}
+
+
+@dataclass(frozen=True)
+class Evaluate(Message):
+    """world -> agent (the payload of a query on ``agent/<id>/control``): the run's training
+    is over and its evaluation begins.  The agent acts greedily (eq. 26) from its final
+    learner, learns nothing, expects ``tick`` next (``eval_obs``) and replies ``evaluating``;
+    it asks ``approximator/act`` (each query waiting at most ``timeout``) for the states its
+    table does not know (``ask``).  Sent again, with a new generation, when the world
+    restarts a pass (an agent rejoined)."""
+
+    kind: ClassVar[str] = "evaluate"
+    max_bytes: ClassVar[int] = 4096
+    generation: int = _f(_uint, "the world's control counter (shared with rollback), +1 each")
+    tick: int = _f(_uint, "the first evaluation tick the agent will be sent")
+    starts: str = _f(_str, "the start set's name (the world's evaluation_starts)")
+    n_starts: int = _f(_uint, "starts in the set: each is played once per method")
+    lanes: int = _f(_lanes, f"starts played at once (entries of each eval_obs), 1-{MAX_LANES}")
+    methods: tuple[str, ...] = _f(_eval_methods, "the passes, in order: qtable, kernel, mlp")
+    ask: str = _f(_ask_mode, "when to ask the approximator: unvisited or uninformed states")
+    escape: bool = _f(_bool, "loop escape (not eq. 26): see `wolfpack eval --escape`")
+    timeout: float = _f(_query_timeout, "seconds an approximator/act query may take")
+
+
+@dataclass(frozen=True)
+class Evaluating(Message):
+    """agent -> world (the reply to :class:`Evaluate`): ready, acting from a learner of
+    ``episodes`` episodes with ``states`` states in its table."""
+
+    kind: ClassVar[str] = "evaluating"
+    max_bytes: ClassVar[int] = 1024
+    agent: int = _f(_uint)
+    generation: int = _f(_uint, "echoed")
+    episodes: int = _f(_uint, "episodes the learner it acts from has learned")
+    states: int = _f(_uint, "states in its Q-table")
+
+
+@dataclass(frozen=True)
+class EvalObs(Message):
+    """world -> one agent, each evaluation tick (on ``agent/<id>/obs``): its observation in
+    every lane.  Entry r of each list is lane r; ``start`` nil: the lane is idle this tick
+    (``observation`` [], answered nil); ``done``: the lane's episode ended here (answered
+    nil)."""
+
+    kind: ClassVar[str] = "eval_obs"
+    max_bytes: ClassVar[int] = 1024 * 1024
+    tick: int = _f(_uint, "lockstep tick, continuing the run's")
+    method: str = _f(_eval_method, "the pass: qtable (the table alone), kernel or mlp")
+    start: tuple[int | None, ...] = _f(
+        lambda n, v: tuple(None if x is None else _uint(n, x) for x in _lane_list(n, v)),
+        "per lane: the index of its start in the set, nil: idle",
+    )
+    step: tuple[int, ...] = _f(
+        lambda n, v: tuple(_uint(n, x) for x in _lane_list(n, v)), "per lane: step, from 0"
+    )
+    observation: tuple[tuple[int, ...], ...] = _f(
+        lambda n, v: tuple(_ints(n, x) for x in _lane_list(n, v)), "per lane: the observation"
+    )
+    done: tuple[bool, ...] = _f(
+        lambda n, v: tuple(_bool(n, x) for x in _lane_list(n, v)),
+        "per lane: its episode ended here (delivered or step limit)",
+    )
+
+    @property
+    def lanes(self) -> int:
+        return len(self.start)
+
+    @classmethod
+    def _from_body(cls, body: dict) -> EvalObs:
+        msg = super()._from_body(body)
+        _same_lengths(cls.kind, msg.__dict__, ("start", "step", "observation", "done"))
+        for s, o, d in zip(msg.start, msg.observation, msg.done, strict=True):
+            if (s is None) != (not o) or (s is None and d):
+                raise MessageError("field", f"{cls.kind}: an idle lane has no observation")
+        return msg
+
+
+@dataclass(frozen=True)
+class EvalAct(Message):
+    """agent -> world, each evaluation tick (on ``agent/<id>/act``): its action in every
+    lane (nil where the lane's episode ended at this tick or the lane is idle), and what the
+    approximator did for it this tick."""
+
+    kind: ClassVar[str] = "eval_act"
+    max_bytes: ClassVar[int] = 64 * 1024
+    tick: int = _f(_uint, "the tick of the eval_obs this answers")
+    action: tuple[int | None, ...] = _f(
+        lambda n, v: tuple(_optional_action(n, x) for x in _lane_list(n, v)),
+        "per lane: action index or nil",
+    )
+    answered: int = _f(_uint, "lanes whose action the approximator gave this tick")
+    fallbacks: dict = _f(
+        _counts, "reason -> lanes whose query failed this tick (the table answered): timeout, ..."
+    )
+
+    @classmethod
+    def decode_for(cls, payload: bytes, n_actions: int, lanes: int) -> EvalAct:
+        msg = cls.decode(payload)
+        if len(msg.action) != lanes:
+            raise MessageError("field", f"{len(msg.action)} actions for {lanes} lanes")
+        for a in msg.action:
+            if a is not None and a >= n_actions:
+                raise MessageError("range", f"action {a} outside 0..{n_actions - 1}")
+        return msg
+
+
+@dataclass(frozen=True)
+class EvaluationResult(Message):
+    """world -> anyone (on ``world/evaluation``) when the evaluation is over: per method,
+    what ``wolfpack eval`` reports (``eval-<starts>.json``).  Agents leave on it.  With
+    ``error`` the evaluation could not be done (``methods`` holds what was finished)."""
+
+    kind: ClassVar[str] = "evaluation"
+    max_bytes: ClassVar[int] = 1024 * 1024
+    run: str = _f(_str)
+    starts: str = _f(_str, "the start set")
+    n_starts: int = _f(_uint)
+    methods: tuple[dict, ...] = _f(
+        _maps,
+        "per method: method, starts, delivered, success_rate, mean_steps, mean_ratio, "
+        "within_2x, approximator_share, fallback_failures (eval-<starts>.json's)",
+    )
+    ticks: int = _f(_uint, "evaluation ticks")
+    seconds: float = _f(_number, "wall-clock seconds of the evaluation")
+    error: str | None = _optional(
+        lambda n, v: None if v is None else _str(n, v), "why the evaluation failed, if it did"
+    )
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     Obs,
     Act,
@@ -921,4 +1127,9 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Scene,
     History,
     StateBatch,
+    Evaluate,
+    Evaluating,
+    EvalObs,
+    EvalAct,
+    EvaluationResult,
 )

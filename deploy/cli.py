@@ -135,6 +135,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         agent_timeout=args.agent_timeout,
         resume=args.resume,
         history_limit=args.history_episodes,
+        evaluate=args.evaluate,
     )
     return 0
 
@@ -441,8 +442,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--evaluate",
         metavar="STARTS",
         help="after training: fit kernel and MLP on the service and evaluate every method "
-        "from this start set (e.g. bottom-row), the robots asking approximator/act (the "
-        "whole paper pipeline)",
+        "from this start set (e.g. bottom-row): the world drives the agent processes, which "
+        "ask approximator/act for the states their tables never visited (the whole paper "
+        "pipeline)",
     )
     p.set_defaults(func=cmd_up)
 
@@ -488,6 +490,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="episode summaries world/history keeps for late viewers (default 50000, "
         "about 8 MiB; older ones are forgotten)",
+    )
+    p.add_argument(
+        "--evaluate",
+        metavar="STARTS",
+        help="after training: fit kernel and MLP on the approximator service, then evaluate "
+        "every method from this start set (e.g. bottom-row) with the agent processes, which "
+        "stay for it; writes eval-<STARTS>.json",
     )
     p.set_defaults(func=cmd_world)
 

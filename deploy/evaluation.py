@@ -120,6 +120,7 @@ class MethodResult:
     failures: dict = field(default_factory=dict)
     paths: list[tuple[tuple[int, ...], ...]] = field(default_factory=list)
     outcomes: list[bool] = field(default_factory=list)
+    episode_steps: list[int] = field(default_factory=list)  # per start, delivered or not
 
     def to_dict(self) -> dict:
         return {
@@ -136,6 +137,8 @@ class MethodResult:
             if self.agent_steps
             else 0.0,
             "fallback_failures": dict(self.failures),
+            "steps_by_start": list(self.episode_steps),
+            "delivered_by_start": list(self.outcomes),
         }
 
 
@@ -195,6 +198,7 @@ def evaluate(
         res.agent_steps += roll.steps * len(robots)
         res.paths.append(roll.frames if frames else roll.observations)
         res.outcomes.append(roll.delivered)
+        res.episode_steps.append(roll.steps)
         if roll.delivered:
             res.delivered += 1
             res.steps.append(roll.steps)
@@ -211,24 +215,210 @@ def evaluate(
     return res
 
 
-def format_table(results: Sequence[MethodResult], title: str) -> str:
+def method_result(
+    method: str,
+    episodes: Sequence,
+    n_agents: int,
+    env: World,
+    starts: Sequence,
+    *,
+    answered: int = 0,
+    failures: dict | None = None,
+    optima: dict | None = None,
+) -> MethodResult:
+    """A method's result from its episodes (``world.evaluation.EvalEpisode``, in the order of
+    ``starts``): what :func:`evaluate` reports, for the lanes of the evaluation phase."""
+    res = MethodResult(method, len(episodes), 0, answered=answered, failures=dict(failures or {}))
+    optima = {} if optima is None else optima
+    frames = env.kind != "grid"  # the arena's paths are where its robots went
+    for ep in episodes:
+        s = starts[ep.start]
+        res.agent_steps += ep.steps * n_agents
+        res.paths.append(ep.frames if frames else ep.path)
+        res.outcomes.append(ep.delivered)
+        res.episode_steps.append(ep.steps)
+        if ep.delivered:
+            res.delivered += 1
+            res.steps.append(ep.steps)
+            if s not in optima:
+                optima[s] = env.optimal_steps(s)
+            if optima[s]:
+                res.ratios.append(ep.steps / optima[s])
+    return res
+
+
+def loop_results(loop, env: World, starts: Sequence) -> list[MethodResult]:
+    """Every finished pass of an ``EvaluationLoop`` as a :class:`MethodResult`."""
+    optima: dict = {}
+    return [
+        method_result(
+            m,
+            loop.episodes(m),
+            loop.n_agents,
+            env,
+            starts,
+            answered=loop.answered[m],
+            failures=dict(loop.failures[m]),
+            optima=optima,
+        )
+        for m in loop.methods
+        if m in loop.results and all(e is not None for e in loop.results[m])
+    ]
+
+
+def model_ask(model, col: int):
+    """``GreedyLanes``' ask answered by a fitted model in this process: one batch, exactly as
+    the service answers an ``approximator/act`` query (the same array, the same call)."""
+
+    def ask(observations):
+        acts, _ = model.act(np.array([list(o) for o in observations], dtype=np.int64))
+        return [int(a) for a in acts[:, col]]
+
+    return ask
+
+
+def play_lanes(
+    envs: Sequence[World],
+    robots: Sequence[Robot],
+    plan,
+    asks: dict[str, Callable[[int, int], Callable]],
+):
+    """The evaluation phase in this process: ``plan``'s passes over ``envs`` (its lanes), each
+    robot deciding as an agent process does (``agents.evaluate.GreedyLanes``);
+    ``asks[method](agent_id, column)`` is a robot's ask for a method's pass (a method
+    without one: the tables alone).  Returns the finished ``world.evaluation.EvaluationLoop``."""
+    from agents.evaluate import GreedyLanes
+    from world.evaluation import EvaluationLoop
+
+    loop = EvaluationLoop(envs, plan.starts, plan.methods, frames=envs[0].kind != "grid")
+    team = [GreedyLanes(r, envs[0].n_actions, escape=plan.escape) for r in robots]
+    while not loop.finished:
+        loop.begin_pass()
+        factory = asks.get(loop.method)
+        ask = [None if factory is None else factory(r.agent_id, c) for c, r in enumerate(robots)]
+        while loop.in_pass:
+            views = loop.views()
+            nil = loop.expected_nil()
+            actions, answered, failures = [], 0, Counter()
+            for member, v, a in zip(team, views, ask, strict=True):
+                acts, n, f = member.decide(v.step, v.observation, nil, a)
+                actions.append(acts)
+                answered += n
+                failures.update(f)
+            loop.advance(actions, answered, failures)
+    return loop
+
+
+def format_table(results: Sequence, title: str) -> str:
+    """The evaluation table; ``results``: :class:`MethodResult` objects or their
+    ``to_dict()`` (as ``eval-<starts>.json`` holds them)."""
     lines = [
         title,
         "  method   delivered        within 2x optimum  mean steps  mean ratio  "
         "steps answered by the approximator",
     ]
     for r in results:
-        d = r.to_dict()
+        d = r if isinstance(r, dict) else r.to_dict()
         steps = f"{d['mean_steps']:.1f}" if d["mean_steps"] is not None else "-"
         ratio = f"{d['mean_ratio']:.2f}" if d["mean_ratio"] is not None else "-"
         fails = sum(d["fallback_failures"].values())
         extra = f" ({fails} fallbacks to the table)" if fails else ""
         lines.append(
-            f"  {r.method:7s}  {r.delivered:3d}/{r.starts:<3d} ({100 * d['success_rate']:5.1f} %)"
+            f"  {d['method']:7s}  {d['delivered']:3d}/{d['starts']:<3d} "
+            f"({100 * d['success_rate']:5.1f} %)"
             f"  {100 * d['within_2x']:15.1f} %  {steps:>10s}  {ratio:>10s}  "
             f"{100 * d['approximator_share']:5.1f} %{extra}"
         )
     return "\n".join(lines)
+
+
+DEFAULT_LANES = 128
+"""Starts played at once in an evaluation (at most; never more than the set has)."""
+
+
+def evaluation_plan(
+    spec,
+    env: World,
+    starts: str,
+    methods: Sequence[str],
+    *,
+    count: int = 100,
+    ask: str | None = None,
+    escape: bool = False,
+    lanes: int | None = None,
+    timeout: float | None = None,
+):
+    """The ``world.evaluation.EvaluationPlan`` of a run: the world's start set ``starts``
+    (ValueError naming the sets it has), the spec's ask and timeout unless given."""
+    from world.evaluation import EvaluationPlan
+
+    chosen = tuple(start_set(env, starts, count=count, seed=spec.run.seed))
+    if not chosen:
+        raise ValueError(f"the start set {starts!r} of this world is empty")
+    n = min(len(chosen), DEFAULT_LANES) if lanes is None else lanes
+    if not 1 <= n <= len(chosen):
+        raise ValueError(f"lanes must be 1..{len(chosen)} (the starts of {starts!r}), not {n}")
+    return EvaluationPlan(
+        starts,
+        chosen,
+        tuple(methods),
+        n,
+        ask=ask or spec.approximator.ask,
+        escape=escape,
+        timeout=spec.approximator.timeout if timeout is None else timeout,
+    )
+
+
+def evaluation_title(run: str, plan, *, where: str) -> str:
+    return (
+        f"evaluation of {run} from {len(plan.starts)} {plan.starts_name} starts "
+        f"(greedy Q-tables{', loop escape' if plan.escape else ''}, approximator where a table "
+        f"does not know the state: {plan.ask}; {where})"
+    )
+
+
+def write_evaluation(
+    spec,
+    run_dir,
+    env: World,
+    plan,
+    results: Sequence[MethodResult],
+    *,
+    where: str,
+    via_bus: bool,
+    png=None,
+    extra: dict | None = None,
+) -> dict:
+    """``eval-<starts>.json`` (and a PNG of the paths, if the viewer extra is installed) in
+    the run directory; returns the report, with its table."""
+    report = {
+        "run": spec.run.name,
+        "starts": plan.starts_name,
+        "n_starts": len(plan.starts),
+        "ask": plan.ask,
+        "via_bus": via_bus,
+        "robots": where,
+        "lanes": plan.lanes,
+        "escape": plan.escape,
+        "methods": [r.to_dict() for r in results],
+        **(extra or {}),
+    }
+    run_dir.write_json(f"eval-{plan.starts_name}.json", report)
+    if png is not False:
+        try:
+            from viewer.plots import arena_paths, evaluation_paths
+
+            out = png or run_dir.path / f"eval-{plan.starts_name}.png"
+            title = f"{spec.run.name}: {plan.starts_name} starts"
+            if env.kind == "grid":
+                evaluation_paths(env.layout, results, out, title=title)
+            else:
+                arena_paths(env.scene(), results, out, title=title)
+            report["png"] = str(out)
+        except ImportError:
+            pass
+    report["table"] = format_table(results, evaluation_title(spec.run.name, plan, where=where))
+    return report
 
 
 def run_evaluation(
@@ -244,79 +434,68 @@ def run_evaluation(
     png=None,
     log=print,
     escape: bool = False,
+    lanes: int | None = None,
 ) -> dict:
-    """Evaluate a finished run (``run_dir`` holds its snapshots) with every method.  Models
-    come from the service over the bus when ``client`` is given, else from the models the
-    service saved in ``runs/<run>/approximator/models/``, else they are fitted here with
-    the default options."""
-    from approximator.client import BusFallback
+    """Evaluate a finished run (``run_dir`` holds its snapshots) with every method, the
+    robots in this process playing the evaluation phase's lanes (:func:`play_lanes`, what
+    the agent processes do when the world drives it).  Models come from the service over
+    the bus when ``client`` is given, else from the models the service saved in
+    ``runs/<run>/approximator/models/``, else they are fitted here with the default options."""
+    from approximator.client import bus_ask
     from approximator.data import from_snapshots
     from approximator.models import build_model
     from approximator.store import ModelStore
 
     env = spec.world.build(spec.world_seed())
     snaps = {i: run_dir.read_snapshot(i) for i in range(spec.world.agents)}
-    ask = ask or spec.approximator.ask
-    timeout = spec.approximator.timeout if timeout is None else timeout
-    chosen = start_set(env, starts, count=count, seed=spec.run.seed)
+    plan = evaluation_plan(
+        spec,
+        env,
+        starts,
+        methods,
+        count=count,
+        ask=ask,
+        escape=escape,
+        lanes=lanes,
+        timeout=timeout,
+    )
     saved = ModelStore(run_dir.path / "approximator").load_models() if client is None else {}
     data = None
-    optima: dict = {}
-    results = []
+    asks: dict = {}
+    models = {}
     for method in methods:
-        factory = None
-        if method != "qtable" and client is not None:
-
-            def factory(agent_id, col, method=method):
-                return BusFallback(client, agent_id, method, timeout=timeout)
-
-        elif method != "qtable":
-            if method in saved:
-                model, record = saved[method]
-                log(f"  {method}: the service's model version {record['version']}")
-            else:
-                if data is None:
-                    data = from_snapshots(snaps, env.observation_space)
-                model = build_model(method)
-                model.fit(data, env.observation_space)
-                log(f"  {method}: no saved model; fitted here with the default options")
-            cache: dict = {}
-
-            def factory(agent_id, col, model=model, cache=cache):
-                return ModelFallback(model, col, cache)
-
-        res = evaluate(
-            env, snaps, method, chosen, fallback_factory=factory, ask=ask, optima=optima,
-            escape=escape,
-        )  # fmt: skip
-        results.append(res)
-    title = (
-        f"evaluation of {spec.run.name} from {len(chosen)} {starts} starts "
-        f"(greedy Q-tables{', loop escape' if escape else ''}, approximator where a table "
-        f"does not know the state: {ask})"
+        if method == "qtable":
+            continue
+        if client is not None:
+            asks[method] = lambda agent_id, col, m=method: bus_ask(
+                client, agent_id, m, timeout=plan.timeout
+            )
+            continue
+        if method in saved:
+            model, record = saved[method]
+            log(f"  {method}: the service's model version {record['version']}")
+            models[method] = record["version"]
+        else:
+            if data is None:
+                data = from_snapshots(snaps, env.observation_space)
+            model = build_model(method)
+            model.fit(data, env.observation_space)
+            log(f"  {method}: no saved model; fitted here with the default options")
+            models[method] = None
+        asks[method] = lambda agent_id, col, model=model: model_ask(model, col)
+    robots = robots_from_snapshots(snaps, env, plan.ask)
+    envs = [spec.world.build(spec.world_seed()) for _ in range(plan.lanes)]
+    loop = play_lanes(envs, robots, plan, asks)
+    results = loop_results(loop, env, plan.starts)
+    where = "robots in this process" + (", approximator over the bus" if client else "")
+    return write_evaluation(
+        spec,
+        run_dir,
+        env,
+        plan,
+        results,
+        where=where,
+        via_bus=client is not None,
+        png=png,
+        extra={"models": models} if models else None,
     )
-    report = {
-        "run": spec.run.name,
-        "starts": starts,
-        "n_starts": len(chosen),
-        "ask": ask,
-        "via_bus": client is not None,
-        "escape": escape,
-        "methods": [r.to_dict() for r in results],
-    }
-    run_dir.write_json(f"eval-{starts}.json", report)
-    if png is not False:
-        try:
-            from viewer.plots import arena_paths, evaluation_paths
-
-            out = png or run_dir.path / f"eval-{starts}.png"
-            title = f"{spec.run.name}: {starts} starts"
-            if env.kind == "grid":
-                evaluation_paths(env.layout, results, out, title=title)
-            else:
-                arena_paths(env.scene(), results, out, title=title)
-            report["png"] = str(out)
-        except ImportError:
-            pass
-    report["table"] = format_table(results, title)
-    return report

@@ -182,8 +182,8 @@ def up(
 
     ``approximator``: also start the approximator service (it caches the snapshots as the
     agents publish them).  ``evaluate`` (a start set, e.g. ``bottom-row``): after training,
-    fit kernel and MLP over the bus and evaluate every method from those starts, the robots
-    asking ``approximator/act`` (``report["evaluation"]``).
+    the world has the service fit kernel and MLP and plays every method from those starts
+    with the agent processes, which ask ``approximator/act`` (``report["evaluation"]``).
 
     ``viewer``: also start a viewer (``wolfpack viewer``) that records the run into
     ``runs/<run>/run.rrd``; the world starts once it listens, so the recording has every tick.
@@ -240,8 +240,9 @@ def up(
                 *common, *conf("viewer"), log_level=log_level,
             )  # fmt: skip
             _wait_for_viewer(sup.start("viewer", argv), connect, Keys(run), configs, write)
+        evaluating = ["--evaluate", evaluate] if evaluate else []
         sup.start("world", child_argv("world", "--spec", spec_file, *common, *conf("world"),
-                                      *resuming, log_level=log_level))  # fmt: skip
+                                      *resuming, *evaluating, log_level=log_level))  # fmt: skip
         for i in range(spec.world.agents):
             sup.start(
                 f"agent-{i}",
@@ -261,7 +262,7 @@ def up(
             raise ChildFailed(f"{bad.name} exited with code {bad.proc.returncode}")
         evaluation = None
         if evaluate:
-            evaluation = _fit_and_evaluate(spec, run_dir, connect, evaluate, write, configs)
+            evaluation = _read_evaluation(spec, run_dir, evaluate)
     finally:
         if bar is not None:
             bar.close()
@@ -318,27 +319,25 @@ def _stop_viewer(sup: Supervisor, write, timeout: float = 60.0) -> None:
                   "(the run is not affected)")  # fmt: skip
 
 
-def _fit_and_evaluate(spec, run_dir, connect, starts, write, configs) -> dict:
-    """The second half of the paper's pipeline over the bus: fit both models on the
-    service, then evaluate every method with the robots asking approximator/act."""
-    from approximator.client import ApproximatorClient
-    from deploy.evaluation import run_evaluation
+def _read_evaluation(spec: RunSpec, run_dir: RunDir, starts: str) -> dict:
+    """The evaluation the world played after training (``eval-<starts>.json``), with its
+    table."""
+    from deploy.evaluation import format_table
 
-    conf_file = configs.get("viewer", [None, None])[1]
-    conf = make_config(conf_file) if conf_file else make_config(mode="client", connect=[connect])
-    with open_session(conf) as session:
-        client = ApproximatorClient(session, Keys(spec.run.name))
-        fit = client.fit(["kernel", "mlp"], timeout=300)
-        for m in fit.models:
-            write(
-                f"fitted {m['method']} v{m['version']} on {m['samples']:,} samples in "
-                f"{m['seconds']:.2f} s (training accuracy {m['accuracy']:.3f})"
-            )
-        ev = run_evaluation(
-            spec, run_dir, methods=["qtable", "kernel", "mlp"], starts=starts, client=client,
-            log=write,
-        )  # fmt: skip
-    ev["fits"] = list(fit.models)
+    path = run_dir.path / f"eval-{starts}.json"
+    try:
+        ev = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ChildFailed(f"the world left no evaluation ({path}: {exc})") from None
+    title = (f"evaluation of {spec.run.name} from {ev['n_starts']} {starts} starts (greedy "
+             f"Q-tables, approximator where a table does not know the state: {ev['ask']}; "
+             f"{ev['robots']})")  # fmt: skip
+    ev["table"] = format_table(ev["methods"], title)
+    png = run_dir.path / f"eval-{starts}.png"
+    if png.is_file():
+        ev["png"] = str(png)
+    if ev.get("error"):
+        ev["table"] += f"\n  the evaluation stopped early: {ev['error']}"
     return ev
 
 

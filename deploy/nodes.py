@@ -87,7 +87,7 @@ def run_router(
             RunDir(runs_dir / run).write_stats("router", 0, stats)
 
 
-def world_info(spec: RunSpec, env) -> WorldInfo:
+def world_info(spec: RunSpec, env, evaluation: dict | None = None) -> WorldInfo:
     return WorldInfo(
         run=spec.run.name,
         world=spec.world.kind,
@@ -99,6 +99,7 @@ def world_info(spec: RunSpec, env) -> WorldInfo:
         episodes=spec.run.episodes,
         max_steps=spec.world.max_steps,
         replicas=spec.world.replicas,
+        evaluation=evaluation,
     )
 
 
@@ -112,9 +113,13 @@ def run_world(
     agent_timeout: float = 30.0,
     resume: bool = False,
     history_limit: int = DEFAULT_HISTORY,
+    evaluate: str | None = None,
 ) -> dict:
     """The world of ``spec``.  ``resume``: continue the run in ``runs_dir`` from its newest
-    consistent checkpoint (rolling back every agent to it), or from its start if it has none."""
+    consistent checkpoint (rolling back every agent to it), or from its start if it has none.
+    ``evaluate`` (a start set): after training, fit kernel and MLP on the approximator
+    service and play the evaluation phase with the agent processes (``eval-<starts>.json``,
+    what ``wolfpack eval`` writes)."""
     keys = Keys(spec.run.name)
     replicas = spec.world.build_replicas(spec.world_seed())
     env = replicas[0]
@@ -125,12 +130,18 @@ def run_world(
         keep = max(cps, default=0)
         log.info("resuming %s: checkpoints at episodes %s", spec.run.name, sorted(cps) or "none")
     run_dir.write_spec(spec.to_toml())
+    plan = None
+    if evaluate is not None:
+        from deploy.evaluation import evaluation_plan
+
+        plan = evaluation_plan(spec, env, evaluate, ("qtable", "kernel", "mlp"))
     with run_dir.episodes_writer(keep) as episodes, open_session(conf) as session:
+        hooks = {} if plan is None else _evaluation_hooks(spec, env, run_dir, session, keys, plan)
         server = WorldServer(
             session,
             keys,
             env,
-            world_info(spec, env),
+            world_info(spec, env, None if plan is None else plan.announcement()),
             on_episode=lambda summary: episodes.append(summary.to_dict()),
             resend_after=resend_after,
             join_timeout=join_timeout,
@@ -143,6 +154,11 @@ def run_world(
             resume=resume,
             history_limit=history_limit,
             replicas=replicas,
+            evaluation=plan,
+            evaluation_envs=[]
+            if plan is None
+            else [spec.world.build(spec.world_seed()) for _ in range(plan.lanes)],
+            **hooks,
         )
         try:
             settle_heap()
@@ -158,6 +174,47 @@ def run_world(
         s["tick_latency_us"]["p50"], s["tick_latency_us"]["p99"], s["resends"], s["drops"] or 0,
     )  # fmt: skip
     return s
+
+
+def _evaluation_hooks(spec: RunSpec, env, run_dir: RunDir, session, keys: Keys, plan) -> dict:
+    """The world's side of the evaluation: fit the plan's models on the approximator service
+    (over the world's session) before the passes, write ``eval-<starts>.json`` after them."""
+    from approximator.client import ApproximatorClient, ServiceError
+    from deploy.evaluation import loop_results, write_evaluation
+
+    fits: list = []
+
+    def prepare(_plan) -> None:
+        methods = [m for m in plan.methods if m != "qtable"]
+        try:
+            fit = ApproximatorClient(session, keys).fit(methods, timeout=300)
+        except ServiceError as exc:
+            log.warning(
+                "no models for the evaluation (%s): the robots will use their own "
+                "tables where they ask",
+                exc,
+            )
+            fits.append({"error": str(exc), "reason": exc.reason})
+            return
+        for m in fit.models:
+            log.info(
+                "fitted %s v%d on %d samples in %.2f s (training accuracy %.3f)",
+                m["method"],
+                m["version"],
+                m["samples"],
+                m["seconds"],
+                m["accuracy"],
+            )
+        fits.extend(fit.models)
+
+    def finish(loop, seconds: float, error: str | None) -> dict:
+        results = loop_results(loop, env, plan.starts)
+        extra = {"fits": fits, "seconds": round(seconds, 3), "error": error}
+        return write_evaluation(
+            spec, run_dir, env, plan, results, where="agent processes", via_bus=True, extra=extra
+        )
+
+    return {"prepare_evaluation": prepare, "on_evaluation": finish}
 
 
 def resolve_agent_spec(info: WorldInfo, spec: RunSpec | None) -> RunSpec:
@@ -214,6 +271,8 @@ def run_agent(
             world_timeout=world_timeout,
             restore=restore,
             replicas=spec.world.replica_count,
+            evaluation=info.evaluation is not None,
+            make_ask=_bus_asks(session, keys, agent_id),
         )
         try:
             settle_heap()
@@ -225,6 +284,14 @@ def run_agent(
         agent_id, stats["episodes"], stats["states"], stats["snapshots"], stats["drops"] or 0,
     )  # fmt: skip
     return stats
+
+
+def _bus_asks(session, keys: Keys, agent_id: int):
+    """An agent's asks of ``approximator/act`` over its own session."""
+    from approximator.client import ApproximatorClient, bus_ask
+
+    client = ApproximatorClient(session, keys)
+    return lambda method, timeout: bus_ask(client, agent_id, method, timeout=timeout)
 
 
 def run_approximator(

@@ -25,6 +25,16 @@ newest checkpoint: it pauses the ticks, asks every agent to roll back (a query o
 ``agent/<id>/control``; an older checkpoint if one lacks it), truncates the episode log
 through ``on_rollback`` (and its history) and carries on from the checkpoint's tick.  A
 replayed tick carries the same bytes as the first time.
+
+Evaluation (``evaluation``, a :class:`world.evaluation.EvaluationPlan`, announced in
+``world/info``): after the last training episode the agents stay; the world asks each to
+evaluate (an ``evaluate`` query on ``agent/<id>/control``, answered ``evaluating`` once its
+final snapshot is on disk and published), lets ``prepare_evaluation`` make ready what the
+passes need (the approximator's fits), then drives :class:`world.evaluation.EvaluationLoop`
+tick by tick exactly as training (``eval_obs`` out, ``eval_act`` in, resends, drops), hands
+the finished loop to ``on_evaluation`` and publishes its figures on ``world/evaluation``, on
+which the agents leave.  An agent lost for ``agent_timeout`` during the evaluation ends it
+with an error in that message; the training it followed is not affected.
 """
 
 from __future__ import annotations
@@ -33,6 +43,7 @@ import logging
 import threading
 import time
 from array import array
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -46,6 +57,11 @@ from bus.messages import (
     STATE_BATCH,
     Act,
     EpisodeEnd,
+    EvalAct,
+    EvalObs,
+    Evaluate,
+    Evaluating,
+    EvaluationResult,
     History,
     MessageError,
     Obs,
@@ -61,6 +77,7 @@ from bus.messages import (
 from bus.session import payload_bytes
 from world.base import World
 from world.episodes import AgentView, EpisodeSummary, Lockstep, ReplicatedLockstep
+from world.evaluation import EvaluationLoop, EvaluationPlan
 from world.history import DEFAULT_LIMIT, EpisodeHistory
 
 log = logging.getLogger("wolfpack.world")
@@ -90,6 +107,7 @@ class WorldStats:
     stall_seconds: float = 0.0
     drops: dict = field(default_factory=dict)
     recoveries: list = field(default_factory=list)
+    evaluation: dict = field(default_factory=dict)  # the evaluation phase, if there was one
 
     def to_dict(self) -> dict:
         lat = sorted(self.tick_seconds)
@@ -112,6 +130,7 @@ class WorldStats:
             },
             "drops": self.drops,
             "recoveries": self.recoveries,
+            **({"evaluation": self.evaluation} if self.evaluation else {}),
         }
 
 
@@ -137,10 +156,19 @@ class WorldServer:
         resume: bool = False,
         history_limit: int = DEFAULT_LIMIT,
         replicas: Sequence[World] = (),
+        evaluation: EvaluationPlan | None = None,
+        evaluation_envs: Sequence[World] = (),
+        prepare_evaluation: Callable[[EvaluationPlan], None] | None = None,
+        on_evaluation: Callable[[EvaluationLoop, float, str | None], dict] | None = None,
     ) -> None:
         """``replicas``: a replicated run's worlds (``env`` first); every tick steps each
         (``world.episodes.ReplicatedLockstep``, episodes drained every ``checkpoint_every``)
-        and every agent gets one ``obs`` version 2 carrying all of them."""
+        and every agent gets one ``obs`` version 2 carrying all of them.
+
+        ``evaluation``: the evaluation phase after training (see the module docstring), its
+        lanes played in ``evaluation_envs`` (one world each); ``on_evaluation(loop,
+        seconds, error)`` returns the report whose ``methods`` go out on
+        ``world/evaluation``."""
         self.session = session
         self.keys = keys
         self.env = env
@@ -197,6 +225,20 @@ class WorldServer:
         self._batch_since = 0.0
         self._batch_bytes = 0
         self._states_watched = False
+        self.evaluation = evaluation
+        self.evaluation_envs = list(evaluation_envs)
+        if evaluation is not None and len(self.evaluation_envs) != evaluation.lanes:
+            raise ValueError(
+                f"{evaluation.lanes} lanes need as many worlds, not {len(self.evaluation_envs)}"
+            )
+        self.prepare_evaluation = prepare_evaluation
+        self.on_evaluation = on_evaluation
+        self._evaluating = False
+        self._eval_loop: EvaluationLoop | None = None
+        self._eval_nil: tuple[bool, ...] = ()
+        self._eval_counts: dict[int, tuple[int, dict]] = {}
+        self._eval_first_tick = 0
+        self._eval_abort: str | None = None
 
     # -- callbacks (zenoh threads) -----------------------------------------------------------
     def _on_act(self, sample: zenoh.Sample) -> None:
@@ -204,6 +246,9 @@ class WorldServer:
         aid = self._act_keys.get(key)
         if aid is None:
             self.drops.drop("act", "unknown-agent", key)
+            return
+        if self._evaluating:
+            self._on_eval_act(aid, payload_bytes(sample))
             return
         try:
             if self._replicated:
@@ -259,6 +304,9 @@ class WorldServer:
                 log.info("agent %d is alive", aid)
                 if lost is not None and self._started and not self._finished:
                     self._rollback_wanted = f"agent {aid} rejoined"
+                elif lost is not None and self._evaluating:  # a new process knows nothing
+                    self._eval_abort = f"agent {aid} left and rejoined during the evaluation"
+                    self._done.set()
             else:
                 self._alive.discard(aid)
                 self._lost_since[aid] = time.monotonic()
@@ -350,10 +398,13 @@ class WorldServer:
         s.declare_queryable(k.world_history, self._on_history)
         s.liveliness().declare_subscriber(k.alive_role("agent"), self._on_alive, history=True)
         token = s.liveliness().declare_token(k.alive("world", 0))
+        self._eval_pub = s.declare_publisher(k.world_evaluation, congestion_control=block)
         try:
             self._wait_for_agents()
             self._serve(obs_pubs, state_pub, episode_pub)
             self._writer.close()
+            if self.evaluation is not None:
+                self._evaluate(obs_pubs)
             self._wait_for_agents_to_leave()
         finally:
             token.undeclare()
@@ -699,6 +750,207 @@ class WorldServer:
         for i, for_s in gone.items():
             if for_s > self.agent_timeout:
                 raise AgentLost(f"agent {i} left the run and has not come back for {for_s:.0f}s")
+
+    # -- the evaluation phase ----------------------------------------------------------------
+    def _evaluate(self, obs_pubs) -> None:
+        """Play the evaluation after training (main thread); publish its figures."""
+        plan = self.evaluation
+        assert plan is not None
+        t0 = time.perf_counter()
+        loop = EvaluationLoop(
+            self.evaluation_envs,
+            plan.starts,
+            plan.methods,
+            frames=self.env.kind != "grid",
+            start_tick=self._tick + 1,
+        )
+        error = None
+        self._done = threading.Event()
+        try:
+            self._generation += 1
+            self._ask_evaluate(
+                Evaluate(
+                    self._generation,
+                    loop.tick,
+                    plan.starts_name,
+                    len(plan.starts),
+                    plan.lanes,
+                    plan.methods,
+                    plan.ask,
+                    plan.escape,
+                    plan.timeout,
+                )
+            )
+            if self.prepare_evaluation is not None:
+                self.prepare_evaluation(plan)
+            log.info(
+                "evaluation: %d %s starts x %s in %d lanes",
+                len(plan.starts),
+                plan.starts_name,
+                list(plan.methods),
+                plan.lanes,
+            )
+            with self._lock:
+                self._eval_loop = loop
+                self._evaluating = True
+                loop.begin_pass()
+                self._publish_eval_tick()
+            seen = -1
+            while not self._done.wait(self.resend_after):
+                self._check_agents()
+                with self._lock:
+                    if self._tick != seen:
+                        seen = self._tick
+                        continue
+                    late = sorted(self._pending)
+                    self.stats.resends += len(late)
+                    for i in late:
+                        obs_pubs[i].put(self._payloads[i])
+            if self._fatal is not None:
+                raise self._fatal
+            if self._eval_abort is not None:
+                raise AgentLost(self._eval_abort)
+        except AgentLost as exc:
+            error = str(exc)
+            log.error("the evaluation stopped: %s", exc)
+        finally:
+            with self._lock:
+                self._evaluating = False
+                self._pending = set()
+        seconds = time.perf_counter() - t0
+        report = {"methods": []}
+        failed: BaseException | None = None
+        if self.on_evaluation is not None:
+            try:
+                report = self.on_evaluation(loop, seconds, error)
+            except Exception as exc:  # a full disk: the agents must still be let go
+                log.exception("the world could not record the evaluation")
+                failed, error = exc, error or f"the world could not record it: {exc}"
+                report = {"methods": []}
+        ticks = loop.tick - self._eval_first_tick if self._eval_loop is not None else 0
+        self.stats.evaluation = {
+            "ticks": ticks,
+            "seconds": round(seconds, 3),
+            "error": error,
+            "methods": [m for m in plan.methods if m in loop.results],
+        }
+        self._eval_pub.put(
+            EvaluationResult(
+                self.info.run,
+                plan.starts_name,
+                len(plan.starts),
+                tuple(report["methods"]),
+                ticks,
+                round(seconds, 3),
+                error,
+            ).encode()
+        )
+        if failed is not None:
+            raise failed
+        log.info(
+            "evaluation done in %.1f s, %d ticks%s",
+            seconds,
+            ticks,
+            f" (error: {error})" if error else "",
+        )
+
+    def _ask_evaluate(self, msg: Evaluate) -> None:
+        """Query every agent's control with ``msg`` until each is ready (``evaluating``)."""
+        payload = msg.encode()
+        todo = set(self.agent_ids)
+        deadline = time.monotonic() + self.agent_timeout
+        self._eval_first_tick = msg.tick
+        while todo:
+            if time.monotonic() > deadline:
+                raise AgentLost(f"agents {sorted(todo)} did not take up the evaluation in time")
+            for i in sorted(todo):
+                for reply in self.session.get(self.keys.control(i), payload=payload, timeout=5.0):
+                    if reply.ok is None:
+                        why = payload_bytes(reply.err).decode("utf-8", "replace")
+                        raise AgentLost(f"agent {i} refused the evaluation: {why}")
+                    try:
+                        ack = Evaluating.decode(payload_bytes(reply.ok))
+                    except MessageError as exc:
+                        self.drops.drop("evaluating", exc.reason, exc)
+                        continue
+                    if (ack.agent, ack.generation) == (i, msg.generation):
+                        log.info(
+                            "agent %d evaluates a learner of %d episodes, %d states",
+                            i,
+                            ack.episodes,
+                            ack.states,
+                        )
+                        todo.discard(i)
+            if todo:
+                time.sleep(0.1)
+
+    def _on_eval_act(self, aid: int, payload: bytes) -> None:
+        loop = self._eval_loop
+        try:
+            msg = EvalAct.decode_for(payload, self._n_actions, loop.lanes)
+        except MessageError as exc:
+            self.drops.drop("eval-act", exc.reason, f"agent {aid}: {exc}")
+            return
+        with self._lock:
+            if not self._evaluating:
+                self.drops.drop("eval-act", "stale-tick", f"agent {aid}: the evaluation is over")
+            elif msg.tick != self._tick:
+                why = "stale-tick" if msg.tick < self._tick else "future-tick"
+                self.drops.drop("eval-act", why, f"agent {aid} tick {msg.tick}, at {self._tick}")
+            elif aid not in self._pending:
+                self.stats.duplicates += 1
+            elif tuple(a is None for a in msg.action) != self._eval_nil:
+                self.drops.drop(
+                    "eval-act", "protocol", f"agent {aid} tick {msg.tick}: nil in the wrong lanes"
+                )
+            elif msg.answered + sum(msg.fallbacks.values()) > loop.lanes:
+                self.drops.drop("eval-act", "range", f"agent {aid}: more answers than lanes")
+            else:
+                self._actions[aid] = msg.action
+                self._eval_counts[aid] = (msg.answered, msg.fallbacks)
+                self._pending.discard(aid)
+                if not self._pending:
+                    self._complete_eval_tick()
+
+    def _publish_eval_tick(self) -> None:
+        """Send the current evaluation tick's observations (caller holds the lock)."""
+        loop = self._eval_loop
+        views = loop.views()
+        self._tick = loop.tick
+        self._eval_nil = loop.expected_nil()
+        self._pending = set(self.agent_ids)
+        self._actions = {}
+        self._eval_counts = {}
+        self._payloads = {
+            i: EvalObs(*v).encode() for i, v in zip(self.agent_ids, views, strict=True)
+        }
+        obs_pubs = self._pubs[0]
+        for i in self.agent_ids:
+            obs_pubs[i].put(self._payloads[i])
+
+    def _complete_eval_tick(self) -> None:
+        """Every answer of an evaluation tick is in: step the lanes, publish the next tick
+        (caller holds the lock; runs on the act callback's thread)."""
+        try:
+            loop = self._eval_loop
+            failures: Counter = Counter()
+            answered = 0
+            for n, f in self._eval_counts.values():
+                answered += n
+                failures.update(f)
+            loop.advance([self._actions[i] for i in self.agent_ids], answered, failures)
+            if not loop.in_pass and not loop.finished:
+                log.info("evaluation: a pass is done at tick %d; next %s", loop.tick, loop.method)
+                loop.begin_pass()
+            if loop.finished:
+                self._pending = set()
+                self._done.set()
+            else:
+                self._publish_eval_tick()
+        except Exception as exc:
+            log.exception("the world failed while stepping evaluation tick %d", self._tick)
+            self._fatal = exc
+            self._done.set()
 
     def _wait_for_agents_to_leave(self, timeout: float = 10.0) -> None:
         """Agents leave once they saw the final episode summary; give them the time to."""

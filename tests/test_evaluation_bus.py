@@ -1,0 +1,192 @@
+"""The evaluation phase over the bus: after training, the world plays every bottom-row start
+with the agent processes acting greedily (eq. 26) and asking approximator/act for the states
+their tables never visited.  Its figures and choices equal the in-process evaluation of the
+same run; bad input on the evaluation's messages is dropped and counted; with the
+approximator killed mid-evaluation the agents use their own tables, count it, and the run
+finishes."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+import zenoh
+from test_faults import Up
+
+from deploy.evaluation import run_evaluation
+from deploy.rundir import RunDir
+from deploy.spec import load_spec
+
+from conftest import PAPER, free_port, wait_for_port
+
+TRACE = PAPER.with_name("grid-paper-trace.toml")
+
+pytestmark = pytest.mark.multiprocess
+
+METHODS = ["qtable", "kernel", "mlp"]
+
+
+def spec_with_timeout(tmp_path: Path, timeout: float) -> Path:
+    text = TRACE.read_text()
+    assert "timeout = 0.1 " in text
+    p = tmp_path / "spec.toml"
+    p.write_text(text.replace("timeout = 0.1 ", f"timeout = {timeout} ", 1))
+    return p
+
+
+def client(endpoint: str, timeout: float = 30.0) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", "false")
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+class FirstEvalObs:
+    """Set when agent 0 gets its first eval_obs; keeps that message's body."""
+
+    def __init__(self, z: zenoh.Session, root: str) -> None:
+        self.seen = threading.Event()
+        self.body: dict | None = None
+        self.sub = z.declare_subscriber(f"{root}/agent/0/obs", self._on)
+
+    def _on(self, sample) -> None:
+        try:
+            body = msgpack.unpackb(sample.payload.to_bytes())
+        except ValueError:
+            return
+        if isinstance(body, dict) and body.get("kind") == "eval_obs" and self.body is None:
+            self.body = body
+            self.seen.set()
+
+
+def in_process(run_dir: RunDir) -> dict:
+    spec = load_spec(run_dir.path / "spec.toml")
+    return run_evaluation(
+        spec, run_dir, methods=METHODS, starts="bottom-row", client=None, png=False,
+        log=lambda *_: None,
+    )  # fmt: skip
+
+
+def test_up_evaluates_with_the_agent_processes_as_in_process_and_drops_bad_input(tmp_path):
+    """`wolfpack up --evaluate bottom-row`: the world drives the agent processes through
+    the three passes; the figures and every start's outcome equal the in-process evaluation
+    of the same run (the service's saved models, the final snapshots).  A generous timeout
+    (5 s) so a loaded machine does not turn answers into fallbacks: that path is the next
+    test's."""
+    run, root = "evalbus", "wolfpack/evalbus"
+    spec = spec_with_timeout(tmp_path, 5.0)
+    up = Up(tmp_path, run, "--spec", str(spec), "--episodes", "30", "--seed", "3",
+            "--evaluate", "bottom-row")  # fmt: skip
+    with client(f"tcp/127.0.0.1:{up.port}") as z:
+        first = FirstEvalObs(z, root)
+        assert first.seen.wait(150), up.text()
+        # bad input on the evaluation's keys, while it runs
+        obs, act = f"{root}/agent/0/obs", f"{root}/agent/0/act"
+        z.put(obs, b"\xc1garbage")
+        z.put(obs, msgpack.packb({**first.body, "v": 2}))
+        z.put(obs, msgpack.packb({**first.body, "tick": 0}))
+        z.put(obs, msgpack.packb({**first.body, "start": [None] * len(first.body["start"])}))
+        lanes = len(first.body["start"])
+        bad_act = {"v": 1, "kind": "eval_act", "tick": first.body["tick"],
+                   "action": [99] * lanes, "answered": 0, "fallbacks": {}}  # fmt: skip
+        z.put(act, msgpack.packb(bad_act))
+        z.put(act, msgpack.packb({**bad_act, "tick": 0, "action": [None] * lanes}))
+        z.put(f"{root}/world/evaluation", b"\x92\x01")
+        replies = list(z.get(f"{root}/agent/0/control",
+                             payload=msgpack.packb({"v": 1, "kind": "evaluate", "tick": -1}),
+                             timeout=5.0))  # fmt: skip
+        assert replies and replies[0].err is not None
+        assert up.finish(180) == 0, up.text()
+    out = up.text()
+    assert "steps answered by the approximator" in out and "agent processes" in out
+
+    rd = RunDir(tmp_path / run)
+    dist = json.loads((rd.path / "eval-bottom-row.json").read_text())
+    assert dist["robots"] == "agent processes" and dist["error"] is None
+    assert [f["method"] for f in dist["fits"]] == ["kernel", "mlp"]
+    local = in_process(rd)
+    assert [m["method"] for m in dist["methods"]] == METHODS
+    for got, want in zip(dist["methods"], local["methods"], strict=True):
+        assert got == want, (got["method"], got, want)
+    by = {m["method"]: m for m in dist["methods"]}
+    assert len(by["kernel"]["steps_by_start"]) == 56
+    assert by["kernel"]["approximator_share"] > 0 and by["qtable"]["approximator_share"] == 0
+
+    agents = [json.loads((rd.path / f"agent-{i}.stats.json").read_text()) for i in (0, 1)]
+    world = json.loads((rd.path / "world-0.stats.json").read_text())
+    for a in agents:
+        ev = a["evaluation"]
+        assert ev["fallbacks"] == {} and ev["answered"] > 0 and ev["ticks"] > 0
+    assert world["evaluation"]["methods"] == METHODS and world["evaluation"]["error"] is None
+    d0 = agents[0]["drops"]
+    assert d0["eval-obs/malformed"] == 1 and d0["eval-obs/version"] == 1, d0
+    assert d0["eval-obs/stale-tick"] == 1 and d0["eval-obs/field"] == 1, d0
+    assert d0["control/field"] == 1 and d0["evaluation/malformed"] == 1, d0
+    assert agents[1]["drops"]["evaluation/malformed"] == 1
+    wd = world["drops"]
+    assert wd["eval-act/range"] == 1 and wd["eval-act/stale-tick"] == 1, wd
+    print(
+        f"\nevaluation over the bus: {world['evaluation']['ticks']} ticks in "
+        f"{world['evaluation']['seconds']} s; "
+        + ", ".join(f"{m['method']} {m['delivered']}/{m['starts']}" for m in dist["methods"])
+    )
+
+
+def test_approximator_killed_during_the_evaluation_agents_use_their_tables(tmp_path, procs):
+    """The service is killed (SIGKILL) as the evaluation's first tick goes out, after the
+    fits: every ask of the kernel and MLP passes fails, each agent counts it and answers
+    from its own table, so those passes play exactly as the table alone; the run ends."""
+    run, root = "evalfault", "wolfpack/evalfault"
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    procs.start("router", "router", "--listen", endpoint)
+    wait_for_port(port)
+    common = ["--run", run, "--runs-dir", str(tmp_path), "--connect", endpoint]
+    spec = ["--spec", str(TRACE), "--episodes", "30", "--seed", "3"]
+    service = procs.start("approximator", "approximator", *common)
+    with client(endpoint) as z:
+        first = FirstEvalObs(z, root)
+        procs.start("world", "world", *spec, *common, "--evaluate", "bottom-row")
+        for i in (0, 1):
+            procs.start(f"agent-{i}", "agent", "--id", str(i), *spec, *common)
+        assert first.seen.wait(150), procs.log("world")
+        service.send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        for name in ("world", "agent-0", "agent-1"):
+            assert procs.wait(name, 150) == 0, procs.log(name)
+        finished = time.monotonic() - killed
+    rd = RunDir(tmp_path / run)
+    dist = json.loads((rd.path / "eval-bottom-row.json").read_text())
+    assert [f["method"] for f in dist["fits"]] == ["kernel", "mlp"]  # fitted before the kill
+    by = {m["method"]: m for m in dist["methods"]}
+    agents = [json.loads((rd.path / f"agent-{i}.stats.json").read_text()) for i in (0, 1)]
+    fallbacks = sum(sum(a["evaluation"]["fallbacks"].values()) for a in agents)
+    failed = sum(sum(by[m]["fallback_failures"].values()) for m in ("kernel", "mlp"))
+    assert failed > 0 and fallbacks == failed
+    assert set(by["kernel"]["fallback_failures"]) <= {"timeout"}
+    # what the same run's evaluation gives with the service (the models it saved)
+    served = {m["method"]: m for m in in_process(rd)["methods"]}
+    assert served["kernel"]["approximator_share"] > 0
+    assert served["kernel"]["steps_by_start"] != by["qtable"]["steps_by_start"]
+    for m in ("kernel", "mlp"):
+        assert by[m]["approximator_share"] == 0.0
+        assert by[m]["steps_by_start"] == by["qtable"]["steps_by_start"]
+        assert by[m]["delivered_by_start"] == by["qtable"]["delivered_by_start"]
+    print(
+        f"\napproximator killed at the evaluation's first tick: {fallbacks} lane-steps fell "
+        f"back to the tables; the run finished {finished:.2f} s later"
+    )
