@@ -61,22 +61,54 @@ ESCAPE = "qtable+escape"  # the Q-tables with wolfpack eval's loop escape (not e
 
 
 # -- one seed (in a child process) -------------------------------------------------------------
+def _spec(config: str, seed: int, episodes: int):
+    from deploy.spec import load_spec
+
+    spec = load_spec(SPEC)
+    world, learner = CONFIGS[config]
+    return replace(
+        spec,
+        world=replace(spec.world, **world),
+        learner=replace(spec.learner, **learner),
+        evaluation=replace(spec.evaluation, every=0),
+    ).with_overrides(seed=seed, episodes=episodes, name=f"study-{config}-{seed}")
+
+
+def training_delivery(config: str, seed: int, episodes: int) -> dict | None:
+    """Replay a seed's training (the same spec and seed give the same run) keeping the
+    world's frames, up to its first delivered training episode (an exploring policy, not a
+    greedy one): the picture of a delivered path when no greedy episode delivered."""
+    from deploy.local import make_robots
+    from world.episodes import Lockstep
+
+    spec = _spec(config, seed, episodes)
+    env = spec.world.build(spec.world_seed())
+    robots = make_robots(spec, env.n_actions, env.observation_space)
+    loop = Lockstep(env, episodes)
+    frames = [env.frame()]
+    while not loop.finished:
+        actions = [
+            r.observe(v.observation, v.reward, v.terminated, v.truncated)
+            for r, v in zip(robots, loop.views(), strict=True)
+        ]
+        summary = loop.advance(actions)
+        if summary is None:
+            frames.append(env.frame())
+            continue
+        if summary.delivered:
+            return {"episode": summary.episode, "frames": frames, "scene": env.scene()}
+        frames = [env.frame()]
+    return None
+
+
 def run_seed(config: str, seed: int, episodes: int, check_every: int) -> dict:
     from agents.evaluate import greedy_rollout
     from approximator.data import from_snapshots
     from approximator.models import build_model
     from deploy.evaluation import ModelFallback, escape_rollout, evaluate
     from deploy.local import make_robots, run_episodes
-    from deploy.spec import load_spec
 
-    spec = load_spec(SPEC)
-    world, learner = CONFIGS[config]
-    spec = replace(
-        spec,
-        world=replace(spec.world, **world),
-        learner=replace(spec.learner, **learner),
-        evaluation=replace(spec.evaluation, every=0),
-    ).with_overrides(seed=seed, episodes=episodes, name=f"study-{config}-{seed}")
+    spec = _spec(config, seed, episodes)
     env = spec.world.build(spec.world_seed())
     check_env = spec.world.build(spec.world_seed())
     tests = check_env.evaluation_starts()["tests"]
@@ -103,12 +135,20 @@ def run_seed(config: str, seed: int, episodes: int, check_every: int) -> dict:
                     "escape_steps": [r.steps for r in escaped],
                 }
             )
+            recent = outcomes[-check_every:]
+            counts = ", ".join(f"{o} {recent.count(o)}" for o in sorted(set(recent)))
+            print(f"[{config} seed {seed}] episode {done}: {steps[0]:,} steps, "
+                  f"{time.perf_counter() - t0:.0f} s; last {check_every}: {counts}; "
+                  f"tests {[r.outcome for r in rolls]}", file=sys.stderr, flush=True)  # fmt: skip
 
     run_episodes(env, robots, episodes, on_episode)
     train_seconds = time.perf_counter() - t0
     first_all = next((c["episode"] for c in checks if all(c["delivered"])), None)
     first_escape = next((c["episode"] for c in checks if all(c["escape_delivered"])), None)
     snaps = {r.agent_id: r.snapshot() for r in robots}
+    print(f"[{config} seed {seed}] trained: {steps[0]:,} steps in {train_seconds:.0f} s; "
+          "fitting and evaluating", file=sys.stderr, flush=True)  # fmt: skip
+    t1 = time.perf_counter()
 
     evaluation: dict = {}
     delivered_frames = None
@@ -139,6 +179,8 @@ def run_seed(config: str, seed: int, episodes: int, check_every: int) -> dict:
                     if ok:
                         delivered_frames = {"set": set_name, "method": method, "frames": frames}
                         break
+    print(f"[{config} seed {seed}] evaluated in {time.perf_counter() - t1:.0f} s",
+          file=sys.stderr, flush=True)  # fmt: skip
     return {
         "config": config,
         "seed": seed,
@@ -162,9 +204,10 @@ def child(job: dict) -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(job)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+    # the child's progress lines (stderr) go straight to ours
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env, check=False)
     if proc.returncode != 0:
-        raise RuntimeError(f"child {job} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+        raise RuntimeError(f"child {job} failed ({proc.returncode}), its stderr above")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
@@ -173,9 +216,9 @@ def summarise(results: list[dict], configs: list[str]) -> str:
     lines.append(
         "| configuration | seeds | training episodes until the three tests deliver: greedy "
         "Q-tables (eq. 26) | with the loop escape | training episodes: collision / step limit "
-        "/ delivered (last 500) | states per robot |"
+        "/ delivered (last 500) | states per robot | training steps, seconds per seed (median) |"
     )
-    lines.append("|---|---:|---|---|---|---:|")
+    lines.append("|---|---:|---|---|---|---:|---|")
     for c in configs:
         rs = [r for r in results if r["config"] == c]
         first = _median_first([r["episodes_until_tests_deliver"] for r in rs], rs[0]["episodes"])
@@ -188,8 +231,11 @@ def summarise(results: list[dict], configs: list[str]) -> str:
         states = statistics.median(max(r["states"]) for r in rs)
         share = {k: 100 * v / n for k, v in tot.items()}
         lines.append(
-            f"| {c} | {len(rs)} | {first} | {first_escape} | {share['collision']:.0f} % / "
-            f"{share['step-limit']:.0f} % / {share['delivered']:.1f} % | {states:,.0f} |"
+            f"| {c} ({rs[0]['episodes']} episodes) | {len(rs)} | {first} | {first_escape} | "
+            f"{share['collision']:.0f} % / "
+            f"{share['step-limit']:.0f} % / {share['delivered']:.1f} % | {states:,.0f} | "
+            f"{statistics.median(r['training_steps'] for r in rs):,.0f} in "
+            f"{statistics.median(r['train_seconds'] for r in rs):.0f} s |"
         )
     lines.append("")
     lines.append(
@@ -255,25 +301,67 @@ def plot(results: list[dict], configs: list[str]) -> list[Path]:
     return out
 
 
+def replot() -> None:
+    saved = json.loads(OUT.read_text())
+    results = saved["results"]
+    configs = list(dict.fromkeys(r["config"] for r in results))
+    for path in plot(results, configs):
+        print(f"drawn: {path}")
+    if any(
+        any(e["delivered"] for e in r["evaluation"].values() if "delivered" in e) for r in results
+    ):
+        print("a greedy episode delivered: run the study itself to draw it")
+        return
+    for r in results:  # the first seed, in run order, with a delivered training episode
+        if not r["outcomes"].get("delivered"):
+            continue
+        job = {"task": "training-delivery", "config": r["config"], "seed": r["seed"],
+               "episodes": r["episodes"]}  # fmt: skip
+        got = child(job)
+        from viewer.plots import arena_episode
+
+        title = (f"{r['config']}, seed {r['seed']}: training episode {got['episode']} "
+                 f"(exploring), delivered in {len(got['frames']) - 1} steps")  # fmt: skip
+        out = arena_episode(got["scene"], got["frames"], DOCS / "arena_delivered.png", title=title)
+        print(f"drawn: {out}")
+        return
+    print("no training episode delivered either: no picture")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--configs", default=",".join(CONFIGS), help=f"of {list(CONFIGS)}")
+    p.add_argument("--configs", default=",".join(CONFIGS),
+                   help=f"of {list(CONFIGS)}, each optionally with its own episode budget "
+                   "(local:1500)")  # fmt: skip
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--episodes", type=int, default=2000)
     p.add_argument("--check-every", type=int, default=100)
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--quick", action="store_true")
+    p.add_argument("--replot", action="store_true",
+                   help=f"redraw from {OUT.relative_to(ROOT)}: the learning plot, and when "
+                   "no greedy episode delivered, the first delivered training episode "
+                   "(replayed)")  # fmt: skip
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
         job = json.loads(args.child)
-        print(json.dumps(run_seed(**job)))
+        task = training_delivery if job.pop("task", None) == "training-delivery" else run_seed
+        print(json.dumps(task(**job)))
+        return
+    if args.replot:
+        replot()
         return
     if args.quick:
         args.seeds, args.episodes, args.check_every = 2, 20, 10
-    configs = args.configs.split(",")
+    # "local:1500" gives that configuration its own episode budget
+    parts = [x.partition(":") for x in args.configs.split(",")]
+    budgets = {c: int(n or args.episodes) for c, _, n in parts}
+    configs = list(budgets)
+    if unknown := set(configs) - set(CONFIGS):
+        p.error(f"unknown configurations {sorted(unknown)}, of {list(CONFIGS)}")
     jobs = [
-        {"config": c, "seed": s, "episodes": args.episodes, "check_every": args.check_every}
+        {"config": c, "seed": s, "episodes": budgets[c], "check_every": args.check_every}
         for c in configs
         for s in range(args.seeds)
     ]
