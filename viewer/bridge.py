@@ -57,6 +57,7 @@ log = logging.getLogger("wolfpack.viewer")
 STATE_RING = 256
 """world/states batches buffered between draws (20 a second: about 12 s)."""
 SNAPSHOT_RING = 8
+STOP_GRACE = 3.0  # seconds a viewer stopped after the run waits for what is in flight
 HISTORY_RING = 1024
 ANSWER_RING = 1024
 SAFETY_POLL = 2.0
@@ -118,6 +119,7 @@ class ViewerBridge:
         self._episodes_total: int | None = None
         self._episode_ticks: dict[int, int] = {}
         self._snapshot_versions: dict[int, int] = {}
+        self._snapshot_episodes: dict[int, int] = {}  # per agent, of its newest drawn snapshot
         self._gap = threading.Event()
         self._learners: dict[int, QTable] = {}
         self._values_at: dict[int, float] = {}
@@ -291,6 +293,7 @@ class ViewerBridge:
             self.drops.drop("snapshot", "malformed", f"agent {msg.agent}: {exc}")
             return
         self._snapshot_versions[msg.agent] = msg.snapshot_version
+        self._snapshot_episodes[msg.agent] = msg.episode
         self._learners[msg.agent] = learner
         tick = self._episode_ticks.get(msg.episode - 1)
         draw.log_snapshot(self.rec, msg, learner, tick=tick)
@@ -401,6 +404,8 @@ class ViewerBridge:
             t_draw = time.monotonic()
             self._drain(subs)
             if stop.is_set():
+                if self._world_gone.is_set() or self._run_over():
+                    self._await_the_end(subs)
                 self._refresh_values(force=True)
                 log.info("viewer %s: stopped; %s", self.ident, self._summary())
                 return
@@ -420,6 +425,23 @@ class ViewerBridge:
                     log.info("viewer %s: %s; %s", self.ident, why, self._summary())
                     return
             stop.wait(max(0.0, self.draw_every - (time.monotonic() - t_draw)))
+
+    def _run_over(self) -> bool:
+        return self._episodes_total is not None and self._finished >= self._episodes_total
+
+    def _await_the_end(self, subs: dict, grace: float = STOP_GRACE) -> None:
+        """Stopped once the run has ended (``wolfpack up`` stops its viewer as soon as the
+        world and agents exit): let the final episodes and snapshots still in flight arrive,
+        for at most ``grace`` seconds, so a loaded machine does not cut the recording short."""
+        deadline = time.monotonic() + grace
+        while time.monotonic() < deadline:
+            total = self._episodes_total
+            if self._run_over() and all(
+                self._snapshot_episodes.get(a) == total for a in self.agents
+            ):
+                return
+            time.sleep(0.05)
+            self._drain(subs)
 
     def _catch_up(self) -> None:
         """One last look at world/history, if anything is missing (the world may be gone)."""
