@@ -195,7 +195,8 @@ def _flood(endpoint: str, run: str) -> None:
 
 def slow_spec(tmp_path):
     """The paper's grid with epsilon kept at 0.7: episodes stay long (about 350 steps), so a
-    50-episode run lasts long enough (about 8 s here) to attach, stop and kill viewers."""
+    100-episode run lasts long enough (about 17 s here; 50 episodes were once too few at load
+    8, the late viewer starting slowly) to attach, stop and kill viewers."""
     text = PAPER.read_text().replace("epsilon_decay = 0.5", "epsilon_decay = 1.0")
     text = text.replace("every = 10 ", "every = 5 ")
     assert "epsilon_decay = 1.0" in text and "every = 5 " in text
@@ -212,7 +213,7 @@ def wait_token(z, key: str, timeout: float = 30) -> None:
 
 
 def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs, router):
-    run, episodes, seed = "watched", 50, 5
+    run, episodes, seed = "watched", 100, 5
     spec = str(slow_spec(tmp_path))
     common = ["--run", run, "--runs-dir", str(tmp_path), "--connect", router]
     stopped = _viewer(procs, "stopped", run, router, tmp_path, "--exit-at-end")
