@@ -155,6 +155,19 @@ class AgentProcess:
             self._fatal = exc
             self._finished.set()
 
+    def _answered_again(self, kind: str, tick: int, payload: bytes) -> bool:
+        """For a tick already answered (under the lock): the world's resend of the same bytes
+        gets the same reply again, a different observation is dropped ("conflict"); True if
+        the observation was dealt with here."""
+        if tick != self._last_tick or self._last_reply is None:
+            return False
+        if payload != self._last_obs:
+            self.drops.drop(kind, "conflict", f"a different observation for tick {tick}")
+            return True
+        self.duplicates += 1
+        self._act_pub.put(self._last_reply)
+        return True
+
     def _handle_obs(self, payload: bytes) -> None:
         try:
             msg = Obs.decode(payload)
@@ -167,14 +180,7 @@ class AgentProcess:
             self.drops.drop("obs", "range", exc)
             return
         with self._lock:
-            if msg.tick == self._last_tick and self._last_reply is not None:
-                if payload != self._last_obs:  # not the world's resend of what we answered
-                    self.drops.drop(
-                        "obs", "conflict", f"a different observation for tick {msg.tick}"
-                    )
-                    return
-                self.duplicates += 1
-                self._act_pub.put(self._last_reply)
+            if self._answered_again("obs", msg.tick, payload):
                 return
             if msg.tick != self._expected_tick or msg.episode != self._episode:
                 why = "stale-tick" if msg.tick < self._expected_tick else "unexpected-tick"
@@ -214,14 +220,7 @@ class AgentProcess:
             self.drops.drop("obs", "range", exc)
             return
         with self._lock:
-            if msg.tick == self._last_tick and self._last_reply is not None:
-                if payload != self._last_obs:
-                    self.drops.drop(
-                        "obs", "conflict", f"a different observation for tick {msg.tick}"
-                    )
-                    return
-                self.duplicates += 1
-                self._act_pub.put(self._last_reply)
+            if self._answered_again("obs", msg.tick, payload):
                 return
             if msg.tick != self._expected_tick:
                 why = "stale-tick" if msg.tick < self._expected_tick else "unexpected-tick"
@@ -407,14 +406,7 @@ class AgentProcess:
             self.drops.drop("eval-obs", "range", exc)
             return
         with self._lock:
-            if msg.tick == self._last_tick and self._last_reply is not None:
-                if payload != self._last_obs:
-                    self.drops.drop(
-                        "eval-obs", "conflict", f"a different observation for tick {msg.tick}"
-                    )
-                    return
-                self.duplicates += 1
-                self._act_pub.put(self._last_reply)
+            if self._answered_again("eval-obs", msg.tick, payload):
                 return
             if msg.tick != self._expected_tick:
                 why = "stale-tick" if msg.tick < self._expected_tick else "unexpected-tick"

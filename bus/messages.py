@@ -628,20 +628,29 @@ MAX_BATCH = 1024  # states in one approximator/act query
 APPROX_METHODS = ("kernel", "mlp")
 
 
-def _method(name: str, v: Any) -> str:
+def _one_of(name: str, v: Any, allowed: tuple[str, ...]) -> str:
     s = _str(name, v)
-    if s not in APPROX_METHODS:
-        raise MessageError("range", f"{name} {s!r} is not one of {list(APPROX_METHODS)}")
+    if s not in allowed:
+        raise MessageError("range", f"{name} {s!r} is not one of {list(allowed)}")
     return s
 
 
-def _methods(name: str, v: Any) -> tuple[str, ...]:
-    if v.__class__ is not list or not 1 <= len(v) <= len(APPROX_METHODS):
-        raise MessageError("field", f"{name} must be a list of 1-{len(APPROX_METHODS)} methods")
-    out = tuple(_method(name, m) for m in v)
+def _some_of(name: str, v: Any, allowed: tuple[str, ...]) -> tuple[str, ...]:
+    """A list of 1 to len(allowed) distinct names of ``allowed``."""
+    if v.__class__ is not list or not 1 <= len(v) <= len(allowed):
+        raise MessageError("field", f"{name} must be a list of 1-{len(allowed)} methods")
+    out = tuple(_one_of(name, m, allowed) for m in v)
     if len(set(out)) != len(out):
         raise MessageError("range", f"{name} names a method twice")
     return out
+
+
+def _method(name: str, v: Any) -> str:
+    return _one_of(name, v, APPROX_METHODS)
+
+
+def _methods(name: str, v: Any) -> tuple[str, ...]:
+    return _some_of(name, v, APPROX_METHODS)
 
 
 def _options(name: str, v: Any) -> dict:
@@ -920,19 +929,11 @@ ASK_MODES = ("unvisited", "uninformed")
 
 
 def _eval_method(name: str, v: Any) -> str:
-    s = _str(name, v)
-    if s not in EVAL_METHODS:
-        raise MessageError("range", f"{name} {s!r} is not one of {list(EVAL_METHODS)}")
-    return s
+    return _one_of(name, v, EVAL_METHODS)
 
 
 def _eval_methods(name: str, v: Any) -> tuple[str, ...]:
-    if v.__class__ is not list or not 1 <= len(v) <= len(EVAL_METHODS):
-        raise MessageError("field", f"{name} must be a list of 1-{len(EVAL_METHODS)} methods")
-    out = tuple(_eval_method(name, m) for m in v)
-    if len(set(out)) != len(out):
-        raise MessageError("range", f"{name} names a method twice")
-    return out
+    return _some_of(name, v, EVAL_METHODS)
 
 
 def _lanes(name: str, v: Any) -> int:
