@@ -6,6 +6,8 @@ Run from the project root, in the project's virtualenv::
     python bench/arena_study.py                                   # 5 seeds, both configurations
     python bench/arena_study.py --configs local --seeds 5 --episodes 3000
     python bench/arena_study.py --quick                           # 2 seeds, a few episodes
+    python bench/arena_study.py --configs paper-penalty:1500 --methods qtable,qtable+escape \
+        --out bench/out/arena_variants.json                       # no figures drawn (--out)
 
 Per seed (one subprocess each, ``--jobs`` at a time), for each configuration:
 
@@ -21,9 +23,11 @@ Per seed (one subprocess each, ``--jobs`` at a time), for each configuration:
 Configurations: ``paper`` is the spec as it is (every robot observes the joint 16 values of
 eq. 25); ``local`` gives each robot its own 8 values and its teammate's grasp flag; the
 ``-explore`` variants keep epsilon at 0.1 at least (Table 4's decay, 0.8 x 0.7^episode,
-leaves no exploration after about 15 episodes).  The three tests are also run with
-``wolfpack eval``'s loop escape (a robot seeing an observation again for the k-th time in an
-episode shifts its greedy action by k), reported apart: it is not the paper's policy.
+leaves no exploration after about 15 episodes); the ``-penalty`` ones also keep it and make a
+collision cost -1 (``collision_reward``, ours: the paper rewards grasp and delivery only).
+The three tests are also run with ``wolfpack eval``'s loop escape (a robot seeing an
+observation again for the k-th time in an episode shifts its greedy action by k), reported
+apart: it is not the paper's policy.
 
 Writes ``bench/out/arena_study.json``, prints the tables, and draws
 ``docs/arena_learning.png`` (share of the three tests delivered per check) and, when any
@@ -55,6 +59,9 @@ CONFIGS = {
     "local": ({"observation": "local"}, {}),
     "paper-explore": ({}, {"epsilon_min": 0.1}),
     "local-explore": ({"observation": "local"}, {"epsilon_min": 0.1}),
+    # ours, not the paper's: a collision costs -1 (it still ends the episode), exploration kept
+    "paper-penalty": ({"collision_reward": -1.0}, {"epsilon_min": 0.1}),
+    "local-penalty": ({"observation": "local", "collision_reward": -1.0}, {"epsilon_min": 0.1}),
 }
 METHODS = ("qtable", "kernel", "mlp")
 ESCAPE = "qtable+escape"  # the Q-tables with wolfpack eval's loop escape (not eq. 26)
@@ -101,7 +108,9 @@ def training_delivery(config: str, seed: int, episodes: int) -> dict | None:
     return None
 
 
-def run_seed(config: str, seed: int, episodes: int, check_every: int) -> dict:
+def run_seed(
+    config: str, seed: int, episodes: int, check_every: int, methods: list[str] | None = None
+) -> dict:
     from agents.evaluate import greedy_rollout
     from approximator.data import from_snapshots
     from approximator.models import build_model
@@ -152,15 +161,16 @@ def run_seed(config: str, seed: int, episodes: int, check_every: int) -> dict:
 
     evaluation: dict = {}
     delivered_frames = None
+    methods = [*METHODS, ESCAPE] if methods is None else methods
     data = from_snapshots(snaps, env.observation_space)
     models = {}
-    for method in ("kernel", "mlp"):
+    for method in [m for m in ("kernel", "mlp") if m in methods]:
         model = build_model(method)
         model.fit(data, env.observation_space)
         models[method] = model
     for set_name in ("tests", "random"):
         starts = list(check_env.evaluation_starts()[set_name])
-        for method in (*METHODS, ESCAPE):
+        for method in methods:
             factory = None
             if method in models:
                 cache: dict = {}
@@ -247,7 +257,10 @@ def summarise(results: list[dict], configs: list[str]) -> str:
         rs = [r for r in results if r["config"] == c]
         for set_name in ("tests", "random"):
             for m in (*METHODS, ESCAPE):
-                ev = [r["evaluation"][f"{set_name}/{m}"] for r in rs]
+                ev = [r["evaluation"][f"{set_name}/{m}"] for r in rs
+                      if f"{set_name}/{m}" in r["evaluation"]]  # fmt: skip
+                if not ev:  # not evaluated (--methods)
+                    continue
                 delivered = sum(e["delivered"] for e in ev)
                 total = sum(e["starts"] for e in ev)
                 per = ", ".join(str(e["delivered"]) for e in ev)
@@ -337,6 +350,15 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=2000)
     p.add_argument("--check-every", type=int, default=100)
     p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--methods", default=",".join((*METHODS, ESCAPE)),
+                   help=f"evaluated at the end, of {[*METHODS, ESCAPE]} (kernel and MLP on "
+                   "the joint state cost minutes per seed)")  # fmt: skip
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=OUT,
+        help="raw results (JSON), rewritten after every finished seed",
+    )
     p.add_argument("--quick", action="store_true")
     p.add_argument("--replot", action="store_true",
                    help=f"redraw from {OUT.relative_to(ROOT)}: the learning plot, and when "
@@ -360,17 +382,36 @@ def main() -> None:
     configs = list(budgets)
     if unknown := set(configs) - set(CONFIGS):
         p.error(f"unknown configurations {sorted(unknown)}, of {list(CONFIGS)}")
+    methods = args.methods.split(",")
+    if unknown := set(methods) - {*METHODS, ESCAPE}:
+        p.error(f"unknown methods {sorted(unknown)}, of {[*METHODS, ESCAPE]}")
     jobs = [
-        {"config": c, "seed": s, "episodes": budgets[c], "check_every": args.check_every}
+        {
+            "config": c,
+            "seed": s,
+            "episodes": budgets[c],
+            "check_every": args.check_every,
+            "methods": methods,
+        }
         for c in configs
         for s in range(args.seeds)
     ]
     machine = machine_info()
     t0 = time.perf_counter()
     results = []
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+
+    def save(table: str | None) -> None:
+        slim = [{k: v for k, v in r.items() if k not in ("delivered_frames", "scene")}
+                for r in results]  # fmt: skip
+        args.out.write_text(json.dumps({"machine": machine, "args": vars(args) | {"out": str(
+            args.out)}, "complete": table is not None, "results": slim, "table": table},
+            indent=1))  # fmt: skip
+
     with ThreadPoolExecutor(args.jobs) as pool:
         for r in pool.map(child, jobs):
             results.append(r)
+            save(None)
             print(f"  {r['config']} seed {r['seed']}: until tests deliver "
                   f"{r['episodes_until_tests_deliver']}, outcomes {r['outcomes']}, "
                   f"{r['train_seconds']} s ({time.perf_counter() - t0:.0f} s)",
@@ -378,10 +419,9 @@ def main() -> None:
     table = summarise(results, configs)
     print(f"\nmachine: {machine_line(machine)}; {time.perf_counter() - t0:.0f} s, {args.jobs} jobs")
     print(table)
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    slim = [{k: v for k, v in r.items() if k not in ("delivered_frames", "scene")} for r in results]
-    OUT.write_text(json.dumps({"machine": machine, "args": vars(args), "results": slim,
-                               "table": table}, indent=1))  # fmt: skip
+    save(table)
+    if args.out != OUT:  # docs/'s figures are the default run's
+        return
     for path in plot(results, configs):
         print(f"drawn: {path}")
 
