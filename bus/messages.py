@@ -22,7 +22,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import msgpack
 
@@ -798,19 +798,30 @@ HISTORY_PAGE = 1000
 """Most episode summaries in one ``history`` reply; ask again with ``since`` for more."""
 
 
+M = TypeVar("M", bound=Message)
+
+
+def _inner_messages(name: str, items: list, cls: type[M]) -> list[M]:
+    """Messages of kind ``cls`` carried as maps inside another message (a history page, a
+    batch of states): each checked for its own schema version and kind, then its fields."""
+    out = []
+    for item in items:
+        if item.__class__ is not dict:
+            raise MessageError("field", f"{name} must hold {cls.kind} maps")
+        ver = item.get("v")
+        if ver.__class__ is not int or ver != cls.schema_version:
+            raise MessageError("version", f"{name}: a {cls.kind} of schema version {ver!r}")
+        if item.get("kind") != cls.kind:
+            got = item.get("kind")
+            raise MessageError("kind", f"{name}: expected {cls.kind} maps, got {got!r}")
+        out.append(cls._from_body(item))
+    return out
+
+
 def _episodes(name: str, v: Any) -> tuple[EpisodeEnd, ...]:
     if v.__class__ is not list or len(v) > HISTORY_PAGE:
         raise MessageError("field", f"{name} must be a list of at most {HISTORY_PAGE} maps")
-    out = []
-    for item in v:
-        if item.__class__ is not dict:
-            raise MessageError("field", f"{name} must hold episode maps")
-        v = item.get("v")
-        if v.__class__ is not int or v != EpisodeEnd.schema_version:
-            raise MessageError("version", f"{name}: an episode of schema version {v!r}")
-        if item.get("kind") != EpisodeEnd.kind:
-            raise MessageError("kind", f"{name}: expected episode maps, got {item.get('kind')!r}")
-        out.append(EpisodeEnd._from_body(item))
+    out = _inner_messages(name, v, EpisodeEnd)
     episodes = [e.episode for e in out]
     if any(b != a + 1 for a, b in itertools.pairwise(episodes)):
         raise MessageError("range", f"{name}: episodes must be consecutive")
@@ -884,17 +895,7 @@ STATE_BATCH = 256
 def _world_states(name: str, v: Any) -> tuple[WorldState, ...]:
     if v.__class__ is not list or not v or len(v) > STATE_BATCH:
         raise MessageError("field", f"{name} must be a list of 1 to {STATE_BATCH} maps")
-    out = []
-    for item in v:
-        if item.__class__ is not dict:
-            raise MessageError("field", f"{name} must hold state maps")
-        ver = item.get("v")
-        if ver.__class__ is not int or ver != WorldState.schema_version:
-            raise MessageError("version", f"{name}: a state of schema version {ver!r}")
-        if item.get("kind") != WorldState.kind:
-            raise MessageError("kind", f"{name}: expected state maps, got {item.get('kind')!r}")
-        out.append(WorldState._from_body(item))
-    return tuple(out)
+    return tuple(_inner_messages(name, v, WorldState))
 
 
 @dataclass(frozen=True)
