@@ -511,11 +511,7 @@ class ReplicatedAct(Message):
     def decode_for(cls, payload: bytes, n_actions: int, replicas: int) -> ReplicatedAct:
         """Decode and check against the world's action space and replica count."""
         msg = cls.decode(payload)
-        if len(msg.action) != replicas:
-            raise MessageError("field", f"{len(msg.action)} actions for {replicas} replicas")
-        for a in msg.action:
-            if a is not None and a >= n_actions:
-                raise MessageError("range", f"action {a} outside 0..{n_actions - 1}")
+        _check_actions(msg.action, n_actions, replicas, "replicas")
         return msg
 
 
@@ -798,6 +794,15 @@ HISTORY_PAGE = 1000
 """Most episode summaries in one ``history`` reply; ask again with ``since`` for more."""
 
 
+def _check_actions(actions: tuple, n_actions: int, count: int, of: str) -> None:
+    """One action (or None: idle) per replica or lane, each in the world's action space."""
+    if len(actions) != count:
+        raise MessageError("field", f"{len(actions)} actions for {count} {of}")
+    for a in actions:
+        if a is not None and a >= n_actions:
+            raise MessageError("range", f"action {a} outside 0..{n_actions - 1}")
+
+
 M = TypeVar("M", bound=Message)
 
 
@@ -1078,11 +1083,7 @@ class EvalAct(Message):
     @classmethod
     def decode_for(cls, payload: bytes, n_actions: int, lanes: int) -> EvalAct:
         msg = cls.decode(payload)
-        if len(msg.action) != lanes:
-            raise MessageError("field", f"{len(msg.action)} actions for {lanes} lanes")
-        for a in msg.action:
-            if a is not None and a >= n_actions:
-                raise MessageError("range", f"action {a} outside 0..{n_actions - 1}")
+        _check_actions(msg.action, n_actions, lanes, "lanes")
         return msg
 
 
