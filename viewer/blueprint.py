@@ -2,9 +2,11 @@
 
 Left, large: the world (map, agents, target, this episode's paths) over one value map per
 agent.  Right: the learning curves (return, steps, deliveries per episode), visited states,
-rewards per tick, and the approximator's answers with their latency.  The time panel
-follows the newest data on the ``episode`` timeline; switch it to ``tick`` to step through
-an episode.
+rewards per tick, and the approximator's answers with their latency.  The time panel opens
+collapsed on the ``episode`` timeline (switch it to ``tick`` to step through an episode); a
+viewer attached to a live run follows the newest data, Rerun's default for a live source.
+(rerun-sdk 0.45 removed ``TimePanel(play_state=...)``, which said "following" explicitly;
+0.46 sets play state only through a client of a running native viewer, not in a blueprint.)
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ def blueprint(drawing) -> rrb.Blueprint:
     )
     return rrb.Blueprint(
         rrb.Horizontal(left, rrb.Vertical(*series, approximator), column_shares=[3, 2]),
-        rrb.TimePanel(timeline="episode", play_state="following", state="collapsed"),
+        rrb.TimePanel(timeline="episode", state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
     )
