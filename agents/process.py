@@ -194,11 +194,24 @@ class AgentProcess:
             action = self.robot.decide(state, msg.reward, msg.terminated, msg.truncated)
             if msg.done:
                 self._episode_finished(msg.episode)
-            reply = Act.pack(msg.tick, action, self._saved)
-            self._last_tick, self._last_reply, self._last_obs = msg.tick, reply, payload
             self._expected_tick = msg.tick + 1
-            self._act_pub.put(reply)
-            self.robot.learn()  # after the answer is on its way (see Robot.decide)
+            if not self._final_acked:
+                reply = Act.pack(msg.tick, action, self._saved)
+                self._last_tick, self._last_reply, self._last_obs = msg.tick, reply, payload
+                self._act_pub.put(reply)
+                self.robot.learn()  # after the answer is on its way (see Robot.decide)
+                return
+        self._answer_final(msg.tick, action, payload, Act.pack)
+
+    def _answer_final(self, tick: int, action, payload: bytes, pack) -> None:
+        """The run's last answer goes out once the final snapshot is on disk (its ``saved``
+        says so), so a world that has every last answer knows the run is complete: an agent
+        lost after it loses nothing."""
+        self._writer.flush()
+        with self._lock:
+            reply = pack(tick, action, self._saved)
+            self._last_tick, self._last_reply, self._last_obs = tick, reply, payload
+        self._act_pub.put(reply)
 
     def _handle_replicated_obs(self, payload: bytes) -> None:
         """:meth:`_handle_obs` for a replicated run: one observation per replica."""
@@ -237,11 +250,17 @@ class AgentProcess:
                 robot.learn()  # a snapshot may be due: the tick's updates come first
                 for _ in range(ended):
                     self._count_episode()
-            reply = ReplicatedAct(msg.tick, tuple(actions), self._saved).encode()
-            self._last_tick, self._last_reply, self._last_obs = msg.tick, reply, payload
             self._expected_tick = msg.tick + 1
-            self._act_pub.put(reply)
-            robot.learn()  # after the answer is on its way (see Robot.decide_many)
+            if not self._final_acked:
+                reply = ReplicatedAct(msg.tick, tuple(actions), self._saved).encode()
+                self._last_tick, self._last_reply, self._last_obs = msg.tick, reply, payload
+                self._act_pub.put(reply)
+                robot.learn()  # after the answer is on its way (see Robot.decide_many)
+                return
+            robot.learn()
+        self._answer_final(
+            msg.tick, tuple(actions), payload, lambda t, a, s: ReplicatedAct(t, a, s).encode()
+        )
 
     def _count_episode(self) -> None:
         """One more episode finished (replicated runs count them as they end)."""
@@ -249,7 +268,7 @@ class AgentProcess:
         done = self._episode
         final = done == self._episodes
         if done % self._every == 0 or final:
-            self._snapshot(done if done % self._every == 0 else None)
+            self._snapshot(done)  # numbered: the final one is the run's last checkpoint
         if final:
             self._final_acked = True
 
@@ -258,7 +277,7 @@ class AgentProcess:
         done = episode + 1
         final = episode == self._final_episode
         if done % self._every == 0 or final:
-            self._snapshot(done if done % self._every == 0 else None)
+            self._snapshot(done)  # numbered: the final one is the run's last checkpoint
         if final:
             self._final_acked = True
 
@@ -329,8 +348,10 @@ class AgentProcess:
             self._episode = msg.episode
             self._expected_tick = msg.tick
             self._last_tick, self._last_reply, self._last_obs = -1, None, None
-            self._final_acked = False
-            self.snapshots = msg.episode // self._every
+            # the checkpoint after the last episode: training is over (an evaluation may come)
+            self._final_acked = msg.episode == self._episodes
+            self._eval, self._eval_msg = None, None  # a new world asks again
+            self.snapshots = -(-msg.episode // self._every)
             self._saved = msg.episode  # it holds the checkpoint it just loaded
             self._latest_snapshot = None
             if self.snapshots:

@@ -55,10 +55,26 @@ def make_config(
     if config_file is None:
         conf.insert_json5("transport/shared_memory/enabled", "false")
     if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        conf.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
     if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        conf.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
     return conf
+
+
+LINKS = ("tcp", "tls", "udp", "quic", "ws", "unixsock-stream", "unixpipe", "vsock", "serial")
+"""Zenoh's link protocols (what an endpoint may start with)."""
+
+
+def check_endpoint(endpoint: str) -> str:
+    """``endpoint`` if it looks like a Zenoh endpoint (``tcp/HOST:PORT``, ``tls/...``), else a
+    ValueError saying what one looks like."""
+    proto, sep, addr = str(endpoint).partition("/")
+    if not sep or not addr or proto not in LINKS:
+        raise ValueError(
+            f"{endpoint!r} is not a Zenoh endpoint: expected PROTOCOL/ADDRESS such as "
+            f"tcp/127.0.0.1:7447 or tls/router.lab:7447 (protocols: {', '.join(LINKS)})"
+        )
+    return endpoint
 
 
 _ZENOH_CONFIG_ERROR = re.compile(
@@ -125,7 +141,8 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as exc:
-        raise ConnectionError(f"could not open a Zenoh session: {exc}") from exc
+        why = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(exc)).strip()  # Rust's source location
+        raise ConnectionError(f"could not open a Zenoh session: {why}") from exc
 
 
 def payload_bytes(sample_or_query) -> bytes:
@@ -157,3 +174,19 @@ def query_one(session: zenoh.Session, key: str, decode, *, timeout: float, retry
                 last = str(exc)
                 log.warning("ignoring a bad reply on %s: %s", key, exc)
         time.sleep(retry)
+
+
+def wait_alive(session: zenoh.Session, key: str, *, timeout: float) -> bool:
+    """Whether a liveliness token on ``key`` is (or becomes, within ``timeout`` seconds)
+    declared: a process announces its token once it serves, so this waits for it to."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        replies = session.liveliness().get(key, timeout=min(1.0, max(left, 0.05)))
+        if any(r.ok is not None for r in replies):
+            return True
+        if left <= 0:
+            return False
+        time.sleep(0.05)

@@ -1,14 +1,10 @@
 """``wolfpack certs``: a private CA, one certificate per identity of a run, and the matching
 Zenoh configs (mutual TLS, access control by certificate common name).
 
-Identities (the certificate's common name is the identity)::
-
-    router         the site's router: the only listener, and where access control is enforced
-    world          publishes agent/*/obs, world/**; subscribes to agent/*/act
-    agent-<id>     publishes only agent/<id>/act and agent/<id>/snapshot, receives only
-                   agent/<id>/obs and the run's public keys
-    approximator   serves approximator/**
-    viewer         reads everything of the run, publishes nothing
+Identities (the certificate's common name is the identity): ``router`` (the site's router:
+the only listener, and where access control is enforced), ``world``, ``agent-<id>``,
+``approximator`` and ``viewer``; what each may do is derived from the key table
+(:mod:`bus.acl`, from :data:`bus.keys.ROUTES`).
 
 Every process but the router is a Zenoh *client* of the router: the router applies the
 rules of :func:`access_rules` to every message crossing each link, so no process can reach
@@ -25,139 +21,16 @@ import ipaddress
 import json
 import os
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
-from bus.keys import PREFIX, check_run
-
-PUBLIC_READ = (
-    "world/episode",
-    "world/state",
-    "world/states",
-    "world/history",
-    "approximator/answers",
-)
-"""Keys of a run every identity may subscribe to (besides public queryables)."""
-PUBLIC_QUERY = (
-    "world/info",
-    "world/scene",
-    "world/history",
-    "approximator/act",
-    "agent/*/snapshot",
-)
-"""Queryables of a run every identity may query."""
-
-
-@dataclass(frozen=True)
-class Grants:
-    """What one identity may send into the router (ingress) and be sent (egress)."""
-
-    put: tuple[str, ...] = ()  # keys it may publish
-    subscribe: tuple[str, ...] = ()  # keys it may subscribe to (and so be sent)
-    query: tuple[str, ...] = ()  # queryables it may query (and get replies from)
-    serve: tuple[str, ...] = ()  # queryables it may declare (and answer)
-    token: tuple[str, ...] = ()  # liveliness tokens it may declare
+from bus import acl
+from bus.acl import access_rules
+from bus.keys import check_run
 
 
 def identity_names(agents: Iterable[int]) -> list[str]:
-    return ["router", "world", *(f"agent-{i}" for i in agents), "approximator", "viewer"]
-
-
-def grants(identity: str) -> Grants:
-    """The access of ``identity`` (keys relative to ``wolfpack/<run>/``)."""
-    sub = (*PUBLIC_READ, "agent/*/snapshot")
-    if identity == "world":
-        return Grants(
-            put=("agent/*/obs", "world/state", "world/states", "world/episode", "world/history"),
-            subscribe=(*sub, "agent/*/act"),
-            query=(*PUBLIC_QUERY, "agent/*/control"),
-            serve=("world/info", "world/scene", "world/history"),
-            token=("alive/world/0",),
-        )
-    if identity.startswith("agent-"):
-        i = int(identity.removeprefix("agent-"))
-        return Grants(
-            put=(f"agent/{i}/act", f"agent/{i}/snapshot"),
-            subscribe=(*sub, f"agent/{i}/obs"),
-            query=PUBLIC_QUERY,
-            serve=(f"agent/{i}/snapshot", f"agent/{i}/control"),
-            token=(f"alive/agent/{i}",),
-        )
-    if identity == "approximator":
-        return Grants(
-            put=("approximator/**",),
-            subscribe=sub,
-            query=PUBLIC_QUERY,
-            serve=("approximator/**",),
-            token=("alive/approximator/0",),
-        )
-    if identity == "viewer":
-        return Grants(subscribe=("**",), query=("**",), token=("alive/viewer/*",))
-    raise ValueError(f"unknown identity {identity!r}")
-
-
-def _rule_table(g: Grants) -> list[tuple[str, str, list[str], tuple[str, ...]]]:
-    """(rule name, flow, message types, keys) of one identity's grants."""
-    return [
-        # what it sends
-        ("put", "ingress", ["put"], g.put),
-        ("subscribe", "ingress", ["declare_subscriber"], g.subscribe),
-        ("query", "ingress", ["query"], g.query),
-        ("serve", "ingress", ["declare_queryable", "reply"], g.serve),
-        ("token", "ingress", ["liveliness_token"], g.token),
-        (
-            "watch",
-            "ingress",
-            ["declare_liveliness_subscriber", "liveliness_query"],
-            ("alive/**",),
-        ),
-        # what it is sent: samples it subscribed to, replies to its queries, queries to its
-        # queryables, and the declarations of the run (so publishers know who listens)
-        ("receive", "egress", ["put"], g.subscribe),
-        ("replies", "egress", ["reply"], g.query),
-        ("queries", "egress", ["query"], g.serve),
-        (
-            "declarations",
-            "egress",
-            ["declare_subscriber", "declare_queryable", "liveliness_token"],
-            ("**",),
-        ),
-    ]
-
-
-def access_rules(run: str, identities: Sequence[str]) -> dict:
-    """The router's ``access_control`` section: deny by default, then per identity."""
-    root = f"{PREFIX}/{check_run(run)}"
-
-    def keys(rel: Iterable[str]) -> list[str]:
-        return [f"{root}/{k}" for k in rel]
-
-    rules, subjects, policies = [], [], []
-    for ident in identities:
-        if ident == "router":
-            continue
-        mine = []
-        for name, flow, messages, rel in _rule_table(grants(ident)):
-            if rel:
-                rules.append(
-                    {
-                        "id": f"{ident}:{name}",
-                        "permission": "allow",
-                        "flows": [flow],
-                        "messages": messages,
-                        "key_exprs": keys(rel),
-                    }
-                )
-                mine.append(rules[-1]["id"])
-        subjects.append({"id": ident, "cert_common_names": [ident]})
-        policies.append({"id": ident, "rules": mine, "subjects": [ident]})
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": subjects,
-        "policies": policies,
-    }
+    """Every identity a run's certificates are made for: the router and the run's processes."""
+    return ["router", *acl.identity_names(agents)]
 
 
 # -- certificates ----------------------------------------------------------------------------

@@ -309,6 +309,20 @@ def play_lanes(
     return loop
 
 
+def evaluation_failure(ev: dict) -> str | None:
+    """Why an evaluation's figures are not what was asked for (it stopped early, or the
+    approximator fitted no models, so its rows are the tables' own), or None."""
+    if ev.get("error"):
+        return f"it stopped early: {ev['error']}"
+    unfit = [f for f in ev.get("fits", []) if "error" in f]
+    if unfit:
+        return (
+            f"the approximator fitted no models ({unfit[0]['error']}); the kernel and MLP rows "
+            "are the Q-tables' own"
+        )
+    return None
+
+
 def format_table(results: Sequence, title: str) -> str:
     """The evaluation table; ``results``: :class:`MethodResult` objects or their
     ``to_dict()`` (as ``eval-<starts>.json`` holds them)."""
@@ -404,7 +418,7 @@ def write_evaluation(
         **(extra or {}),
     }
     run_dir.write_json(f"eval-{plan.starts_name}.json", report)
-    if png is not False:
+    if png is not False and results:  # an evaluation stopped before its first pass: no paths
         try:
             from viewer.plots import arena_paths, evaluation_paths
 

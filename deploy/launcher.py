@@ -26,6 +26,7 @@ from agents.robot import Robot
 from bus.keys import Keys
 from bus.messages import EpisodeEnd, MessageError
 from bus.session import make_config, open_session, payload_bytes
+from deploy.evaluation import evaluation_failure
 from deploy.local import build_report, write_run_report
 from deploy.progress import TrainingProgress
 from deploy.report import format_report
@@ -190,11 +191,18 @@ def up(
     A viewer that fails never fails the run (it is reported)."""
     run = spec.run.name
     run_dir = RunDir(runs_dir / run)
+    if resume:
+        evaluate = evaluate or _remembered(run_dir).get("evaluate")
+    else:
+        run_dir.write_json(UP_FILE, {"evaluate": evaluate})
     run_dir.write_spec(spec.to_toml())
     spec_file = str(run_dir.path / "spec.toml")
     configs: dict[str, list[str]] = {}
     if resume:
         check_resumable(run_dir, spec.world.agents)
+        if _nothing_left(spec, run_dir, evaluate):
+            log.info("%s is complete: nothing to resume", run_dir.path)
+            return _finish(spec, run_dir, 0.0, evaluate, restarted=True)
     if resume and certs is None and (run_dir.path / "certs" / "certs.json").is_file():
         certs = run_dir.path / "certs"  # a secure run resumes with its own certificates
     if secure or certs is not None:
@@ -251,31 +259,70 @@ def up(
             )  # fmt: skip
         workers = {"world"} | {f"agent-{i}" for i in range(spec.world.agents)}
         viewer_conf = configs.get("viewer", [None, None])[1]
-        with _Progress(connect, Keys(run), bar, viewer_conf):
+        left: dict[str, int] = {}  # workers that exited after training was over
+        with _Progress(connect, Keys(run), bar, viewer_conf) as watch:
+
+            def over() -> bool:
+                return watch.final_seen or _training_complete(spec, run_dir)
+
             while not sup.all_exited(workers):
-                bad = sup.failed({c.name for c in sup.children} - {"viewer"})
+                bad = sup.failed({c.name for c in sup.children} - {"viewer"} - set(left))
                 if bad is not None:
-                    _restart_or_fail(sup, bad, spec, write)
+                    _restart_or_fail(sup, bad, spec, write, over, left)
                 time.sleep(0.1)
-        bad = sup.failed(workers)
-        if bad is not None:
-            raise ChildFailed(f"{bad.name} exited with code {bad.proc.returncode}")
-        evaluation = None
-        if evaluate:
-            evaluation = _read_evaluation(spec, run_dir, evaluate)
+            while (bad := sup.failed(workers - set(left))) is not None:
+                if not (bad.name.startswith("agent-") and over()):
+                    raise ChildFailed(f"{bad.name} exited with code {bad.proc.returncode}")
+                _restart_or_fail(sup, bad, spec, write, over, left)  # not restarted: recorded
     finally:
         if bar is not None:
             bar.close()
         if viewer:
             _stop_viewer(sup, write)
         sup.stop()
-    seconds = time.perf_counter() - t0
     restarts = {c.name: c.restarts for c in sup.children if c.restarts}
     if restarts:
         run_dir.write_json("restarts.json", restarts)
-    report = report_from_run(spec, run_dir, seconds, whole_run_served=not restarts and not resume)
-    if evaluation is not None:
-        report["evaluation"] = evaluation
+    extra = {"left_after_training": left} if left else {}
+    return _finish(spec, run_dir, time.perf_counter() - t0, evaluate,
+                   restarted=bool(restarts) or resume, extra=extra)  # fmt: skip
+
+
+UP_FILE = "up.json"
+"""What ``up`` was asked to do after training (``evaluate``), so that ``--resume`` does it."""
+
+
+def _remembered(run_dir: RunDir) -> dict:
+    p = run_dir.path / UP_FILE
+    try:
+        return json.loads(p.read_text()) if p.is_file() else {}
+    except ValueError as exc:
+        raise ValueError(f"{p}: not a wolfpack up record ({exc})") from None
+
+
+def _training_complete(spec: RunSpec, run_dir: RunDir) -> bool:
+    """The world recorded the checkpoint of the run's end: every agent's final snapshot is on
+    disk, so nothing of training is lost if a process goes now."""
+    try:
+        return spec.run.episodes in run_dir.read_checkpoints()
+    except (OSError, ValueError):
+        return False
+
+
+def _nothing_left(spec: RunSpec, run_dir: RunDir, evaluate: str | None) -> bool:
+    return _training_complete(spec, run_dir) and (
+        not evaluate or (run_dir.path / f"eval-{evaluate}.json").is_file()
+    )
+
+
+def _finish(
+    spec: RunSpec, run_dir: RunDir, seconds: float, evaluate, *, restarted, extra=None
+) -> dict:
+    """The report of the run as its processes left it on disk (also written)."""
+    report = report_from_run(spec, run_dir, seconds, whole_run_served=not restarted)
+    report.update(extra or {})
+    if evaluate:
+        report["evaluation"] = _read_evaluation(spec, run_dir, evaluate)
     run_dir.write_json("report.json", report)
     write_run_report(run_dir, spec.world.build(spec.world_seed()))
     return report
@@ -338,6 +385,9 @@ def _read_evaluation(spec: RunSpec, run_dir: RunDir, starts: str) -> dict:
         ev["png"] = str(png)
     if ev.get("error"):
         ev["table"] += f"\n  the evaluation stopped early: {ev['error']}"
+    failed = evaluation_failure(ev)
+    if failed:
+        ev["table"] = f"EVALUATION FAILED: {failed}\n{ev['table']}"
     return ev
 
 
@@ -354,11 +404,22 @@ def check_resumable(run_dir: RunDir, agents: int) -> None:
              f"the checkpoint after episode {max(cps)}" if cps else "its start")  # fmt: skip
 
 
-def _restart_or_fail(sup: Supervisor, child: Child, spec: RunSpec, write) -> None:
+def _restart_or_fail(
+    sup: Supervisor, child: Child, spec: RunSpec, write, over=lambda: False, left=None
+) -> None:
     """Restart a crashed child (the world resumes from its newest checkpoint and rolls the
     agents back to it; a restarted agent rejoins and the world rolls back), at most
-    ``supervision.restarts`` times each, after ``backoff`` seconds doubled each time."""
+    ``supervision.restarts`` times each, after ``backoff`` seconds doubled each time.
+
+    Not an agent that exits once training is over (``over()``): its final snapshot is on
+    disk, and a new process cannot take up the evaluation in its place (the world ends the
+    evaluation with an error when an agent leaves it); it is recorded in ``left``."""
     code = child.proc.returncode
+    if child.name.startswith("agent-") and left is not None and over():
+        write(f"[{child.name}] exited with code {code} after the run's last episode; not "
+              "restarted (its final snapshot is on disk)")  # fmt: skip
+        left[child.name] = code
+        return
     limit = spec.supervision.restarts
     if child.restarts >= limit or code == 2:  # 2: bad input or usage, a restart cannot help
         raise ChildFailed(
@@ -371,6 +432,10 @@ def _restart_or_fail(sup: Supervisor, child: Child, spec: RunSpec, write) -> Non
     write(f"[{child.name}] exited with code {code}; restart {child.restarts + 1}/{limit} "
           f"in {delay:.1f}s")  # fmt: skip
     time.sleep(delay)
+    if child.name.startswith("agent-") and left is not None and over():
+        write(f"[{child.name}] not restarted after all: the run's last episode is over")
+        left[child.name] = code
+        return
     argv = child.argv
     if child.name == "world" and "--resume" not in argv:
         argv = [*argv, "--resume"]
@@ -436,10 +501,9 @@ class _Progress:
     ) -> None:
         self.connect, self.keys, self.bar, self.config = connect, keys, bar, config
         self._session = None
+        self.final_seen = False  # the world announced the run's last episode
 
     def __enter__(self) -> _Progress:
-        if self.bar is None:
-            return self
         mode = None if self.config else "client"
         conf = make_config(self.config, mode=mode, connect=[self.connect])
         self._session = open_session(conf)
@@ -451,7 +515,10 @@ class _Progress:
             msg = EpisodeEnd.decode(payload_bytes(sample))
         except MessageError:
             return
-        self.bar.episode(msg.steps, msg.returns, msg.delivered)
+        if msg.final:
+            self.final_seen = True
+        if self.bar is not None:
+            self.bar.episode(msg.steps, msg.returns, msg.delivered)
 
     def __exit__(self, *exc: object) -> None:
         if self._session is not None:
@@ -509,4 +576,8 @@ def up_from_args(args: argparse.Namespace) -> int:
     print(f"  run directory            {run_path}")
     if (run_path / "report.md").is_file():
         print(f"  report                   {run_path / 'report.md'}")
+    failed = evaluation_failure(ev) if ev is not None else None
+    if failed:
+        print(f"wolfpack up: the evaluation failed: {failed}", file=sys.stderr)
+        return 1
     return 0

@@ -136,8 +136,8 @@ def train_local(
     steps = sum(r["steps"] for r in records)
     report = build_report(spec, eval_env, robots, records, steps, seconds, mode="local")
     if run_dir is not None:
-        for r in robots:
-            run_dir.write_snapshot(r.agent_id, r.snapshot())
+        for r in robots:  # numbered too: the run's last checkpoint, as agent processes keep
+            run_dir.write_snapshot(r.agent_id, r.snapshot(), spec.run.episodes)
         run_dir.write_json("report.json", report)
         write_run_report(run_dir, eval_env)
     return LocalRun(report, robots, records)

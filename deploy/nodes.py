@@ -20,7 +20,7 @@ from agents.process import AgentProcess
 from agents.robot import Robot
 from bus.keys import Keys
 from bus.messages import WorldInfo
-from bus.session import open_session, query_one
+from bus.session import open_session, query_one, wait_alive
 from deploy.local import make_robot
 from deploy.rundir import RunDir
 from deploy.spec import RunSpec, SpecError, spec_from_dict
@@ -176,6 +176,10 @@ def run_world(
     return s
 
 
+APPROXIMATOR_WAIT = 60.0
+"""Seconds the world waits for the approximator service before the evaluation's fits."""
+
+
 def _evaluation_hooks(spec: RunSpec, env, run_dir: RunDir, session, keys: Keys, plan) -> dict:
     """The world's side of the evaluation: fit the plan's models on the approximator service
     (over the world's session) before the passes, write ``eval-<starts>.json`` after them."""
@@ -187,6 +191,12 @@ def _evaluation_hooks(spec: RunSpec, env, run_dir: RunDir, session, keys: Keys, 
     def prepare(_plan) -> None:
         methods = [m for m in plan.methods if m != "qtable"]
         try:
+            # it may still be starting (a resumed run has no training to wait through)
+            if not wait_alive(session, keys.alive("approximator", 0), timeout=APPROXIMATOR_WAIT):
+                raise ServiceError(
+                    "no-service", f"no approximator service on {keys.root} "
+                    f"(alive/approximator/0) within {APPROXIMATOR_WAIT:.0f}s",
+                )  # fmt: skip
             fit = ApproximatorClient(session, keys).fit(methods, timeout=300)
         except ServiceError as exc:
             log.warning(

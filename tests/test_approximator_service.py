@@ -137,20 +137,34 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
         assert answers and answers[0]["kind"] == "answer" and answers[0]["states"] == states
         assert answers[0]["actions"] == act["actions"] and answers[0]["latency_us"] > 0
 
-        # concurrent act queries are answered while a fit runs
-        during = []
+        # act queries are answered while a fit runs, by the previous model: an act sent after
+        # the fit had started (its reply's seconds tell when it did) gets version 1
+        during, fit_sent, fit_done = [], threading.Event(), []
 
         def refit():
             slow = {**fit, "methods": ["mlp"], "options": {"mlp": {"epochs": 150, "patience": 150}}}
+            fit_sent.set()
             during.append(ask(z, f"{root}/approximator/fit", slow, timeout=120))
+            fit_done.append(time.monotonic())
 
         t = threading.Thread(target=refit)
         t.start()
-        time.sleep(0.3)
-        ok, mid = ask(z, act_key, {**good, "method": "mlp"})
-        assert ok and mid["version"] == 1  # the previous model answers until the new one is in
+        assert fit_sent.wait(10)
+        acts = []  # (sent at, version)
+        while not fit_done:
+            sent_at = time.monotonic()
+            ok, mid = ask(z, act_key, {**good, "method": "mlp"})
+            assert ok, mid
+            acts.append((sent_at, mid["version"]))
         t.join(150)
         assert during[0][0] and during[0][1]["models"][0]["version"] == 2
+        started = fit_done[0] - during[0][1]["models"][0]["seconds"]  # at the latest
+        overlapped = [v for sent, v in acts if sent > started]
+        assert overlapped and overlapped[0] == 1, (acts, started)
+        versions = [v for _, v in acts]
+        assert versions == sorted(versions) and set(versions) <= {1, 2}
+        ok, after = ask(z, act_key, {**good, "method": "mlp"})
+        assert ok and after["version"] == 2
 
     # restart: the models come back from runs/<run>/approximator/
     procs.stop_all()

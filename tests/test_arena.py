@@ -14,8 +14,11 @@ import sys
 
 import pytest
 
+from agents.evaluate import greedy_rollout
+from agents.robot import Robot
 from deploy.rundir import RunDir
 from deploy.spec import SpecError, load_spec, spec_from_dict
+from learner.wolf_phc import WoLFPHC
 from world.arena import (
     COLLISION,
     DELIVERY_REWARD,
@@ -468,7 +471,18 @@ def test_wolfpack_eval_runs_table_2s_tests_with_every_method(tmp_path):
     report = json.loads((tmp_path / "ev" / "eval-tests.json").read_text())
     assert report["starts"] == "tests" and report["n_starts"] == 3
     assert [m["method"] for m in report["methods"]] == ["qtable", "kernel", "mlp"]
-    assert all(m["starts"] == 3 and 0 <= m["delivered"] <= 3 for m in report["methods"])
+    assert all(m["starts"] == 3 for m in report["methods"])
+    # the table's own row is the learners' greedy rollout (eq. 26), test by test
+    spec = load_spec(tmp_path / "ev" / "spec.toml")
+    env = spec.world.build(spec.world_seed())
+    rd = RunDir(tmp_path / "ev")
+    robots = [Robot(i, WoLFPHC.from_snapshot(rd.read_snapshot(i)), env.observation_space)
+              for i in (0, 1)]  # fmt: skip
+    rolls = [greedy_rollout(env, robots, s) for s in env.evaluation_starts()["tests"]]
+    table = report["methods"][0]
+    assert table["delivered_by_start"] == [r.delivered for r in rolls]
+    assert table["steps_by_start"] == [r.steps for r in rolls]
+    assert table["delivered"] == sum(r.delivered for r in rolls)
     assert report["methods"][0]["approximator_share"] == 0.0
     assert report["methods"][1]["approximator_share"] > 0.0  # six episodes leave much unseen
     assert (tmp_path / "ev" / "eval-tests.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -58,7 +58,7 @@ def test_keys_are_exactly_the_contract():
     assert k.world_info == "wolfpack/demo/world/info"
     assert k.world_scene == "wolfpack/demo/world/scene"
     assert k.alive("agent", 2) == "wolfpack/demo/alive/agent/2"
-    assert k.approximator == "wolfpack/demo/approximator/**"
+    assert k.approximator_act == "wolfpack/demo/approximator/act"
     assert k.all_acts == "wolfpack/demo/agent/*/act"
     assert Keys.alive_parts("wolfpack/demo/alive/world/0") == ("world", "0")
 

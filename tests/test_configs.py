@@ -5,7 +5,6 @@ import time
 from pathlib import Path
 
 import pytest
-import zenoh
 
 from bus.session import make_config, open_session
 
@@ -49,5 +48,15 @@ def test_router_config_with_client_and_peer_configs_exchange_messages():
 
 
 def test_a_bad_endpoint_is_a_clear_error():
-    with pytest.raises((ConnectionError, ValueError, zenoh.ZError)):
-        open_session(make_config(mode="client", connect=["nonsense/1.2.3.4"]))
+    with pytest.raises(ValueError, match=r"'nonsense/1.2.3.4' is not a Zenoh endpoint: expected "
+                       r"PROTOCOL/ADDRESS such as tcp/127.0.0.1:7447"):  # fmt: skip
+        make_config(mode="client", connect=["nonsense/1.2.3.4"])
+    with pytest.raises(ValueError, match="'7447' is not a Zenoh endpoint"):
+        make_config(mode="router", listen=["7447"])
+    # a well-formed endpoint nobody listens on: the session cannot open, and says where
+    port = free_port()
+    with pytest.raises(ConnectionError) as err:
+        open_session(make_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"]))
+    msg = str(err.value)
+    assert msg.startswith("could not open a Zenoh session: ") and f"127.0.0.1:{port}" in msg
+    assert ".rs:" not in msg, msg  # no Rust source locations

@@ -23,8 +23,6 @@ from deploy.rundir import RunDir
 
 from conftest import PAPER, free_port, run_wolfpack, wait_for_port, wolfpack_argv
 
-pytestmark = pytest.mark.multiprocess
-
 
 def client_session(endpoint: str) -> zenoh.Session:
     conf = zenoh.Config()
@@ -66,6 +64,7 @@ def strip_greedy(records):
     return [{k: r[k] for k in ("episode", "steps", "returns", "delivered")} for r in records]
 
 
+@pytest.mark.multiprocess
 def test_up_gives_the_same_snapshots_as_local_training(tmp_path):
     port = free_port()
     r = run_wolfpack(
@@ -150,6 +149,7 @@ def foreign_agent(endpoint: str, run: str, agent_id: int, result: dict) -> None:
         assert episodes == len(result["episodes"])
 
 
+@pytest.mark.multiprocess
 def test_a_foreign_client_joins_a_run_from_the_readme_contract(tmp_path, procs, router):
     procs.start("world", "world", "--spec", str(PAPER), "--episodes", "15", "--run", "mixed",
                 "--runs-dir", str(tmp_path), "--connect", router)  # fmt: skip
@@ -179,6 +179,7 @@ def test_a_foreign_client_joins_a_run_from_the_readme_contract(tmp_path, procs, 
     assert (run.agent_dir(0) / "snapshot-e000010.msgpack").read_bytes() == snap["data"]
 
 
+@pytest.mark.multiprocess
 def test_an_agent_with_another_spec_is_refused(tmp_path, procs, router):
     procs.start(
         "world", "world", "--spec", str(PAPER), "--episodes", "5", "--run", "strict",
@@ -285,6 +286,7 @@ def fuzz(endpoint: str, run: str, stop: threading.Event, counts: dict) -> None:
         unexpected.undeclare()
 
 
+@pytest.mark.multiprocess
 def test_bad_input_on_every_key_is_dropped_counted_and_changes_nothing(tmp_path):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -351,6 +353,7 @@ def start_up(tmp_path, run, episodes=400, restarts=3):
     return p, psutil.Process(p.pid).children()
 
 
+@pytest.mark.multiprocess
 def test_a_failing_child_is_named_and_everything_stops(tmp_path):
     """Without restarts in the spec a crash ends the run (test_faults.py: with them)."""
     up, children = start_up(tmp_path, "crash", restarts=0)
@@ -368,6 +371,7 @@ def test_a_failing_child_is_named_and_everything_stops(tmp_path):
     assert not alive
 
 
+@pytest.mark.multiprocess
 def test_ctrl_c_stops_every_process_cleanly(tmp_path):
     up, children = start_up(tmp_path, "interrupted")
     assert len(children) == 5  # router, approximator, world, two agents

@@ -16,7 +16,7 @@ from pathlib import Path
 import msgpack
 import pytest
 import zenoh
-from test_faults import Up
+from test_faults import Up, kill_after_the_last_episode
 
 from deploy.evaluation import run_evaluation
 from deploy.rundir import RunDir
@@ -190,3 +190,59 @@ def test_approximator_killed_during_the_evaluation_agents_use_their_tables(tmp_p
         f"\napproximator killed at the evaluation's first tick: {fallbacks} lane-steps fell "
         f"back to the tables; the run finished {finished:.2f} s later"
     )
+
+
+def test_an_agent_killed_after_training_ends_the_evaluation_with_a_clear_error(tmp_path):
+    """Killed after training's last episode, while the world fits the models: it is not
+    restarted (a new process cannot take over its lanes), the world ends the evaluation at
+    once with an error naming it, the other agent leaves, and up says so and exits 1."""
+    run = "evalkill"
+    up = Up(tmp_path, run, "--spec", str(TRACE), "--episodes", "15", "--seed", "3",
+            "--evaluate", "bottom-row")  # fmt: skip
+    kill_after_the_last_episode(up, 0)
+    killed = time.monotonic()
+    assert up.finish(120) == 1, up.text()
+    took = time.monotonic() - killed
+    out = up.text()
+    assert "[agent-0] exited with code -9 after the run's last episode; not restarted" in out
+    assert "EVALUATION FAILED: it stopped early: agents [0] left during the evaluation" in out
+    assert "wolfpack up: the evaluation failed" in out
+    ev = json.loads((tmp_path / run / "eval-bottom-row.json").read_text())
+    assert ev["error"] == "agents [0] left during the evaluation", ev["error"]
+    assert took < 60, f"the evaluation took {took:.0f} s to end after the kill"
+    report = (tmp_path / run / "report.md").read_text().splitlines()
+    assert report[2].startswith("**The evaluation `eval-bottom-row.json` failed"), report[:4]
+
+
+def test_resume_of_a_run_stopped_during_its_evaluation_evaluates_without_retraining(tmp_path):
+    """up --evaluate stopped (Ctrl-C) in the middle of its evaluation; up --resume (no
+    --evaluate: the run remembers it) starts from the checkpoint of training's end (a
+    10-episode run with snapshots every 10 and every 25 alike), retrains nothing, plays the
+    evaluation, and its figures equal the in-process evaluation of the same run."""
+    run, root = "evalresume", "wolfpack/evalresume"
+    spec = spec_with_timeout(tmp_path, 5.0)
+    up = Up(tmp_path, run, "--spec", str(spec), "--episodes", "10", "--seed", "3",
+            "--evaluate", "bottom-row")  # fmt: skip
+    with client(f"tcp/127.0.0.1:{up.port}") as z:
+        first = FirstEvalObs(z, root)
+        assert first.seen.wait(150), up.text()
+        up.proc.send_signal(signal.SIGINT)
+        up.finish(60)
+    rd = RunDir(tmp_path / run)
+    assert not (rd.path / "eval-bottom-row.json").exists()
+    assert rd.read_checkpoints() and max(rd.read_checkpoints()) == 10
+    episodes = (rd.path / "episodes.jsonl").read_bytes()
+    snapshots = {p.name: p.read_bytes() for p in rd.agent_dir(0).glob("*.msgpack")}
+
+    resumed = Up(tmp_path, "unused", "--resume", str(rd.path))
+    assert resumed.finish(180) == 0, resumed.text()
+    out = resumed.text()
+    assert "steps answered by the approximator" in out, out
+    assert (rd.path / "episodes.jsonl").read_bytes() == episodes  # nothing retrained
+    assert {p.name: p.read_bytes() for p in rd.agent_dir(0).glob("*.msgpack")} == snapshots
+    world = json.loads((rd.path / "world-0.stats.json").read_text())
+    assert world["ticks"] == 0 and world["evaluation"]["error"] is None, world
+    dist = json.loads((rd.path / "eval-bottom-row.json").read_text())
+    assert [f["method"] for f in dist["fits"]] == ["kernel", "mlp"]
+    for got, want in zip(dist["methods"], in_process(rd)["methods"], strict=True):
+        assert got == want, got["method"]

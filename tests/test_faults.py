@@ -10,18 +10,20 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
+import msgpack
 import psutil
 import pytest
+import zenoh
 
+from bus.session import make_config
 from deploy.rundir import RunDir, atomic_write
 
 from conftest import PAPER, free_port, wait_for_port, wolfpack_argv
 from test_distributed import assert_same_snapshots, strip_greedy, train_locally
-
-pytestmark = pytest.mark.multiprocess
 
 
 class Up:
@@ -76,6 +78,7 @@ def spec_with(tmp_path: Path, **supervision) -> Path:
     return p
 
 
+@pytest.mark.multiprocess
 def test_crashes_and_hangs_during_a_run_give_the_clean_runs_snapshots(tmp_path):
     """One run, four faults in turn: agent 1 killed mid-episode, agent 0 hung for 2 s, the
     world killed mid-episode, the router killed; the launcher restarts what crashed."""
@@ -128,6 +131,7 @@ def test_crashes_and_hangs_during_a_run_give_the_clean_runs_snapshots(tmp_path):
     print(f"router killed | at once (child exit) | listening again after {router_back:.3f} s | 0")
 
 
+@pytest.mark.multiprocess
 def test_a_failing_disk_is_named_and_loses_nothing_earlier(tmp_path):
     """agent 0's directory turns read-only mid-run: the run fails naming the file it could
     not write; once the disk is back, --resume finishes with the clean run's snapshots."""
@@ -174,22 +178,87 @@ print("done", flush=True)
 
 
 def test_a_writer_killed_mid_write_leaves_the_previous_file_whole(tmp_path):
+    """SIGKILL while the new bytes are going into the temporary file (it exists and is not
+    full yet, and the writer has not said it is done): the old file is whole, the new one
+    never replaced it."""
     path = tmp_path / "checkpoint.bin"
     atomic_write(path, b"old checkpoint")
-    for delay in (0.02, 0.1, 0.2):
-        p = subprocess.Popen(
-            [sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True,
-            env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])},
-        )  # fmt: skip
-        assert p.stdout.readline().strip() == "writing"
-        time.sleep(delay)
-        p.send_signal(signal.SIGKILL)
-        p.wait(30)
-        data = path.read_bytes()
-        assert data == b"old checkpoint" or data == b"N" * (256 << 20), len(data)
-        if data != b"old checkpoint":  # the rename had happened: start again from old
-            atomic_write(path, b"old checkpoint")
-        with contextlib.suppress(FileNotFoundError):
+    full = 256 << 20
+    killed = []
+    for fraction in (0.0, 0.3, 0.7):
+        for _attempt in range(5):  # a loaded machine may let the write finish unseen: again
+            size = _kill_writer_at(tmp_path, path, fraction * full)
+            assert path.read_bytes() == b"old checkpoint"
             for tmp in tmp_path.glob(".checkpoint.bin.*.tmp"):
                 tmp.unlink()
-    assert path.read_bytes() == b"old checkpoint"
+            if size is not None:
+                killed.append(size)
+                break
+    assert len(killed) == 3 and all(0 <= s < full for s in killed), killed
+
+
+def _kill_writer_at(tmp_path: Path, path: Path, at: float) -> int | None:
+    """Start the writer, SIGKILL it once its temporary file holds more than ``at`` bytes but
+    not all; that size, or None if the write got to its end first."""
+    p = subprocess.Popen(
+        [sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])},
+    )  # fmt: skip
+    try:
+        assert p.stdout.readline().strip() == "writing"
+        while p.poll() is None:
+            tmps = list(tmp_path.glob(".checkpoint.bin.*.tmp"))
+            size = tmps[0].stat().st_size if tmps else -1
+            if size >= 256 << 20:
+                return None
+            if size > at:
+                p.send_signal(signal.SIGKILL)
+                p.wait(30)
+                assert p.stdout.read() == ""  # it never got to "done"
+                return size
+        return None
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(30)
+
+
+def kill_after_the_last_episode(up: Up, agent: int) -> None:
+    """SIGKILL agent ``agent`` after the run's last episode, before its process exits: as soon
+    as the world announces the final episode on world/episode (every last answer is in)."""
+    final = threading.Event()
+
+    def on_episode(sample) -> None:
+        with contextlib.suppress(ValueError):
+            if msgpack.unpackb(sample.payload.to_bytes()).get("final"):
+                final.set()
+
+    conf = make_config(mode="client", connect=[f"tcp/127.0.0.1:{up.port}"])
+    wait_for_port(up.port)
+    with zenoh.open(conf) as z:
+        z.declare_subscriber(f"wolfpack/{up.run.path.name}/world/episode", on_episode)
+        deadline = time.monotonic() + 150
+        while not final.wait(0.1):
+            assert up.proc.poll() is None, up.text()
+            assert time.monotonic() < deadline, "no final episode after 150 s"
+    child = up.child(f"agent-{agent}")  # AssertionError if it is already gone: missed window
+    child.send_signal(signal.SIGKILL)
+
+
+@pytest.mark.multiprocess
+def test_an_agent_killed_after_the_last_episode_is_not_restarted(tmp_path):
+    """Killed in the window after training's last episode: the run is complete (every final
+    snapshot was on disk before the world heard the last answers), so up does not restart it,
+    exits 0, and the snapshots are the clean run's, the final one numbered too."""
+    up = Up(tmp_path, "late", "--spec", str(PAPER), "--episodes", "23", "--seed", "2")
+    kill_after_the_last_episode(up, 0)
+    assert up.finish(120) == 0, up.text()
+    out = up.text()
+    assert "[agent-0] exited with code -9 after the run's last episode; not restarted" in out
+    assert "restart 1/" not in out and not (up.run.path / "restarts.json").exists(), out
+    report = json.loads((up.run.path / "report.json").read_text())
+    assert report["left_after_training"] == {"agent-0": -9}
+    assert up.run.read_checkpoints()[23] > 0  # the run's end is its last checkpoint
+    local = train_locally(tmp_path, "clean", 23, 2)
+    assert_same_snapshots(up.run, local)
+    assert (up.run.agent_dir(0) / "snapshot-e000023.msgpack").is_file()

@@ -26,9 +26,8 @@ from test_distributed import (
     train_locally,
 )
 
-pytestmark = pytest.mark.multiprocess
-
 RUN = "secure"
+MARKED = 10**8  # forged acts for tick MARKED + t: a world that got one drops it as future-tick
 
 
 def open_as(config, endpoint):
@@ -79,8 +78,10 @@ class Rogues:
             viewer.declare_subscriber(f"{root}/agent/0/obs", self.count("viewer reads obs 0"))
             while not self.stop.is_set():
                 tick = self.ticks[-1] if self.ticks else 0
-                for t in (tick, tick + 1):
-                    for action in range(5):  # valid acts: accepted if they got through
+                for t in (tick, tick + 1, MARKED + tick):
+                    for action in range(5):
+                        # valid acts for the current tick (accepted if they got through) and
+                        # marked ones far in the future, which the world would count apart
                         forged = msgpack.packb({"v": 1, "kind": "act", "tick": t, "action": action})
                         a1.put(f"{root}/agent/0/act", forged)
                         viewer.put(f"{root}/agent/0/act", forged)
@@ -93,6 +94,7 @@ class Rogues:
                 time.sleep(0.002)
 
 
+@pytest.mark.multiprocess
 def test_a_secure_run_under_attack_gives_the_same_snapshots_as_plain(tmp_path):
     certs = tmp_path / "certs"
     port = free_port()
@@ -136,6 +138,7 @@ def test_a_secure_run_under_attack_gives_the_same_snapshots_as_plain(tmp_path):
         assert seen == 0, f"agent 1 read {seen} samples of {key}"
     run = RunDir(tmp_path / RUN)
     world = json.loads((run.path / "world-0.stats.json").read_text())
+    assert "act/future-tick" not in world["drops"], world["drops"]  # no marked act got in
     assert_clean_world(world)
 
     local = train_locally(tmp_path, "plain", 20, 3)
@@ -166,7 +169,83 @@ def test_access_rules_deny_by_default_and_name_each_identity():
     assert puts["agent-1"] == ["wolfpack/r1/agent/1/act", "wolfpack/r1/agent/1/snapshot"]
     assert puts["world"] == [
         "wolfpack/r1/agent/*/obs", "wolfpack/r1/world/state", "wolfpack/r1/world/states",
-        "wolfpack/r1/world/episode", "wolfpack/r1/world/history",
+        "wolfpack/r1/world/episode", "wolfpack/r1/world/evaluation", "wolfpack/r1/world/history",
     ]  # fmt: skip
-    assert puts["approximator"] == ["wolfpack/r1/approximator/**"]
+    assert puts["approximator"] == ["wolfpack/r1/approximator/answers"]
     assert "viewer" not in puts
+
+
+def _evaluation_run(tmp_path, run: str, *args: str):
+    from test_evaluation_bus import spec_with_timeout
+    from test_faults import Up
+
+    spec = spec_with_timeout(tmp_path, 5.0)  # loaded machines: answers, not fallbacks
+    up = Up(tmp_path, run, "--spec", str(spec), "--episodes", "30", "--seed", "3",
+            "--evaluate", "bottom-row", *args)  # fmt: skip
+    code = up.finish(240)
+    return code, up.text(), tmp_path / run
+
+
+@pytest.mark.multiprocess
+def test_a_secure_evaluation_gives_the_plain_runs_figures(tmp_path):
+    """up --secure --evaluate: the world may ask the service to fit (the grants come from
+    the key table), every ask is answered, and every figure equals the plain run's."""
+    code, out, secure = _evaluation_run(tmp_path, "sec", "--secure")
+    assert code == 0, out
+    code, out_plain, plain = _evaluation_run(tmp_path, "plain")
+    assert code == 0, out_plain
+    ev = {k: json.loads((d / "eval-bottom-row.json").read_text()) for k, d in
+          (("secure", secure), ("plain", plain))}  # fmt: skip
+    for k in ev:
+        assert [f["method"] for f in ev[k]["fits"]] == ["kernel", "mlp"], (k, ev[k]["fits"])
+        assert ev[k]["error"] is None
+        for i in (0, 1):
+            stats = json.loads(((secure if k == "secure" else plain) /
+                                f"agent-{i}.stats.json").read_text())  # fmt: skip
+            assert stats["evaluation"]["fallbacks"] == {} and stats["evaluation"]["answered"] > 0
+    fields = ("delivered", "steps_by_start", "delivered_by_start", "approximator_share")
+    print("\nmethod | plain delivered | secure delivered | plain answered | secure answered")
+    for s, p in zip(ev["secure"]["methods"], ev["plain"]["methods"], strict=True):
+        assert {f: s[f] for f in fields} == {f: p[f] for f in fields}, s["method"]
+        print(f"{s['method']} | {p['delivered']}/56 | {s['delivered']}/56 | "
+              f"{p['approximator_share']:.1%} | {s['approximator_share']:.1%}")  # fmt: skip
+    assert "EVALUATION FAILED" not in out
+
+
+@pytest.mark.multiprocess
+def test_an_evaluation_whose_models_cannot_be_fitted_fails_the_run(tmp_path):
+    """The same secure run with a router whose rules deny the world's fit query (an ACL
+    edited by hand, or a stale one): up says so first and exits 1, and report.md says so on
+    its first lines; the rows the approximator could not serve are the tables' own."""
+    certs = tmp_path / "certs"
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    r = run_wolfpack("certs", "--run", "denied", "--out", str(certs), "--endpoint", endpoint,
+                     cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    router = certs / "router.json5"
+    head, body = router.read_text().split("\n", 1)
+    conf = json.loads(body)
+    for rule in conf["access_control"]["rules"]:
+        if rule["id"] == "world:query":
+            rule["key_exprs"].remove("wolfpack/denied/approximator/fit")
+    router.write_text(head + "\n" + json.dumps(conf))
+    from test_evaluation_bus import spec_with_timeout
+
+    spec = spec_with_timeout(tmp_path, 5.0)
+    up = subprocess.run(
+        wolfpack_argv("up", "--secure", "--certs", str(certs), "--spec", str(spec),
+                      "--episodes", "30", "--seed", "3", "--run", "denied", "--runs-dir",
+                      str(tmp_path), "--listen", endpoint, "--no-progress",
+                      "--evaluate", "bottom-row"),
+        cwd=tmp_path, capture_output=True, text=True, timeout=300,
+        env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])},
+    )  # fmt: skip
+    assert up.returncode == 1, up.stdout + up.stderr
+    assert "EVALUATION FAILED: the approximator fitted no models" in up.stdout, up.stdout
+    assert "wolfpack up: the evaluation failed" in up.stderr
+    report = (tmp_path / "denied" / "report.md").read_text().splitlines()
+    assert report[2].startswith("**The evaluation `eval-bottom-row.json` failed"), report[:4]
+    ev = json.loads((tmp_path / "denied" / "eval-bottom-row.json").read_text())
+    by = {m["method"]: m for m in ev["methods"]}
+    assert by["kernel"]["steps_by_start"] == by["qtable"]["steps_by_start"]

@@ -134,6 +134,7 @@ def test_messages_become_the_entities_and_timelines_the_viewer_shows(tmp_path):
     assert "answer" in got["/approximator/answers"].timelines
 
 
+@pytest.mark.multiprocess
 def test_up_with_viewer_records_every_tick_and_writes_the_report(tmp_path):
     t0 = time.monotonic()
     port = free_port()
@@ -150,7 +151,7 @@ def test_up_with_viewer_records_every_tick_and_writes_the_report(tmp_path):
     stats = json.loads((run.path / "viewer-0.stats.json").read_text())
     ticks = report["bus"]["ticks"]
     assert stats["first_tick"] == 0 and stats["last_tick"] == ticks - 1  # started before tick 0
-    assert stats["ticks"] + stats["missed"] == ticks and stats["episodes"] == 20
+    assert stats["missed"] == 0 and stats["ticks"] == ticks and stats["episodes"] == 20
     assert stats["snapshots"] == 4 and stats["drops"] == {}
     out = run.path / "run.rrd"
     assert rrd.verify(out).returncode == 0
@@ -212,6 +213,7 @@ def wait_token(z, key: str, timeout: float = 30) -> None:
         time.sleep(0.1)
 
 
+@pytest.mark.multiprocess
 def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs, router):
     run, episodes, seed = "watched", 100, 5
     spec = str(slow_spec(tmp_path))

@@ -152,7 +152,8 @@ def test_up_with_viewer_records_an_arena_run(tmp_path):
     run = RunDir(tmp_path / "arena-rec")
     stats = json.loads((run.path / "viewer-0.stats.json").read_text())
     report = json.loads((run.path / "report.json").read_text())
-    assert stats["ticks"] + stats["missed"] == report["bus"]["ticks"] and stats["drops"] == {}
+    assert stats["missed"] == 0 and stats["ticks"] == report["bus"]["ticks"]
+    assert stats["drops"] == {}
     got = rrd.read(run.path / "run.rrd")
     assert len(got["/world/agents"].column("tick")) == stats["ticks"] > 0
     assert len(got["/world/rays/1"].column("tick")) == stats["ticks"]

@@ -9,6 +9,7 @@ and ``evaluation_paths`` an evaluation's success rates, path ratios and delivere
 from __future__ import annotations
 
 import math
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -23,9 +24,16 @@ def _pyplot():
 
 
 def _save(plt, fig, out: Path) -> Path:
+    """Save ``fig`` as a PNG whose bounds take in all of its text (titles wrapped to the
+    figure's width first), with a margin on every side."""
+    width_pt = fig.get_figwidth() * 72
+    for text in [*fig.texts, *(ax.title for ax in fig.axes)]:  # suptitle, axes titles
+        if text.get_text():
+            per_line = max(20, int(width_pt / (0.55 * text.get_fontsize())))
+            text.set_text(textwrap.fill(text.get_text(), per_line))
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
+    fig.savefig(out, bbox_inches="tight", pad_inches=0.15)
     plt.close(fig)
     return out
 

@@ -16,6 +16,7 @@ import json
 import logging
 from pathlib import Path
 
+from deploy.evaluation import evaluation_failure
 from deploy.rundir import RunDir
 
 log = logging.getLogger("wolfpack.report")
@@ -71,9 +72,12 @@ def write_report(run_dir: RunDir, env=None) -> Path:
 
 def _markdown(run_dir, report, records, pngs, evaluations) -> list[str]:
     t, g = report["training"], report["greedy"]
-    lines = [
-        f"# Run `{report['run']}`",
-        "",
+    lines = [f"# Run `{report['run']}`", ""]
+    for f, ev, _ in evaluations:
+        failed = evaluation_failure(ev)
+        if failed:
+            lines += [f"**The evaluation `{f.name}` failed: {failed}.**", ""]
+    lines += [
         f"{report['agents']} agents, {report['episodes']} episodes, seed {report['seed']}, "
         f"{report['mode']}; spec `spec.toml` (digest `{report['spec_digest']}`).",
         "",

@@ -196,6 +196,8 @@ class WorldServer:
         ).encode()
         self._lock = threading.Lock()
         self._tick = -1
+        self._loop: Lockstep | ReplicatedLockstep | None = None
+        self._complete = False  # resumed from the checkpoint of the run's end
         self._tick_done = False
         self._pending: set[int] = set()
         self._actions: dict[int, int | None] = {}
@@ -304,9 +306,9 @@ class WorldServer:
                 log.info("agent %d is alive", aid)
                 if lost is not None and self._started and not self._finished:
                     self._rollback_wanted = f"agent {aid} rejoined"
-                elif lost is not None and self._evaluating:  # a new process knows nothing
+                elif lost is not None and self._finished and self.evaluation is not None:
+                    # a new process knows nothing of the evaluation
                     self._eval_abort = f"agent {aid} left and rejoined during the evaluation"
-                    self._done.set()
             else:
                 self._alive.discard(aid)
                 self._lost_since[aid] = time.monotonic()
@@ -482,7 +484,8 @@ class WorldServer:
             cause, self._rollback_wanted = self._rollback_wanted, None
             self._paused = True
             self._pending = set()
-            from_episode = self._loop.episode if hasattr(self, "_loop") else None
+            loop = self._loop
+            from_episode = self.info.episodes if self._complete else loop.episode if loop else None
         t0 = time.monotonic()
         lost_at, self._lost_at = self._lost_at, None
         log.warning("rolling back (%s)", cause)
@@ -509,7 +512,9 @@ class WorldServer:
             if self.on_rollback is not None:
                 self.on_rollback(episode)
             self.history.truncate(episode)
-            self._loop = self._make_loop(episode, tick)
+            # the checkpoint of the run's end: training is over
+            complete = self._complete = episode == self.info.episodes
+            self._loop = None if complete else self._make_loop(episode, tick)
             self._unsaved = []
             self._saved = dict.fromkeys(self.agent_ids, episode)  # every agent holds it
             self.stats.episodes = episode
@@ -527,7 +532,11 @@ class WorldServer:
             )
             log.warning("rolled back to episode %d, tick %d (%s)", episode, tick, cause)
             self._paused = False
-            self._publish_tick()
+            if complete:  # training is over: on to what follows it (the evaluation, if any)
+                self._tick = tick - 1
+                self._done.set()
+            else:
+                self._publish_tick()
 
     def _recovered(self, event: dict) -> None:
         """Record a recovery (times are time.monotonic(), comparable across processes of
@@ -679,7 +688,9 @@ class WorldServer:
                 stats.episodes += 1
                 every = self.checkpoint_every
                 done = stats.episodes
-                if every and done % every == 0 and not loop.finished and self.on_checkpoint:
+                # the run's end is a checkpoint too (resume then goes straight to what follows)
+                boundary = every and (done % every == 0 or (loop.finished and summary is ended[-1]))
+                if boundary and self.on_checkpoint:
                     self._unsaved.append((done, loop.tick))
                     for aid in self._legacy_saved:  # it wrote before it acknowledged
                         self._saved[aid] = max(self._saved[aid], done)
@@ -743,6 +754,17 @@ class WorldServer:
             self.env.frame(),
         ).encode()
 
+    def _check_eval_agents(self) -> None:
+        """During the evaluation phase an agent that left ends it at once: a new process
+        cannot take over its lanes in the middle of a pass (the figures would not be the
+        run's), so the evaluation reports the loss instead of waiting for it."""
+        with self._lock:
+            gone = sorted(i for i in self._lost_since if i not in self._alive)
+        if self._eval_abort is not None:
+            raise AgentLost(self._eval_abort)
+        if gone:
+            raise AgentLost(f"agents {gone} left during the evaluation")
+
     def _check_agents(self) -> None:
         now = time.monotonic()
         with self._lock:
@@ -783,6 +805,7 @@ class WorldServer:
             )
             if self.prepare_evaluation is not None:
                 self.prepare_evaluation(plan)
+            self._check_eval_agents()  # one may have left while the models were fitted
             log.info(
                 "evaluation: %d %s starts x %s in %d lanes",
                 len(plan.starts),
@@ -797,7 +820,7 @@ class WorldServer:
                 self._publish_eval_tick()
             seen = -1
             while not self._done.wait(self.resend_after):
-                self._check_agents()
+                self._check_eval_agents()
                 with self._lock:
                     if self._tick != seen:
                         seen = self._tick
@@ -861,6 +884,7 @@ class WorldServer:
         deadline = time.monotonic() + self.agent_timeout
         self._eval_first_tick = msg.tick
         while todo:
+            self._check_eval_agents()
             if time.monotonic() > deadline:
                 raise AgentLost(f"agents {sorted(todo)} did not take up the evaluation in time")
             for i in sorted(todo):
