@@ -3,7 +3,7 @@
 It is given a robot built exactly as the in-process trainer builds it (``deploy.nodes``
 does that from the world's ``world/info``), announces itself with a liveliness token and
 then answers every
-observation on ``agent/<id>/obs`` with an action on ``agent/<id>/act``.  A repeated tick is
+observation on ``agent/<id>/obs`` with its actions on ``agent/<id>/act``.  A repeated tick is
 answered with the same bytes again (the world resends what got no answer); anything else
 that is not the next tick, fails validation or lies outside the observation space is
 dropped, logged and counted.  Every ``snapshots.every`` episodes, and at the end, the
@@ -24,7 +24,7 @@ Evaluation (``evaluation``: ``world/info`` announces one): after its last traini
 the agent stays.  The world's ``evaluate`` query on ``agent/<id>/control`` is answered
 ``evaluating`` once the final snapshot is on disk and published (the approximator fits on
 it); from then on every ``eval_obs`` is answered with an ``eval_act``: the greedy action of
-eq. 26 in every lane (:class:`agents.evaluate.GreedyLanes`, learning nothing), where the
+eq. 26 in every lane (:class:`agents.policy.Greedy`, learning nothing), where the
 table does not know the state the answer of ``approximator/act`` (through the injected
 ``make_ask``, one query a tick, at most the ``evaluate``'s timeout), the table's own where
 that query fails, counted by reason in the stats.  Evaluation ticks are handled on the main
@@ -43,28 +43,16 @@ from collections.abc import Callable
 
 import zenoh
 
-from agents.evaluate import Ask, GreedyLanes
+from agents.policy import Ask, Greedy, Learning, lane_states
 from agents.robot import Robot
 from bus.background import Background
+from bus.codec import MessageError
+from bus.control import Evaluate, Evaluating, Rollback, RolledBack
 from bus.drops import DropCounter
 from bus.keys import Keys
-from bus.messages import (
-    Act,
-    EpisodeEnd,
-    EvalAct,
-    EvalObs,
-    Evaluate,
-    Evaluating,
-    EvaluationResult,
-    MessageError,
-    Obs,
-    ReplicatedAct,
-    ReplicatedObs,
-    Rollback,
-    RolledBack,
-    SnapshotMsg,
-)
+from bus.run import EpisodeEnd, EvaluationResult, SnapshotMsg
 from bus.session import payload_bytes
+from bus.ticks import Act, Obs
 from learner.wolf_phc import WoLFPHC
 
 log = logging.getLogger("wolfpack.agent")
@@ -74,7 +62,7 @@ Restore = Callable[[int], WoLFPHC]
 """The learner as it was after ``episode`` episodes (0: a fresh one); raises if it has none."""
 MakeAsk = Callable[[str, float], Ask]
 """This agent's ask of ``approximator/act`` for a method, each query waiting at most the
-given seconds (``agents.evaluate.Ask``)."""
+given seconds (``agents.policy.Ask``)."""
 _DROP = zenoh.CongestionControl.DROP
 
 
@@ -100,11 +88,10 @@ class AgentProcess:
         evaluation: bool = False,
         make_ask: MakeAsk | None = None,
     ) -> None:
-        """``replicas`` > 1: the world plays that many copies of the task; every ``obs``
-        (version 2) carries them all and is answered with one action per replica
-        (``Robot.decide_many``); ``episodes`` and ``snapshot_every`` count the episodes of
-        every replica.  ``evaluation``: stay after training for the world's evaluation,
-        asking the approximator through ``make_ask`` (None: the table alone)."""
+        """``replicas``: the lanes of a training tick (copies of the task the world plays
+        at once; ``episodes`` and ``snapshot_every`` count the episodes of every lane).
+        ``evaluation``: stay after training for the world's evaluation, asking the
+        approximator through ``make_ask`` (None: the table alone)."""
         self.session = session
         self.keys = keys
         self.robot = robot
@@ -114,7 +101,6 @@ class AgentProcess:
         self.restore = restore
         self.rollbacks = 0
         self.world_timeout = world_timeout
-        self._final_episode = episodes - 1
         self._every = snapshot_every
         self.drops = DropCounter(log)
         self.duplicates = 0
@@ -133,19 +119,17 @@ class AgentProcess:
         self._saved = 0  # the newest checkpoint on disk (episodes done); 0: the fresh start
         self._episodes = episodes
         self.replicas = replicas
-        self._handle = self._handle_replicated_obs if replicas > 1 else self._handle_obs
+        self._policy: Learning | Greedy = Learning(robot)
         self._writer = Background(f"agent {self.agent_id} snapshots", self._write_failed)
         self._stay = evaluation
         self.make_ask = make_ask
-        self._eval: GreedyLanes | None = None
-        self._eval_msg: Evaluate | None = None
+        self._eval_msg: Evaluate | None = None  # the evaluation taken up, if any
         self._eval_queue: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-        self._asks: dict[str, Ask] = {}
         self.eval_stats = {"ticks": 0, "answered": 0, "fallbacks": Counter()}
 
     # -- callbacks (zenoh threads) -----------------------------------------------------------
     def _on_obs(self, sample: zenoh.Sample) -> None:
-        if self._eval is not None:  # the main thread answers evaluation ticks
+        if self._eval_msg is not None:  # the main thread answers evaluation ticks
             self._eval_queue.put(payload_bytes(sample))
             return
         try:
@@ -155,127 +139,92 @@ class AgentProcess:
             self._fatal = exc
             self._finished.set()
 
-    def _answered_again(self, kind: str, tick: int, payload: bytes) -> bool:
+    def _answered_again(self, tick: int, payload: bytes) -> bool:
         """For a tick already answered (under the lock): the world's resend of the same bytes
         gets the same reply again, a different observation is dropped ("conflict"); True if
         the observation was dealt with here."""
         if tick != self._last_tick or self._last_reply is None:
             return False
         if payload != self._last_obs:
-            self.drops.drop(kind, "conflict", f"a different observation for tick {tick}")
+            self.drops.drop("obs", "conflict", f"a different observation for tick {tick}")
             return True
         self.duplicates += 1
         self._act_pub.put(self._last_reply)
         return True
 
-    def _handle_obs(self, payload: bytes) -> None:
+    def _handle(self, payload: bytes) -> None:
+        """One tick: check it, let the policy answer every lane, reply, then what can wait."""
         try:
             msg = Obs.decode(payload)
         except MessageError as exc:
             self.drops.drop("obs", exc.reason, exc)
             return
+        ev = self._eval_msg
+        if (ev is not None) != (msg.method is not None):
+            why = "a training tick during the evaluation" if ev else "an evaluation tick"
+            self.drops.drop("obs", "phase", f"tick {msg.tick}: {why}")
+            return
+        lanes = self.replicas if ev is None else ev.lanes
+        if msg.lanes != lanes or (ev is not None and msg.method not in ev.methods):
+            what = f"{ev.lanes} lanes of {list(ev.methods)}" if ev else f"{lanes} lanes"
+            self.drops.drop("obs", "field", f"{msg.lanes} lanes of {msg.method}: expected {what}")
+            return
         try:
-            state = self._space.index(msg.observation)
+            states = lane_states(self.robot, msg)
         except ValueError as exc:
             self.drops.drop("obs", "range", exc)
             return
+        policy = self._policy
         with self._lock:
-            if self._answered_again("obs", msg.tick, payload):
-                return
-            if msg.tick != self._expected_tick or msg.episode != self._episode:
-                why = "stale-tick" if msg.tick < self._expected_tick else "unexpected-tick"
-                self.drops.drop(
-                    "obs",
-                    why,
-                    f"tick {msg.tick} episode {msg.episode}, expected "
-                    f"tick {self._expected_tick} episode {self._episode}",
-                )
-                return
-            action = self.robot.decide(state, msg.reward, msg.terminated, msg.truncated)
-            if msg.done:
-                self._episode_finished(msg.episode)
-            self._expected_tick = msg.tick + 1
-            if not self._final_acked:
-                reply = Act.pack(msg.tick, action, self._saved)
-                self._last_tick, self._last_reply, self._last_obs = msg.tick, reply, payload
-                self._act_pub.put(reply)
-                self.robot.learn()  # after the answer is on its way (see Robot.decide)
-                return
-        self._answer_final(msg.tick, action, payload, Act.pack)
-
-    def _answer_final(self, tick: int, action, payload: bytes, pack) -> None:
-        """The run's last answer goes out once the final snapshot is on disk (its ``saved``
-        says so), so a world that has every last answer knows the run is complete: an agent
-        lost after it loses nothing."""
-        self._writer.flush()
-        with self._lock:
-            reply = pack(tick, action, self._saved)
-            self._last_tick, self._last_reply, self._last_obs = tick, reply, payload
-        self._act_pub.put(reply)
-
-    def _handle_replicated_obs(self, payload: bytes) -> None:
-        """:meth:`_handle_obs` for a replicated run: one observation per replica."""
-        try:
-            msg = ReplicatedObs.decode(payload)
-        except MessageError as exc:
-            self.drops.drop("obs", exc.reason, exc)
-            return
-        if msg.replicas != self.replicas:
-            self.drops.drop("obs", "field", f"{msg.replicas} replicas, the run has {self.replicas}")
-            return
-        index = self._space.index
-        try:
-            states = [
-                None if e is None else index(o)
-                for e, o in zip(msg.episode, msg.observation, strict=True)
-            ]
-        except ValueError as exc:
-            self.drops.drop("obs", "range", exc)
-            return
-        with self._lock:
-            if self._answered_again("obs", msg.tick, payload):
+            if self._answered_again(msg.tick, payload):
                 return
             if msg.tick != self._expected_tick:
                 why = "stale-tick" if msg.tick < self._expected_tick else "unexpected-tick"
                 self.drops.drop("obs", why, f"tick {msg.tick}, expected tick {self._expected_tick}")
                 return
-            robot = self.robot
-            actions = robot.decide_many(states, msg.reward, msg.terminated, msg.truncated)
-            ended = sum(
-                1
-                for e, t, u in zip(msg.episode, msg.terminated, msg.truncated, strict=True)
-                if e is not None and (t or u)
-            )
-            if ended:
-                robot.learn()  # a snapshot may be due: the tick's updates come first
-                for _ in range(ended):
-                    self._count_episode()
             self._expected_tick = msg.tick + 1
-            if not self._final_acked:
-                reply = ReplicatedAct(msg.tick, tuple(actions), self._saved).encode()
-                self._last_tick, self._last_reply, self._last_obs = msg.tick, reply, payload
-                self._act_pub.put(reply)
-                robot.learn()  # after the answer is on its way (see Robot.decide_many)
-                return
-            robot.learn()
-        self._answer_final(
-            msg.tick, tuple(actions), payload, lambda t, a, s: ReplicatedAct(t, a, s).encode()
-        )
+            if ev is None:  # training: the learner's state is the lock's
+                actions, _, _ = policy.decide(msg, states)
+                ended = sum(
+                    1
+                    for e, t, u in zip(msg.episode, msg.terminated, msg.truncated, strict=True)
+                    if e is not None and (t or u)
+                )
+                if ended:
+                    policy.after()  # a snapshot may be due: the tick's updates come first
+                    for _ in range(ended):
+                        self._count_episode()
+                if not self._final_acked:
+                    self._reply(msg.tick, actions, payload)
+                    policy.after()  # after the answer is on its way (see Robot.decide)
+                    return
+        if ev is None:  # the run's last answer
+            self._writer.flush()  # ... once the final snapshot is on disk (its `saved`)
+            with self._lock:
+                self._reply(msg.tick, actions, payload)
+            return
+        actions, answered, failures = policy.decide(msg, states)  # an ask may wait
+        with self._lock:
+            self._reply(msg.tick, actions, payload, answered, failures)
+            st = self.eval_stats
+            st["ticks"] += 1
+            st["answered"] += answered
+            st["fallbacks"].update(failures)
+
+    def _reply(self, tick: int, actions, payload: bytes, answered=0, failures=None) -> None:
+        """Send (and keep, for resends) the answer to ``tick`` (caller holds the lock).  Its
+        ``saved`` is the newest checkpoint on disk: the world records a checkpoint once
+        every agent holds it, and the run's last answer waits for the final snapshot, so a
+        world that has every last answer knows the run is complete."""
+        reply = Act.pack(tick, actions, self._saved, answered, failures)
+        self._last_tick, self._last_reply, self._last_obs = tick, reply, payload
+        self._act_pub.put(reply)
 
     def _count_episode(self) -> None:
-        """One more episode finished (replicated runs count them as they end)."""
+        """One more episode finished (lanes count them as they end)."""
         self._episode += 1
         done = self._episode
         final = done == self._episodes
-        if done % self._every == 0 or final:
-            self._snapshot(done)  # numbered: the final one is the run's last checkpoint
-        if final:
-            self._final_acked = True
-
-    def _episode_finished(self, episode: int) -> None:
-        self._episode = episode + 1
-        done = episode + 1
-        final = episode == self._final_episode
         if done % self._every == 0 or final:
             self._snapshot(done)  # numbered: the final one is the run's last checkpoint
         if final:
@@ -350,7 +299,7 @@ class AgentProcess:
             self._last_tick, self._last_reply, self._last_obs = -1, None, None
             # the checkpoint after the last episode: training is over (an evaluation may come)
             self._final_acked = msg.episode == self._episodes
-            self._eval, self._eval_msg = None, None  # a new world asks again
+            self._policy, self._eval_msg = Learning(self.robot), None  # a new world asks again
             self.snapshots = -(-msg.episode // self._every)
             self._saved = msg.episode  # it holds the checkpoint it just loaded
             self._latest_snapshot = None
@@ -378,17 +327,13 @@ class AgentProcess:
         with self._lock:
             if self._eval_msg is None or self._eval_msg.generation != msg.generation:
                 self.robot.ask = msg.ask
-                self._asks = {}
+                asks = {}
                 if self.make_ask is not None:
-                    self._asks = {
-                        m: self.make_ask(m, msg.timeout) for m in msg.methods if m != "qtable"
-                    }
-                self._eval_msg = msg
+                    asks = {m: self.make_ask(m, msg.timeout) for m in msg.methods if m != "qtable"}
+                self._policy = Greedy(self.robot, escape=msg.escape, asks=asks)
                 self._expected_tick = msg.tick
                 self._last_tick, self._last_reply, self._last_obs = -1, None, None
-                self._eval = GreedyLanes(
-                    self.robot, self.robot.learner.n_actions, escape=msg.escape
-                )
+                self._eval_msg = msg
                 log.info(
                     "agent %d: evaluating %s from %d %s starts (ask %s, timeout %g s)",
                     self.agent_id,
@@ -401,53 +346,6 @@ class AgentProcess:
             learner = self.robot.learner
             reply = Evaluating(self.agent_id, msg.generation, learner.episodes, learner.n_states)
         query.reply(self.keys.control(self.agent_id), reply.encode())
-
-    def _handle_eval_obs(self, payload: bytes) -> None:
-        """Answer one evaluation tick (main thread)."""
-        try:
-            msg = EvalObs.decode(payload)
-        except MessageError as exc:
-            self.drops.drop("eval-obs", exc.reason, exc)
-            return
-        ev = self._eval_msg
-        if msg.lanes != ev.lanes or msg.method not in ev.methods:
-            self.drops.drop(
-                "eval-obs",
-                "field",
-                f"{msg.lanes} lanes of {msg.method}: the evaluation has "
-                f"{ev.lanes} of {list(ev.methods)}",
-            )
-            return
-        index = self._space.index
-        try:
-            for s, o in zip(msg.start, msg.observation, strict=True):
-                if s is not None:
-                    index(o)
-        except ValueError as exc:
-            self.drops.drop("eval-obs", "range", exc)
-            return
-        with self._lock:
-            if self._answered_again("eval-obs", msg.tick, payload):
-                return
-            if msg.tick != self._expected_tick:
-                why = "stale-tick" if msg.tick < self._expected_tick else "unexpected-tick"
-                self.drops.drop(
-                    "eval-obs", why, f"tick {msg.tick}, expected tick {self._expected_tick}"
-                )
-                return
-        nil = tuple(s is None or d for s, d in zip(msg.start, msg.done, strict=True))
-        actions, answered, failures = self._eval.decide(
-            msg.step, msg.observation, nil, self._asks.get(msg.method)
-        )
-        reply = EvalAct(msg.tick, tuple(actions), answered, failures).encode()
-        with self._lock:
-            self._last_tick, self._last_reply, self._last_obs = msg.tick, reply, payload
-            self._expected_tick = msg.tick + 1
-            st = self.eval_stats
-            st["ticks"] += 1
-            st["answered"] += answered
-            st["fallbacks"].update(failures)
-        self._act_pub.put(reply)
 
     def _on_evaluation(self, sample: zenoh.Sample) -> None:
         try:
@@ -465,8 +363,7 @@ class AgentProcess:
         except MessageError as exc:
             self.drops.drop("episode", exc.reason, exc)
             return
-        last = self.replicas > 1 or msg.episode == self._final_episode
-        if msg.final and last and self._final_acked and not self._stay:
+        if msg.final and self._final_acked and not self._stay:
             self._finished.set()
 
     def _on_world_alive(self, sample: zenoh.Sample) -> None:
@@ -504,7 +401,7 @@ class AgentProcess:
                         why = f"the world left {k.root} and has not come back"
                         raise WorldLost(why) from None
                     continue
-                self._handle_eval_obs(payload)
+                self._handle(payload)
             if self._fatal is not None:
                 raise self._fatal
             self._writer.close()  # the final snapshot is on disk before the agent leaves

@@ -41,11 +41,9 @@ class Robot:
         self.learner = learner
         self.space = space
         self.fallback = fallback
-        self._prev: tuple[int, int] | None = None  # (state, action) awaiting its outcome
-        self._deferred: tuple[int, int, float, int] | None = None  # an update decide() left
-        # replicated runs (decide_many): the same, per replica
+        # per lane: the (state, action) awaiting its outcome; the updates decide() left
         self._prevs: list[tuple[int, int] | None] = []
-        self._deferred_many: list[tuple[int, int, float, int, int]] = []
+        self._deferred: list[tuple[int, int, float, int, int]] = []
 
     def observe(
         self,
@@ -54,69 +52,45 @@ class Robot:
         terminated: bool,
         truncated: bool,
     ) -> int | None:
-        """Learn from the step that led to ``observation``; return the next action, or None
-        when the episode is over (``terminated``: delivered, no bootstrap; ``truncated``: time
-        limit, bootstrap from the last state).
+        """One world, one step: learn from the step that led to ``observation`` and return the
+        next action, or None when the episode is over (``terminated``: delivered, no
+        bootstrap; ``truncated``: time limit, bootstrap from the last state).  A one-lane
+        :meth:`decide` followed by :meth:`learn`, for library use and simple drivers.
 
         ``reward`` is the reward of the step into ``observation`` (ignored on the first
         observation of an episode).  ValueError, before anything is learned, if
         ``observation`` lies outside the robot's observation space.
         """
-        return self.observe_state(self.space.index(observation), reward, terminated, truncated)
-
-    def observe_state(
-        self, state: int, reward: float, terminated: bool, truncated: bool
-    ) -> int | None:
-        """:meth:`observe` for an observation already turned into its state index."""
-        action = self.decide(state, reward, terminated, truncated)
+        state = self.space.index(observation)
+        action = self.decide((state,), (reward,), (terminated,), (truncated,))[0]
         self.learn()
         return action
 
-    def decide(self, state: int, reward: float, terminated: bool, truncated: bool) -> int | None:
-        """The first half of :meth:`observe_state`: the next action.  The learning update for
-        the step into ``state`` is left for :meth:`learn` when it cannot change that action,
-        so an agent process can send its action first and learn while the world steps.
-
-        The update at (s, a, r, s') moves Q(s, a), pi(s) and pi_bar(s) (eqs. 11-15) and, with a
-        trace, other Q values; acting at s' reads only pi(s') and epsilon.  So the update
-        waits unless s' == s, or the episode ended (then it must precede ``end_episode``).
-        In-process and distributed runs both call decide then learn, so the learner draws
-        its random numbers in the same order in both.
-        """
-        prev = self._prev
-        if prev is not None:
-            s, a = prev
-            if terminated or truncated or s == state:
-                self.learner.update(s, a, reward, state, terminated)
-            else:
-                self._deferred = (s, a, reward, state)
-        if terminated or truncated:
-            self._prev = None
-            self.learner.end_episode()
-            return None
-        action = self.learner.act(state)
-        self._prev = (state, action)
-        return action
-
-    def decide_many(
+    def decide(
         self,
         states: Sequence[int | None],
         rewards: Sequence[float],
         terminated: Sequence[bool],
         truncated: Sequence[bool],
     ) -> list[int | None]:
-        """:meth:`decide` for a replicated run: entry r of each argument is replica r (state
-        None: the replica is idle this tick, answered None).  Replicas are taken in order,
-        each exactly as :meth:`decide` takes its one world, with the replica's own pending
-        step and eligibility trace (``slot`` r of the learner) and the shared tables.  The
-        updates it may leave for :meth:`learn` are applied there in replica order, so an
-        action may be drawn from tables that miss this tick's deferred updates of lower
-        replicas (never its own replica's); in-process and distributed runs do exactly this.
+        """The next action in every lane of a tick (entry r of each argument is lane r;
+        state None: the lane is idle this tick, answered None).  Lanes are taken in order,
+        each with its own pending step and eligibility trace (``slot`` r of the learner) and
+        the shared tables.
+
+        The update at (s, a, r, s') moves Q(s, a), pi(s) and pi_bar(s) (eqs. 11-15) and, with a
+        trace, other Q values; acting at s' reads only pi(s') and epsilon.  So the update is
+        left for :meth:`learn` unless s' == s, or the episode ended (then it must precede
+        ``end_episode``): an agent process sends its actions first and learns while the
+        world steps.  Left updates are applied in lane order, so an action may be drawn from
+        tables that miss this tick's left updates of lower lanes (never its own lane's).
+        In-process and distributed runs both call decide then learn, so the learner draws
+        its random numbers in the same order in both.
         """
         prevs = self._prevs
         if len(prevs) != len(states):
             if any(p is not None for p in prevs):
-                raise ValueError(f"{len(states)} replicas, this robot plays {len(prevs)}")
+                raise ValueError(f"{len(states)} lanes, this robot plays {len(prevs)}")
             prevs = self._prevs = [None] * len(states)
         learner = self.learner
         actions: list[int | None] = []
@@ -131,7 +105,7 @@ class Robot:
                 if term or trunc or s == state:
                     learner.update(s, a, rewards[r], state, term, r)
                 else:
-                    self._deferred_many.append((s, a, rewards[r], state, r))
+                    self._deferred.append((s, a, rewards[r], state, r))
             if term or trunc:
                 prevs[r] = None
                 learner.end_episode(r)
@@ -143,16 +117,12 @@ class Robot:
         return actions
 
     def learn(self) -> None:
-        """Apply the updates :meth:`decide` (:meth:`decide_many`) left for later, if any."""
-        d = self._deferred
-        if d is not None:
-            self._deferred = None
-            self.learner.update(d[0], d[1], d[2], d[3], False)
-        if self._deferred_many:
+        """Apply the updates :meth:`decide` left for later, if any (in lane order)."""
+        if self._deferred:
             update = self.learner.update
-            for s, a, reward, s2, r in self._deferred_many:
+            for s, a, reward, s2, r in self._deferred:
                 update(s, a, reward, s2, False, r)
-            self._deferred_many.clear()
+            self._deferred.clear()
 
     def knows(self, state: int) -> bool:
         """Whether the Q-table has learned anything at ``state`` (see ``ask``)."""
@@ -180,7 +150,5 @@ class Robot:
         """Continue from ``learner`` at an episode boundary (a checkpoint): nothing of the
         episode in progress is kept."""
         self.learner = learner
-        self._prev = None
-        self._deferred = None
         self._prevs = []
-        self._deferred_many = []
+        self._deferred = []

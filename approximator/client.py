@@ -10,8 +10,9 @@ from collections.abc import Sequence
 
 import zenoh
 
+from bus.approximation import ActRequest, ActResult, ErrorReply, FitRequest, FitResult
+from bus.codec import MessageError
 from bus.keys import Keys
-from bus.messages import ActRequest, ActResult, ErrorReply, FitRequest, FitResult, MessageError
 from bus.session import payload_bytes
 
 log = logging.getLogger("wolfpack.approximator")
@@ -90,7 +91,7 @@ class BusFallback:
 
 
 def bus_ask(client: ApproximatorClient, agent_id: int, method: str, *, timeout: float = 0.1):
-    """``agents.evaluate.GreedyLanes``' ask over the bus: one ``approximator/act`` query for
+    """``agents.policy.Greedy``'s ask over the bus: one ``approximator/act`` query for
     a batch of states, waiting at most ``timeout``; this agent's column of the answer, or
     ``AskFailed`` with the reason (``timeout``, or the service's error reply's)."""
     from agents.evaluate import AskFailed

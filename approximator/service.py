@@ -35,19 +35,11 @@ import zenoh
 from approximator.data import from_snapshots
 from approximator.models import ModelError, build_model
 from approximator.store import ModelStore
+from bus.approximation import ActRequest, ActResult, Answer, ErrorReply, FitRequest, FitResult
+from bus.codec import MessageError
 from bus.drops import DropCounter
 from bus.keys import Keys
-from bus.messages import (
-    ActRequest,
-    ActResult,
-    Answer,
-    ErrorReply,
-    FitRequest,
-    FitResult,
-    MessageError,
-    SnapshotMsg,
-    WorldInfo,
-)
+from bus.run import SnapshotMsg, WorldInfo
 from bus.session import payload_bytes
 from learner.snapshot import SnapshotError, unpack_snapshot
 from world.spaces import MultiDiscrete

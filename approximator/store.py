@@ -19,7 +19,8 @@ import logging
 from pathlib import Path
 
 from approximator.models import ModelError, load_model
-from bus.messages import MessageError, SnapshotMsg, WorldInfo
+from bus.codec import MessageError
+from bus.run import SnapshotMsg, WorldInfo
 from deploy.rundir import atomic_write
 
 log = logging.getLogger("wolfpack.approximator")

@@ -101,8 +101,8 @@ def main(argv: list[str] | None = None) -> int:
             k.wait(300)
         with _session(endpoint) as z:
             from approximator.client import ApproximatorClient
+            from bus.approximation import ActRequest
             from bus.keys import Keys
-            from bus.messages import ActRequest
 
             api = ApproximatorClient(z, Keys(RUN))
             api.fit(["kernel"], {"kernel": {"mode": "q", "bandwidth": 0.5}})

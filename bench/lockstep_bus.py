@@ -51,7 +51,8 @@ from pathlib import Path
 
 from _machine import machine_info, machine_line
 
-from bus.messages import Act, Obs, WorldState
+from bus.run import WorldState
+from bus.ticks import Act, Obs
 
 from _lockstep_probe import VARIANTS, variant_argv, variant_settings
 

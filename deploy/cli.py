@@ -124,15 +124,14 @@ def cmd_router(args: argparse.Namespace) -> int:
 def cmd_world(args: argparse.Namespace) -> int:
     from bus.session import config_from_args
     from deploy.nodes import run_world
+    from world.server import Timeouts
 
     spec = spec_from_args(args, dated=False)
     run_world(
         spec,
         config_from_args(args),
         args.runs_dir,
-        resend_after=args.resend_after,
-        join_timeout=args.join_timeout,
-        agent_timeout=args.agent_timeout,
+        timeouts=Timeouts(args.resend_after, args.join_timeout, args.agent_timeout),
         resume=args.resume,
         history_limit=args.history_episodes,
         evaluate=args.evaluate,
@@ -474,9 +473,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_spec_args(p, dated=False)
     add_session_args(p)
-    _seconds(p, "--join-timeout", 120, "to wait for every agent to join")
-    _seconds(p, "--agent-timeout", 30, "an agent may be gone mid-run before the run fails")
-    _seconds(p, "--resend-after", 0.25, "before an unanswered observation is sent again")
+    from world.server import Timeouts
+
+    _seconds(p, "--join-timeout", Timeouts.join, "to wait for every agent to join")
+    _seconds(
+        p, "--agent-timeout", Timeouts.agent, "an agent may be gone mid-run before the run fails"
+    )
+    _seconds(
+        p, "--resend-after", Timeouts.resend_after, "before an unanswered observation is sent again"
+    )
     p.add_argument(
         "--resume",
         action="store_true",

@@ -26,16 +26,15 @@ from __future__ import annotations
 import itertools
 import random
 import statistics
-from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.evaluate import Rollout, greedy_rollout
+from agents.evaluate import greedy_rollout
 from agents.robot import Robot
 from learner.wolf_phc import WoLFPHC
-from world.base import DELIVERED, World
+from world.base import World
 from world.grid import FREE, GridState, Layout
 from world.solver import optimal_steps
 
@@ -142,29 +141,6 @@ class MethodResult:
         }
 
 
-def escape_rollout(env: World, robots: Sequence[Robot], start, *, frames: bool = False) -> Rollout:
-    """A greedy rollout with the loop escape of the module docstring (each robot counts the
-    observations it has seen itself)."""
-    path = [env.reset(start)]
-    obs = env.observations()
-    shown = [env.frame()] if frames else []
-    seen = [Counter() for _ in robots]
-    n = env.n_actions
-    while True:
-        acts = []
-        for r, o, c in zip(robots, obs, seen, strict=True):
-            c[o] += 1
-            acts.append((r.greedy_action(o) + c[o] - 1) % n)
-        res = env.step(acts)
-        obs = res.observations
-        path.append(res.observation)
-        if frames:
-            shown.append(env.frame())
-        if res.terminated or res.truncated:
-            outcome = env.outcome
-            return Rollout(outcome == DELIVERED, env.steps, tuple(path), outcome, tuple(shown))
-
-
 def robots_from_snapshots(snapshots: dict[int, bytes], env: World, ask: str) -> list[Robot]:
     return [
         Robot(i, WoLFPHC.from_snapshot(snapshots[i]), env.observation_space, ask=ask)
@@ -193,8 +169,7 @@ def evaluate(
     optima = {} if optima is None else optima
     frames = env.kind != "grid"  # the arena's paths are where its robots went
     for s in starts:
-        rollout = escape_rollout if escape else greedy_rollout
-        roll = rollout(env, robots, s, frames=frames)
+        roll = greedy_rollout(env, robots, s, frames=frames, escape=escape)
         res.agent_steps += roll.steps * len(robots)
         res.paths.append(roll.frames if frames else roll.observations)
         res.outcomes.append(roll.delivered)
@@ -267,7 +242,7 @@ def loop_results(loop, env: World, starts: Sequence) -> list[MethodResult]:
 
 
 def model_ask(model, col: int):
-    """``GreedyLanes``' ask answered by a fitted model in this process: one batch, exactly as
+    """``agents.policy.Greedy``'s ask answered by a fitted model in this process: one batch, exactly as
     the service answers an ``approximator/act`` query (the same array, the same call)."""
 
     def ask(observations):
@@ -284,28 +259,21 @@ def play_lanes(
     asks: dict[str, Callable[[int, int], Callable]],
 ):
     """The evaluation phase in this process: ``plan``'s passes over ``envs`` (its lanes), each
-    robot deciding as an agent process does (``agents.evaluate.GreedyLanes``);
-    ``asks[method](agent_id, column)`` is a robot's ask for a method's pass (a method
-    without one: the tables alone).  Returns the finished ``world.evaluation.EvaluationLoop``."""
-    from agents.evaluate import GreedyLanes
+    robot deciding as an agent process does (``agents.policy.Greedy``, driven by
+    ``deploy.local.play``); ``asks[method](agent_id, column)`` is a robot's ask for a
+    method's pass (a method without one: the tables alone).  Returns the finished
+    ``world.evaluation.EvaluationLoop``."""
+    from agents.policy import Greedy
+    from deploy.local import play
     from world.evaluation import EvaluationLoop
 
     loop = EvaluationLoop(envs, plan.starts, plan.methods, frames=envs[0].kind != "grid")
-    team = [GreedyLanes(r, envs[0].n_actions, escape=plan.escape) for r in robots]
-    while not loop.finished:
-        loop.begin_pass()
-        factory = asks.get(loop.method)
-        ask = [None if factory is None else factory(r.agent_id, c) for c, r in enumerate(robots)]
-        while loop.in_pass:
-            views = loop.views()
-            nil = loop.expected_nil()
-            actions, answered, failures = [], 0, Counter()
-            for member, v, a in zip(team, views, ask, strict=True):
-                acts, n, f = member.decide(v.step, v.observation, nil, a)
-                actions.append(acts)
-                answered += n
-                failures.update(f)
-            loop.advance(actions, answered, failures)
+    team = [
+        Greedy(r, escape=plan.escape,
+               asks={m: f(r.agent_id, c) for m, f in asks.items() if f is not None})
+        for c, r in enumerate(robots)
+    ]  # fmt: skip
+    play(loop, robots, team)
     return loop
 
 

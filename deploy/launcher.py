@@ -23,8 +23,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agents.robot import Robot
+from bus.codec import MessageError
 from bus.keys import Keys
-from bus.messages import EpisodeEnd, MessageError
+from bus.run import EpisodeEnd
 from bus.session import make_config, open_session, payload_bytes
 from deploy.evaluation import evaluation_failure
 from deploy.local import build_report, write_run_report

@@ -1,7 +1,8 @@
 """In-process training: the world and every robot in one Python process.
 
-The same :class:`world.episodes.Lockstep` loop and :class:`agents.robot.Robot` objects that
-the distributed runtime uses, with function calls in place of the bus, so a local run and a
+The same schedules (:class:`world.episodes.Lockstep`, :class:`world.evaluation.EvaluationLoop`),
+:class:`agents.robot.Robot` objects and policies (:mod:`agents.policy`) that the distributed
+runtime uses, with function calls in place of the bus (:func:`play`), so a local run and a
 distributed run of one spec and seed leave byte-identical snapshots.
 """
 
@@ -9,10 +10,12 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from agents.evaluate import greedy_rollout
+from agents.policy import Learning, lane_states
 from agents.robot import Robot
 from deploy.progress import TrainingProgress
 from deploy.report import convergence, greedy_check
@@ -20,7 +23,7 @@ from deploy.rundir import RunDir
 from deploy.spec import RunSpec
 from learner.wolf_phc import WoLFPHC
 from world.base import World
-from world.episodes import EpisodeSummary, Lockstep, ReplicatedLockstep
+from world.episodes import EpisodeSummary, Lockstep
 from world.spaces import MultiDiscrete
 
 log = logging.getLogger("wolfpack.train")
@@ -44,49 +47,48 @@ def make_robots(spec: RunSpec, n_actions: int, space: MultiDiscrete) -> list[Rob
     return [make_robot(spec, i, n_actions, space) for i in range(spec.world.agents)]
 
 
+def play(
+    schedule,
+    robots: Sequence[Robot],
+    policies: Sequence,
+    on_ended: Callable[[list], None] | None = None,
+) -> None:
+    """The lockstep with the robots called directly, for any schedule (training's
+    ``world.episodes.Lockstep``, the evaluation's ``world.evaluation.EvaluationLoop``): what
+    the world server and the agent processes do together over the bus, each robot answering
+    every lane of a tick with its policy (``agents.policy``) and then doing what can wait.
+    ``on_ended`` gets what ended at each tick (episode summaries, evaluation episodes)."""
+    while not schedule.finished:
+        actions, answered, failures = [], 0, Counter()
+        for robot, policy, v in zip(robots, policies, schedule.views(), strict=True):
+            acts, n, failed = policy.decide(v, lane_states(robot, v))
+            policy.after()
+            actions.append(acts)
+            answered += n
+            failures.update(failed)
+        ended = schedule.advance(actions, answered, failures)
+        if ended and on_ended is not None:
+            on_ended(ended)
+
+
 def run_episodes(
-    env: World,
+    worlds: World | Sequence[World],
     robots: Sequence[Robot],
     episodes: int,
     on_episode: Callable[[EpisodeSummary], None] | None = None,
+    *,
+    drain_every: int = 0,
 ) -> None:
-    """The lockstep loop with the robots called directly: what the world server and the
-    agent processes do together over the bus."""
-    loop = Lockstep(env, episodes)
-    while not loop.finished:
-        actions = [
-            r.observe(v.observation, v.reward, v.terminated, v.truncated)
-            for r, v in zip(robots, loop.views(), strict=True)
-        ]
-        summary = loop.advance(actions)
-        if summary is not None and on_episode is not None:
-            on_episode(summary)
+    """Train ``robots`` for ``episodes`` episodes in ``worlds`` (one, or the replicas of
+    ``[world] replicas``: the lanes), calling ``on_episode`` with each finished episode."""
 
-
-def run_replicated(
-    envs: Sequence[World],
-    robots: Sequence[Robot],
-    episodes: int,
-    drain_every: int,
-    on_episode: Callable[[EpisodeSummary], None] | None = None,
-) -> None:
-    """:func:`run_episodes` for a replicated run (``[world] replicas`` > 1): every tick each
-    robot decides in every replica (``Robot.decide_many``), then learns, as an agent
-    process does with one ``obs`` version 2 a tick."""
-    loop = ReplicatedLockstep(envs, episodes, drain_every=drain_every)
-    while not loop.finished:
-        actions = []
-        for robot, v in zip(robots, loop.views(), strict=True):
-            index = robot.space.index
-            states = [
-                None if e is None else index(o)
-                for e, o in zip(v.episode, v.observation, strict=True)
-            ]
-            actions.append(robot.decide_many(states, v.reward, v.terminated, v.truncated))
-            robot.learn()
-        for summary in loop.advance(actions):
-            if on_episode is not None:
+    def ended(summaries: list) -> None:
+        if on_episode is not None:
+            for summary in summaries:
                 on_episode(summary)
+
+    loop = Lockstep(worlds, episodes, drain_every=drain_every)
+    play(loop, robots, [Learning(r) for r in robots], ended)
 
 
 def train_local(
@@ -123,10 +125,7 @@ def train_local(
             bar.episode(summary.steps, summary.returns, summary.delivered)
 
     try:
-        if len(replicas) > 1:
-            run_replicated(replicas, robots, spec.run.episodes, every_snap, on_episode)
-        else:
-            run_episodes(env, robots, spec.run.episodes, on_episode)
+        run_episodes(replicas, robots, spec.run.episodes, on_episode, drain_every=every_snap)
     finally:
         if bar is not None:
             bar.close()

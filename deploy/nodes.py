@@ -19,14 +19,14 @@ import zenoh
 from agents.process import AgentProcess
 from agents.robot import Robot
 from bus.keys import Keys
-from bus.messages import WorldInfo
+from bus.run import WorldInfo
 from bus.session import open_session, query_one, wait_alive
 from deploy.local import make_robot
 from deploy.rundir import RunDir
 from deploy.spec import RunSpec, SpecError, spec_from_dict
 from learner.wolf_phc import WoLFPHC
 from world.history import DEFAULT_LIMIT as DEFAULT_HISTORY
-from world.server import WorldServer
+from world.server import Evaluation, Timeouts, WorldServer
 from world.spaces import MultiDiscrete
 
 log = logging.getLogger("wolfpack")
@@ -87,6 +87,29 @@ def run_router(
             RunDir(runs_dir / run).write_stats("router", 0, stats)
 
 
+class RunStore:
+    """The world's run store (``world.server.RunStore``) in the run directory: the episode
+    log, the checkpoint file, the recoveries."""
+
+    def __init__(self, run_dir: RunDir, episodes) -> None:
+        self.run_dir, self.episodes = run_dir, episodes
+
+    def episode(self, summary) -> None:
+        self.episodes.append(summary.to_dict())
+
+    def checkpoint(self, episode: int, tick: int) -> None:
+        self.run_dir.write_checkpoint(episode, tick)
+
+    def checkpoints(self) -> dict[int, int]:
+        return self.run_dir.read_checkpoints()
+
+    def rollback(self, episode: int) -> None:
+        self.episodes.truncate(episode)
+
+    def recovery(self, event: dict) -> None:
+        self.run_dir.append_recovery(event)
+
+
 def world_info(spec: RunSpec, env, evaluation: dict | None = None) -> WorldInfo:
     return WorldInfo(
         run=spec.run.name,
@@ -108,9 +131,7 @@ def run_world(
     conf: zenoh.Config,
     runs_dir: Path,
     *,
-    resend_after: float = 0.25,
-    join_timeout: float = 120.0,
-    agent_timeout: float = 30.0,
+    timeouts: Timeouts = Timeouts(),  # noqa: B008 (frozen)
     resume: bool = False,
     history_limit: int = DEFAULT_HISTORY,
     evaluate: str | None = None,
@@ -121,8 +142,8 @@ def run_world(
     service and play the evaluation phase with the agent processes (``eval-<starts>.json``,
     what ``wolfpack eval`` writes)."""
     keys = Keys(spec.run.name)
-    replicas = spec.world.build_replicas(spec.world_seed())
-    env = replicas[0]
+    worlds = spec.world.build_replicas(spec.world_seed())
+    env = worlds[0]
     run_dir = RunDir(runs_dir / spec.run.name)
     keep = 0
     if resume:
@@ -136,29 +157,23 @@ def run_world(
 
         plan = evaluation_plan(spec, env, evaluate, ("qtable", "kernel", "mlp"))
     with run_dir.episodes_writer(keep) as episodes, open_session(conf) as session:
-        hooks = {} if plan is None else _evaluation_hooks(spec, env, run_dir, session, keys, plan)
+        evaluation = None
+        if plan is not None:
+            evaluation = Evaluation(
+                plan, [spec.world.build(spec.world_seed()) for _ in range(plan.lanes)],
+                **_evaluation_hooks(spec, env, run_dir, session, keys, plan),
+            )  # fmt: skip
         server = WorldServer(
             session,
             keys,
-            env,
+            worlds,
             world_info(spec, env, None if plan is None else plan.announcement()),
-            on_episode=lambda summary: episodes.append(summary.to_dict()),
-            resend_after=resend_after,
-            join_timeout=join_timeout,
-            agent_timeout=agent_timeout,
+            store=RunStore(run_dir, episodes),
+            timeouts=timeouts,
             checkpoint_every=spec.checkpoint_every,
-            on_checkpoint=run_dir.write_checkpoint,
-            checkpoints=run_dir.read_checkpoints,
-            on_rollback=episodes.truncate,
-            on_recovery=run_dir.append_recovery,
             resume=resume,
             history_limit=history_limit,
-            replicas=replicas,
-            evaluation=plan,
-            evaluation_envs=[]
-            if plan is None
-            else [spec.world.build(spec.world_seed()) for _ in range(plan.lanes)],
-            **hooks,
+            evaluation=evaluation,
         )
         try:
             settle_heap()
@@ -224,7 +239,7 @@ def _evaluation_hooks(spec: RunSpec, env, run_dir: RunDir, session, keys: Keys, 
             spec, run_dir, env, plan, results, where="agent processes", via_bus=True, extra=extra
         )
 
-    return {"prepare_evaluation": prepare, "on_evaluation": finish}
+    return {"prepare": prepare, "finish": finish}
 
 
 def resolve_agent_spec(info: WorldInfo, spec: RunSpec | None) -> RunSpec:

@@ -20,7 +20,8 @@ from bus import (
     WorldInfo,
     WorldState,
 )
-from bus.messages import ALL_MESSAGES, Message
+from bus.codec import Message
+from bus.messages import ALL_MESSAGES
 from bus.session import make_config
 
 OBS = Obs(12, 1, 3, (2, 1, 0, 7, 1, 0), 1.0, False, False)

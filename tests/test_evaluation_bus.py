@@ -56,7 +56,8 @@ def client(endpoint: str, timeout: float = 30.0) -> zenoh.Session:
 
 
 class FirstEvalObs:
-    """Set when agent 0 gets its first eval_obs; keeps that message's body."""
+    """Set when agent 0 gets its first evaluation tick (an obs with a method); keeps that
+    message's body."""
 
     def __init__(self, z: zenoh.Session, root: str) -> None:
         self.seen = threading.Event()
@@ -68,7 +69,7 @@ class FirstEvalObs:
             body = msgpack.unpackb(sample.payload.to_bytes())
         except ValueError:
             return
-        if isinstance(body, dict) and body.get("kind") == "eval_obs" and self.body is None:
+        if isinstance(body, dict) and body.get("method") and self.body is None:
             self.body = body
             self.seen.set()
 
@@ -96,15 +97,19 @@ def test_up_evaluates_with_the_agent_processes_as_in_process_and_drops_bad_input
         assert first.seen.wait(150), up.text()
         # bad input on the evaluation's keys, while it runs
         obs, act = f"{root}/agent/0/obs", f"{root}/agent/0/act"
+        lanes = len(first.body["episode"])
         z.put(obs, b"\xc1garbage")
         z.put(obs, msgpack.packb({**first.body, "v": 2}))
+        z.put(obs, msgpack.packb({**first.body, "kind": "eval_obs", "v": 1}))  # retired
         z.put(obs, msgpack.packb({**first.body, "tick": 0}))
-        z.put(obs, msgpack.packb({**first.body, "start": [None] * len(first.body["start"])}))
-        lanes = len(first.body["start"])
-        bad_act = {"v": 1, "kind": "eval_act", "tick": first.body["tick"],
-                   "action": [99] * lanes, "answered": 0, "fallbacks": {}}  # fmt: skip
+        z.put(obs, msgpack.packb({**first.body, "episode": [0] * (lanes + 1)}))
+        training = {k: v for k, v in first.body.items() if k != "method"}
+        z.put(obs, msgpack.packb({**training, "tick": first.body["tick"] + 1}))  # not training
+        bad_act = {"v": 3, "kind": "act", "tick": first.body["tick"], "action": [99] * lanes,
+                   "saved": 0}  # fmt: skip
         z.put(act, msgpack.packb(bad_act))
         z.put(act, msgpack.packb({**bad_act, "tick": 0, "action": [None] * lanes}))
+        z.put(act, msgpack.packb({"v": 1, "kind": "eval_act", "tick": 0, "action": [None]}))
         z.put(f"{root}/world/evaluation", b"\x92\x01")
         replies = list(z.get(f"{root}/agent/0/control",
                              payload=msgpack.packb({"v": 1, "kind": "evaluate", "tick": -1}),
@@ -133,12 +138,12 @@ def test_up_evaluates_with_the_agent_processes_as_in_process_and_drops_bad_input
         assert ev["fallbacks"] == {} and ev["answered"] > 0 and ev["ticks"] > 0
     assert world["evaluation"]["methods"] == METHODS and world["evaluation"]["error"] is None
     d0 = agents[0]["drops"]
-    assert d0["eval-obs/malformed"] == 1 and d0["eval-obs/version"] == 1, d0
-    assert d0["eval-obs/stale-tick"] == 1 and d0["eval-obs/field"] == 1, d0
+    assert d0["obs/malformed"] == 1 and d0["obs/version"] == 2, d0
+    assert d0["obs/stale-tick"] == 1 and d0["obs/field"] == 1 and d0["obs/phase"] == 1, d0
     assert d0["control/field"] == 1 and d0["evaluation/malformed"] == 1, d0
     assert agents[1]["drops"]["evaluation/malformed"] == 1
     wd = world["drops"]
-    assert wd["eval-act/range"] == 1 and wd["eval-act/stale-tick"] == 1, wd
+    assert wd["act/range"] == 1 and wd["act/stale-tick"] == 1 and wd["act/version"] == 1, wd
     print(
         f"\nevaluation over the bus: {world['evaluation']['ticks']} ticks in "
         f"{world['evaluation']['seconds']} s; "

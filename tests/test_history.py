@@ -5,7 +5,7 @@ import msgpack
 import pytest
 
 from bus import EpisodeEnd, History, MessageError, StateBatch, WorldState
-from bus.messages import HISTORY_PAGE, STATE_BATCH
+from bus.run import HISTORY_PAGE, STATE_BATCH
 from world.history import EpisodeHistory
 
 

@@ -1,6 +1,6 @@
-"""Replicated worlds ([world] replicas = R): R copies of the task stepped each tick, one
-message per agent and tick, the same run in one process and over the bus, byte for byte,
-through a crash and a rollback too."""
+"""Lanes: every tick carries L copies of the task (L = 1 plain, R for [world] replicas = R,
+or an evaluation's lanes), one obs per agent and tick; the same run in one process and over
+the bus, byte for byte, through a crash and a rollback too."""
 
 from __future__ import annotations
 
@@ -16,12 +16,13 @@ from hypothesis import strategies as st
 from test_faults import Up
 
 from agents.robot import Robot
-from bus.messages import Message, MessageError, Obs, ReplicatedAct, ReplicatedObs
-from deploy.local import make_robots, run_episodes, run_replicated
+from bus.codec import Message, MessageError
+from bus.ticks import Act, Obs
+from deploy.local import make_robots, run_episodes
 from deploy.rundir import RunDir
 from deploy.spec import load_spec
 from world.config import WorldConfig
-from world.episodes import ReplicatedLockstep
+from world.episodes import Lockstep
 
 from conftest import PAPER, ROOT, free_port, run_wolfpack
 from test_distributed import assert_same_snapshots
@@ -37,7 +38,7 @@ def without_greedy(records: list[dict]) -> list[dict]:
 
 def test_replicas_play_every_episode_once_and_drain_before_each_checkpoint():
     rng = random.Random(0)
-    loop = ReplicatedLockstep(grid(3), 20, drain_every=6)
+    loop = Lockstep(grid(3), 20, drain_every=6)
     started: dict[int, int] = {}
     finished: list[int] = []
     while not loop.finished:
@@ -48,14 +49,8 @@ def test_replicas_play_every_episode_once_and_drain_before_each_checkpoint():
                 assert started.setdefault(e, r) == r  # an episode stays in its replica
         if len(finished) % 6 == 0:  # just after a checkpoint: no episode of an older block
             assert all(e is None or e >= len(finished) for e in episodes)
-        ending = loop.ending()
-        actions = [
-            [
-                None if e is None or d else rng.randrange(5)
-                for e, d in zip(episodes, ending, strict=True)
-            ]
-            for _ in views
-        ]
+        nil = loop.expected_nil()
+        actions = [[None if n else rng.randrange(5) for n in nil] for _ in views]
         for summary in loop.advance(actions):
             finished.append(summary.episode)
             assert summary.replica == started[summary.episode]
@@ -66,14 +61,25 @@ def test_replicas_play_every_episode_once_and_drain_before_each_checkpoint():
     assert [started[e] for e in range(3)] == [0, 1, 2]  # replica r's first episode is r
 
 
-def test_one_replica_through_decide_many_is_the_single_world_run():
+def test_one_lane_is_the_textbook_loop_of_one_world():
+    """run_episodes (the lockstep of lanes, the policies) with one world equals the plain
+    loop of one world: reset, each robot observes and acts (Robot.observe), step."""
     spec = load_spec(ROOT / "deploy" / "specs" / "grid-paper-trace.toml")
     env = spec.world.build(0)
-    single = make_robots(spec, env.n_actions, env.observation_space)
-    run_episodes(env, single, 15)
-    many = make_robots(spec, env.n_actions, env.observation_space)
-    run_replicated([spec.world.build(0)], many, 15, spec.checkpoint_every)
-    assert [r.snapshot() for r in many] == [r.snapshot() for r in single]
+    lanes = make_robots(spec, env.n_actions, env.observation_space)
+    run_episodes(env, lanes, 15)
+    plain = make_robots(spec, env.n_actions, env.observation_space)
+    for episode in range(15):
+        env.reset(episode=episode)
+        obs, rewards, term, trunc = env.observations(), (0.0, 0.0), False, False
+        while True:
+            acts = [r.observe(o, rw, term, trunc) for r, o, rw in zip(plain, obs, rewards,
+                                                                      strict=True)]  # fmt: skip
+            if term or trunc:
+                break
+            res = env.step(acts)
+            obs, rewards, term, trunc = res.observations, res.rewards, res.terminated, res.truncated
+    assert [r.snapshot() for r in lanes] == [r.snapshot() for r in plain]
 
 
 def test_a_learner_keeps_one_trace_per_replica():
@@ -81,14 +87,14 @@ def test_a_learner_keeps_one_trace_per_replica():
     env = spec.world.build(0)
     (robot,) = make_robots(spec, env.n_actions, env.observation_space)[:1]
     assert isinstance(robot, Robot)
-    robot.decide_many([3, 7], [0.0, 0.0], [False, False], [False, False])
-    robot.decide_many([4, 8], [0.0, 0.0], [False, False], [False, False])
+    robot.decide([3, 7], [0.0, 0.0], [False, False], [False, False])
+    robot.decide([4, 8], [0.0, 0.0], [False, False], [False, False])
     robot.learn()
     learner = robot.learner
     assert learner._trace and learner._slot_traces[1]  # replica 0's and replica 1's
     with pytest.raises(ValueError, match="in progress"):
         learner.to_snapshot()
-    robot.decide_many([5, 9], [0.0, 1.0], [False, True], [False, False])
+    robot.decide([5, 9], [0.0, 1.0], [False, True], [False, False])
     assert 1 not in learner._slot_traces or not learner._slot_traces[1]
     assert learner.episodes == 1 and learner._trace  # replica 0 plays on
 
@@ -104,7 +110,7 @@ json_like = (
 
 @settings(max_examples=400, deadline=None)
 @given(st.integers(1, 3).flatmap(lambda n: st.fixed_dictionaries(
-    {"v": st.just(2)},
+    {"v": st.just(3)},
     optional={
         "tick": json_like,
         "episode": replica_lists(n, st.none() | st.integers(-1, 5)) | json_like,
@@ -113,11 +119,14 @@ json_like = (
         "reward": replica_lists(n, json_like) | replica_lists(n + 1, st.floats(0, 1)),
         "terminated": replica_lists(n, st.booleans() | json_like),
         "truncated": replica_lists(n, st.booleans()),
+        "method": st.none() | st.sampled_from(["qtable", "mlp", "svm"]) | json_like,
         "action": replica_lists(n, st.none() | st.integers(-1, 70000) | json_like),
         "saved": json_like,
+        "answered": json_like,
+        "fallbacks": st.none() | st.dictionaries(st.text(max_size=3), json_like, max_size=2),
     },
-)), st.sampled_from([ReplicatedObs, ReplicatedAct]))  # fmt: skip
-def test_replicated_fast_paths_accept_exactly_what_the_validators_accept(d, cls):
+)), st.sampled_from([Obs, Act]))  # fmt: skip
+def test_the_tick_messages_fast_paths_accept_exactly_what_the_validators_accept(d, cls):
     d["kind"] = cls.kind
     payload = msgpack.packb(d)
     try:
@@ -130,17 +139,40 @@ def test_replicated_fast_paths_accept_exactly_what_the_validators_accept(d, cls)
         assert cls.decode(payload) == expected
 
 
-def test_replicated_messages_round_trip_and_a_single_world_reader_is_told_why():
-    obs = ReplicatedObs(9, (4, None), (3, 0), ((2, 1, 0, 7, 1, 0), ()), (1.0, 0.0),
-                        (False, False), (True, False))  # fmt: skip
-    assert ReplicatedObs.decode(obs.encode()) == obs and obs.replicas == 2
-    act = ReplicatedAct(9, (None, None), 20)
-    assert ReplicatedAct.decode_for(act.encode(), 5, 2) == act
-    with pytest.raises(MessageError, match="3 replicas"):
-        ReplicatedAct.decode_for(act.encode(), 5, 3)
-    with pytest.raises(MessageError, match="replicated run") as exc:
-        Obs.decode(obs.encode())
-    assert exc.value.reason == "version"
+def test_tick_messages_round_trip_and_retired_ones_are_refused_saying_what_changed():
+    obs = Obs(9, (4, None), (3, 0), ((2, 1, 0, 7, 1, 0), ()), (1.0, 0.0), (False, False),
+              (True, False))  # fmt: skip
+    assert Obs.decode(obs.encode()) == obs and obs.lanes == 2 and obs.method is None
+    assert obs.encode() == Obs.pack(
+        *(
+            getattr(obs, f)
+            for f in ("tick", "episode", "step", "observation", "reward", "terminated", "truncated")
+        )
+    )
+    evaluating = Obs(9, (4,), (3,), ((2, 1, 0, 7, 1, 0),), (0.0,), (False,), (False,), "mlp")
+    assert Obs.decode(evaluating.encode()).method == "mlp"
+    act = Act(9, (None, None), 20)
+    assert Act.decode_for(act.encode(), 5, 2) == act
+    assert act.encode() == Act.pack(9, (None, None), 20)
+    with pytest.raises(MessageError, match="2 actions for 3 lanes"):
+        Act.decode_for(act.encode(), 5, 3)
+    with pytest.raises(MessageError, match="idle lane"):  # an idle lane with an observation
+        Obs.decode(msgpack.packb({**msgpack.unpackb(obs.encode()), "episode": [None, None]}))
+    old = {
+        (1, "obs"): "carried one world; since obs version 3",
+        (2, "obs"): "carried the replicas of a replicated run",
+        (1, "act"): "answered one world; since act version 3",
+        (2, "act"): "answered the replicas",
+    }
+    for (v, kind), why in old.items():
+        cls = Obs if kind == "obs" else Act
+        with pytest.raises(MessageError, match=why) as exc:
+            cls.decode(msgpack.packb({"v": v, "kind": kind, "tick": 0}))
+        assert exc.value.reason == "version"
+    for kind, cls in (("eval_obs", Obs), ("eval_act", Act)):
+        with pytest.raises(MessageError, match=f"'{kind}' is retired") as exc:
+            cls.decode(msgpack.packb({"v": 1, "kind": kind, "tick": 0}))
+        assert exc.value.reason == "version"
 
 
 # -- over the bus ----------------------------------------------------------------------------------

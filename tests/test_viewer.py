@@ -17,7 +17,8 @@ import rerun as rr
 import rerun.chunk
 import zenoh
 
-from bus.messages import Answer, EpisodeEnd, SnapshotMsg, StateBatch, WorldState
+from bus.approximation import Answer
+from bus.run import EpisodeEnd, SnapshotMsg, StateBatch, WorldState
 from deploy.local import train_local
 from deploy.rundir import RunDir
 from deploy.spec import load_spec

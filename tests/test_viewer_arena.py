@@ -12,7 +12,7 @@ import pytest
 import rerun as rr
 import rerun.chunk
 
-from bus.messages import SnapshotMsg, WorldState
+from bus.run import SnapshotMsg, WorldState
 from deploy.local import make_robots, run_episodes
 from deploy.rundir import RunDir
 from deploy.spec import load_spec

@@ -32,18 +32,11 @@ from dataclasses import dataclass, field
 import rerun as rr
 import zenoh
 
+from bus.approximation import Answer
+from bus.codec import MessageError
 from bus.drops import DropCounter
 from bus.keys import Keys
-from bus.messages import (
-    Answer,
-    History,
-    MessageError,
-    Scene,
-    SnapshotMsg,
-    StateBatch,
-    WorldInfo,
-    WorldState,
-)
+from bus.run import History, Scene, SnapshotMsg, StateBatch, WorldInfo, WorldState
 from bus.session import payload_bytes, query_one
 from learner.snapshot import SnapshotError
 from viewer import draw

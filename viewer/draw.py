@@ -28,7 +28,8 @@ from collections.abc import Sequence
 import numpy as np
 import rerun as rr
 
-from bus.messages import Answer, EpisodeEnd, SnapshotMsg, WorldState
+from bus.approximation import Answer
+from bus.run import EpisodeEnd, SnapshotMsg, WorldState
 from viewer.qtable import QValues
 from viewer.worlds import METHOD_COLORS, agent_color
 

@@ -37,7 +37,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.components import LineStrip2DBatch
 
-from bus.messages import WorldState
+from bus.run import WorldState
 from viewer.qtable import QValues
 from world.spaces import MultiDiscrete
 

@@ -1,12 +1,19 @@
-"""Drive a world through a run of episodes one lockstep tick at a time.
+"""Drive a world through a run of episodes one lockstep tick at a time, in L lanes.
 
 The in-process trainer and the world server share this loop, so a run is the same function
-of (spec, seed) wherever its agents live.  At every tick each agent gets an
-:class:`AgentView` (its own observation, its own reward for the step into it, and whether
-the episode ended there) and answers with an action, or with None on the tick that ends an
-episode.  Then :meth:`Lockstep.advance` steps the world, or starts the next episode.  Any
-:class:`world.base.World` can be driven; episodes start where the world chooses
-(``reset(episode=n)``).
+of (spec, seed) wherever its agents live.  Every tick carries L **lanes**, independent
+copies of the task stepped together (L = 1 for a plain run, the replicas of
+``[world] replicas``).  At every tick each agent gets one :class:`LaneViews` (in every lane:
+its own observation, its own reward for the step into it, and whether the episode ended
+there) and answers one action per lane, None on the tick that ends a lane's episode and
+where a lane is idle.  Then :meth:`Lockstep.advance` steps every lane, or starts its next
+episode.  Any :class:`world.base.World` can be driven; episodes start where the world
+chooses (``reset(episode=n)``).
+
+The evaluation phase (:class:`world.evaluation.EvaluationLoop`) is the same kind of loop
+with another *schedule* (which start a lane plays next, no learning): both offer ``tick``,
+``finished``, ``lanes``, :meth:`views`, :meth:`expected_nil` and :meth:`advance`, which is
+all a driver needs (the world server's tick driver, ``deploy.local.play``).
 """
 
 from __future__ import annotations
@@ -18,18 +25,20 @@ from typing import NamedTuple
 from world.base import DELIVERED, Observation, World
 
 
-class AgentView(NamedTuple):
-    tick: int
-    episode: int
-    step: int
-    observation: tuple[int, ...]
-    reward: float
-    terminated: bool
-    truncated: bool
+class LaneViews(NamedTuple):
+    """What one agent observes at a tick: entry r of each tuple is lane r.  ``episode[r]``
+    is None where lane r is idle this tick (its observation is ()); in an evaluation it is
+    the index of the lane's start in the start set, and ``method`` names the pass (None in
+    training)."""
 
-    @property
-    def done(self) -> bool:
-        return self.terminated or self.truncated
+    tick: int
+    episode: tuple[int | None, ...]
+    step: tuple[int, ...]
+    observation: tuple[Observation, ...]
+    reward: tuple[float, ...]
+    terminated: tuple[bool, ...]
+    truncated: tuple[bool, ...]
+    method: str | None = None
 
 
 _new = tuple.__new__
@@ -42,7 +51,7 @@ class EpisodeSummary:
     returns: tuple[float, ...]
     delivered: bool
     outcome: str | None  # world.base.World.outcome: delivered, step-limit, collision, ...
-    replica: int | None = None  # replicated runs: the replica that played it
+    replica: int | None = None  # replicated runs (more than one lane): the lane that played it
 
     def to_dict(self) -> dict:
         d = {
@@ -58,148 +67,55 @@ class EpisodeSummary:
 
 
 class Lockstep:
-    """A run of ``episodes`` episodes of ``env``, advanced one tick at a time."""
+    """``episodes`` episodes of the task played in ``len(envs)`` lanes at once.
 
-    def __init__(
-        self, env: World, episodes: int, *, start_episode: int = 0, start_tick: int = 0
-    ) -> None:
-        """``start_episode``/``start_tick``: resume at the start of that episode, whose first
-        tick is ``start_tick`` (a checkpoint; a world's episode is a function of its seed and
-        the episode number, see :meth:`world.base.World.reset`, so nothing else of the world
-        needs restoring)."""
-        if episodes < 1:
-            raise ValueError("a run needs at least one episode")
-        if not 0 <= start_episode < episodes or start_tick < 0:
-            raise ValueError(f"cannot start at episode {start_episode} of {episodes}")
-        self.env = env
-        self.episodes = episodes
-        self.tick = start_tick
-        self.episode = start_episode
-        self.finished = False
-        self._start_episode()
-
-    def _start_episode(self) -> None:
-        self._joint = self.env.reset(episode=self.episode)
-        self._obs = self.env.observations()
-        self._rewards: tuple[float, ...] = (0.0,) * self.env.n_agents
-        self._returns = [0.0] * self.env.n_agents
-        self._terminated = False
-        self._truncated = False
-
-    @property
-    def done(self) -> bool:
-        """True on the tick that ends an episode (agents answer it with None)."""
-        return self._terminated or self._truncated
-
-    @property
-    def observation(self) -> Observation:
-        """The joint observation of the current tick (for viewers)."""
-        return self._joint
-
-    @property
-    def rewards(self) -> tuple[float, ...]:
-        """Each agent's reward for the step into the current tick."""
-        return self._rewards
-
-    def views(self) -> list[AgentView]:
-        """What each agent observes at the current tick."""
-        if self.finished:
-            raise RuntimeError("the run is finished")
-        # tuple.__new__ skips the named tuple's argument parsing: this runs every tick
-        return [
-            _new(
-                AgentView,
-                (self.tick, self.episode, self.env.steps, o, r, self._terminated, self._truncated),
-            )
-            for o, r in zip(self._obs, self._rewards, strict=False)  # both: one per agent
-        ]
-
-    def advance(self, actions: Sequence[int | None]) -> EpisodeSummary | None:
-        """Apply this tick's actions; returns the episode's summary on its last tick."""
-        if self.finished:
-            raise RuntimeError("the run is finished")
-        self.tick += 1
-        if self.done:
-            outcome = self.env.outcome
-            summary = EpisodeSummary(
-                self.episode, self.env.steps, tuple(self._returns), outcome == DELIVERED, outcome
-            )
-            if self.episode + 1 < self.episodes:
-                self.episode += 1
-                self._start_episode()
-            else:
-                self.finished = True
-            return summary
-        res = self.env.step(actions)  # type: ignore[arg-type]
-        self._joint = res.observation
-        self._obs = res.observations
-        self._rewards = res.rewards
-        for i, r in enumerate(res.rewards):
-            self._returns[i] += r
-        self._terminated = res.terminated
-        self._truncated = res.truncated
-        return None
-
-
-class ReplicaViews(NamedTuple):
-    """What one agent observes at a tick of a replicated run: one entry per replica, in
-    replica order; ``episode[r]`` is None where replica r runs no episode this tick (it
-    waits for a checkpoint, or the run's last episodes)."""
-
-    tick: int
-    episode: tuple[int | None, ...]
-    step: tuple[int, ...]
-    observation: tuple[Observation, ...]  # () where idle
-    reward: tuple[float, ...]
-    terminated: tuple[bool, ...]
-    truncated: tuple[bool, ...]
-
-
-class ReplicatedLockstep:
-    """``episodes`` episodes of the task played in ``len(envs)`` independent copies at once.
-
-    Every replica runs its own episodes: when one ends (the tick that ends it is answered
-    with None, as in :class:`Lockstep`), the replica starts the run's next episode at the
-    next tick.  Episodes are numbered in the order they start (replica order within a tick),
-    so replica r's first episode is r; each is reset with its own number, so a world whose
-    episodes depend on ``(seed, episode)`` gives every replica different starts.  Episodes
-    finish in the order they end (replica order within a tick); :meth:`advance` returns
-    their summaries in that order.
+    Every lane runs its own episodes: when one ends (the tick that ends it is answered with
+    None), the lane starts the run's next episode at the next tick.  Episodes are numbered
+    in the order they start (lane order within a tick), so lane r's first episode is r; each
+    is reset with its own number, so a world whose episodes depend on ``(seed, episode)``
+    gives every lane different starts.  Episodes finish in the order they end (lane order
+    within a tick); :meth:`advance` returns their summaries in that order.  With one lane
+    this is the plain sequence of episodes 0, 1, 2, ...
 
     ``drain_every`` (the checkpoint interval, in episodes): episodes are started in blocks of
-    that many; a replica that ends an episode of a block while others still play theirs
-    waits until the whole block is done, so that a checkpoint (taken when ``done`` reaches a
+    that many; a lane that ends an episode of a block while others still play theirs waits
+    until the whole block is done, so that a checkpoint (taken when ``done`` reaches a
     multiple of ``drain_every``) falls between episodes everywhere and is all the run's
-    state: (episodes done, next tick), as with one replica.
+    state: (episodes done, next tick).
+
+    ``start_episode``/``start_tick``: resume at a checkpoint (a world's episode is a function
+    of its seed and the episode number, see :meth:`world.base.World.reset`, so nothing else
+    of the world needs restoring).
     """
 
     def __init__(
         self,
-        envs: Sequence[World],
+        envs: World | Sequence[World],
         episodes: int,
         *,
         drain_every: int = 0,
         start_episode: int = 0,
         start_tick: int = 0,
     ) -> None:
+        envs = [envs] if isinstance(envs, World) else list(envs)
         if not envs:
-            raise ValueError("a replicated run needs at least one world")
+            raise ValueError("a run needs at least one world")
         if episodes < 1:
             raise ValueError("a run needs at least one episode")
         if not 0 <= start_episode < episodes or start_tick < 0:
             raise ValueError(f"cannot start at episode {start_episode} of {episodes}")
-        if drain_every and start_episode % drain_every:
+        if drain_every and start_episode % drain_every and len(envs) > 1:
             raise ValueError(f"episode {start_episode} is not a checkpoint (every {drain_every})")
-        self.envs = list(envs)
-        self.replicas = len(self.envs)
-        self.n_agents = self.envs[0].n_agents
+        self.envs = envs
+        self.lanes = len(envs)
+        self.n_agents = envs[0].n_agents
         self.episodes = episodes
-        self.drain_every = drain_every
+        self.drain_every = drain_every if self.lanes > 1 else 0  # one lane never waits
         self.tick = start_tick
         self.started = start_episode  # the next episode to start
         self.done = start_episode  # episodes finished
         self.finished = False
-        n = self.replicas
+        n = self.lanes
         self._episode: list[int | None] = [None] * n
         self._joint: list[Observation] = [()] * n
         self._obs: list[tuple[Observation, ...]] = [()] * n
@@ -217,7 +133,7 @@ class ReplicatedLockstep:
 
     def _start_free(self) -> None:
         limit = self._limit()
-        for r in range(self.replicas):
+        for r in range(self.lanes):
             if self._episode[r] is None and self.started < limit:
                 ep = self.started
                 self.started += 1
@@ -229,28 +145,30 @@ class ReplicatedLockstep:
                 self._returns[r] = [0.0] * self.n_agents
                 self._terminated[r] = self._truncated[r] = False
 
-    def ending(self) -> tuple[bool, ...]:
-        """Per replica: this tick ends its episode (agents answer None there, and where the
-        replica is idle)."""
-        return tuple(t or u for t, u in zip(self._terminated, self._truncated, strict=True))
+    def expected_nil(self) -> tuple[bool, ...]:
+        """Per lane: agents answer None there this tick (idle, or its episode ended)."""
+        return tuple(
+            e is None or t or u
+            for e, t, u in zip(self._episode, self._terminated, self._truncated, strict=True)
+        )
 
     @property
     def episode(self) -> int:
-        """Episodes finished so far (with one world, :attr:`Lockstep.episode` is the one in
-        play, which is the same number)."""
+        """Episodes finished so far."""
         return self.done
 
     @property
     def observation(self) -> Observation:
-        """Replica 0's joint observation (what viewers are shown)."""
+        """Lane 0's joint observation (what viewers are shown)."""
         return self._joint[0]
 
     @property
     def rewards(self) -> tuple[float, ...]:
+        """Each agent's reward for the step into lane 0's current state."""
         return self._rewards[0]
 
-    def views(self) -> list[ReplicaViews]:
-        """What each agent observes at the current tick, in every replica."""
+    def views(self) -> list[LaneViews]:
+        """What each agent observes at the current tick, in every lane."""
         if self.finished:
             raise RuntimeError("the run is finished")
         episode = tuple(self._episode)
@@ -258,31 +176,36 @@ class ReplicatedLockstep:
             0 if e is None else env.steps for e, env in zip(episode, self.envs, strict=True)
         )
         term, trunc = tuple(self._terminated), tuple(self._truncated)
-        out = []
-        for i in range(self.n_agents):
-            out.append(
-                ReplicaViews(
-                    self.tick,
+        obs, rewards, tick = self._obs, self._rewards, self.tick
+        # tuple.__new__ skips the named tuple's argument parsing: this runs every tick
+        return [
+            _new(
+                LaneViews,
+                (
+                    tick,
                     episode,
                     step,
-                    tuple(
-                        () if e is None else o[i] for e, o in zip(episode, self._obs, strict=True)
-                    ),
-                    tuple(r[i] for r in self._rewards),
+                    tuple(() if e is None else o[i] for e, o in zip(episode, obs, strict=True)),
+                    tuple(r[i] for r in rewards),
                     term,
                     trunc,
-                )
+                    None,
+                ),
             )
-        return out
+            for i in range(self.n_agents)
+        ]
 
-    def advance(self, actions: Sequence[Sequence[int | None]]) -> list[EpisodeSummary]:
-        """Apply this tick's actions (``actions[agent][replica]``); the summaries of the
-        episodes that ended at this tick, in replica order."""
+    def advance(
+        self, actions: Sequence[Sequence[int | None]], *_reports: object
+    ) -> list[EpisodeSummary]:
+        """Apply this tick's actions (``actions[agent][lane]``); the summaries of the episodes
+        that ended at this tick, in lane order."""
         if self.finished:
             raise RuntimeError("the run is finished")
         self.tick += 1
         ended = []
-        for r in range(self.replicas):
+        lane_of = (lambda r: r) if self.lanes > 1 else (lambda r: None)
+        for r in range(self.lanes):
             ep = self._episode[r]
             if ep is None:
                 continue
@@ -291,10 +214,17 @@ class ReplicatedLockstep:
                 outcome = env.outcome
                 ended.append(
                     EpisodeSummary(
-                        ep, env.steps, tuple(self._returns[r]), outcome == DELIVERED, outcome, r
+                        ep,
+                        env.steps,
+                        tuple(self._returns[r]),
+                        outcome == DELIVERED,
+                        outcome,
+                        lane_of(r),
                     )
                 )
-                self._episode[r] = None
+                self._episode[r] = None  # idle until the next episode starts
+                self._terminated[r] = self._truncated[r] = False
+                self._rewards[r] = (0.0,) * self.n_agents
                 self.done += 1
                 continue
             res = env.step([a[r] for a in actions])  # type: ignore[misc]

@@ -11,12 +11,13 @@ r + L, r + 2L, ... one after the other, so a pass of n starts takes about n / L 
 worth of ticks.  Greedy episodes learn nothing and each starts from its own start, so the
 results do not depend on the number of lanes or on the order the starts are played in.
 
-Like :class:`world.episodes.Lockstep`, the loop knows nothing of agents: each tick every
-agent is shown a :class:`LaneViews` and answers one action per lane (None where the lane is
-idle or its episode ended at that tick).  Between passes the loop waits for
-:meth:`EvaluationLoop.begin_pass`, so its driver can make ready what the next method needs
-(the world server waits for the approximator there).  The in-process evaluation
-(``deploy.evaluation``) and the world server drive the same loop.
+It is a *schedule* like :class:`world.episodes.Lockstep` (the same ``tick``, ``finished``,
+``lanes``, ``views``, ``expected_nil`` and ``advance``) and knows nothing of agents: each
+tick every agent is shown a :class:`world.episodes.LaneViews` (``episode``: the index of the
+lane's start; ``method``: the pass) and answers one action per lane (None where the lane is
+idle or its episode ended at that tick).  A pass begins as soon as the one before it ends,
+at the next tick.  The in-process evaluation (``deploy.local.play``) and the world server's
+tick driver drive the same loop.
 
 Each evaluation episode is reset with ``episode = EPISODE_BASE + its start's index``, so a
 world with randomness (the arena's sensor noise) draws the same noise for a start in every
@@ -28,9 +29,9 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
 
 from world.base import DELIVERED, Observation, Start, World
+from world.episodes import LaneViews
 
 EPISODE_BASE = 1 << 32
 """Evaluation episodes are numbered from here (``World.reset(episode=...)``), apart from
@@ -81,18 +82,6 @@ class EvalEpisode:
     frames: tuple[dict, ...] = ()  # World.frame() after the reset and each step, if kept
 
 
-class LaneViews(NamedTuple):
-    """What one agent observes at an evaluation tick: entry r of each tuple is lane r;
-    ``start[r]`` is None where the lane is idle."""
-
-    tick: int
-    method: str
-    start: tuple[int | None, ...]
-    step: tuple[int, ...]
-    observation: tuple[Observation, ...]  # () where idle
-    done: tuple[bool, ...]  # the lane's episode ended at this tick: answer None
-
-
 class EvaluationLoop:
     """Every start of ``starts`` played once per method of ``methods`` in ``len(envs)``
     lanes, one tick at a time (see the module docstring)."""
@@ -118,8 +107,6 @@ class EvaluationLoop:
         self.keep_frames = frames
         self.tick = start_tick
         self.finished = False
-        self.in_pass = False  # between passes until begin_pass()
-        self._pass = -1
         self.results: dict[str, list[EvalEpisode | None]] = {}
         self.answered: dict[str, int] = {}  # per method: agent-steps the approximator answered
         self.failures: dict[str, Counter] = {}  # per method: failed queries by reason
@@ -128,45 +115,36 @@ class EvaluationLoop:
         self._path: list[list[Observation]] = [[] for _ in range(n)]
         self._frames: list[list[dict]] = [[] for _ in range(n)]
         self._obs: list[tuple[Observation, ...]] = [()] * n
-        self._done = [False] * n
+        self._rewards: list[tuple[float, ...]] = [(0.0,) * self.n_agents] * n
+        self._terminated = [False] * n
+        self._truncated = [False] * n
+        self._pass = -1
+        self._next_pass()
 
     # -- passes ------------------------------------------------------------------------------
     @property
     def method(self) -> str | None:
-        """The method of the pass in play, or of the next one between passes (None at the end)."""
-        k = self._pass if self.in_pass else self._pass + 1
-        return self.methods[k] if k < len(self.methods) else None
+        """The method of the pass in play (None once the evaluation is over)."""
+        return None if self.finished else self.methods[self._pass]
 
-    def begin_pass(self, tick: int | None = None) -> None:
-        """Start the next method's pass (at ``tick``, if given: a driver may skip ticks)."""
-        if self.in_pass or self.finished:
-            raise RuntimeError("a pass is in play" if self.in_pass else "the evaluation is over")
+    def _next_pass(self) -> None:
         self._pass += 1
-        self._open_pass(tick)
-
-    def restart_pass(self, tick: int) -> None:
-        """Play the pass in play again from its start, from ``tick`` on (an agent was lost
-        and came back: every episode of the pass is redone, its counts forgotten)."""
-        if not self.in_pass:
-            raise RuntimeError("no pass is in play")
-        self._open_pass(tick)
-
-    def _open_pass(self, tick: int | None) -> None:
-        if tick is not None:
-            self.tick = tick
+        if self._pass == len(self.methods):
+            self.finished = True
+            return
         method = self.methods[self._pass]
         self.results[method] = [None] * len(self.starts)
         self.answered[method] = 0
         self.failures[method] = Counter()
-        self.in_pass = True
         for r in range(self.lanes):
             self._begin_episode(r, r)
 
     def _begin_episode(self, lane: int, start: int | None) -> None:
+        self._terminated[lane] = self._truncated[lane] = False
+        self._rewards[lane] = (0.0,) * self.n_agents
         if start is None or start >= len(self.starts):
             self._start[lane] = None
             self._obs[lane] = ()
-            self._done[lane] = False
             return
         env = self.envs[lane]
         joint = env.reset(self.starts[start], episode=EPISODE_BASE + start)
@@ -174,32 +152,36 @@ class EvaluationLoop:
         self._obs[lane] = env.observations()
         self._path[lane] = [joint]
         self._frames[lane] = [env.frame()] if self.keep_frames else []
-        self._done[lane] = False
 
     # -- ticks -------------------------------------------------------------------------------
     def views(self) -> list[LaneViews]:
         """What each agent observes at the current tick, in every lane."""
-        if not self.in_pass:
-            raise RuntimeError("between passes: begin_pass() first")
+        if self.finished:
+            raise RuntimeError("the evaluation is over")
         start = tuple(self._start)
         step = tuple(0 if s is None else e.steps for s, e in zip(start, self.envs, strict=True))
-        done = tuple(self._done)
+        term, trunc = tuple(self._terminated), tuple(self._truncated)
         method = self.methods[self._pass]
         return [
             LaneViews(
                 self.tick,
-                method,
                 start,
                 step,
                 tuple(() if s is None else o[i] for s, o in zip(start, self._obs, strict=True)),
-                done,
+                tuple(r[i] for r in self._rewards),
+                term,
+                trunc,
+                method,
             )
             for i in range(self.n_agents)
         ]
 
     def expected_nil(self) -> tuple[bool, ...]:
         """Per lane: agents answer None there this tick (idle, or its episode ended)."""
-        return tuple(s is None or d for s, d in zip(self._start, self._done, strict=True))
+        return tuple(
+            s is None or t or u
+            for s, t, u in zip(self._start, self._terminated, self._truncated, strict=True)
+        )
 
     def advance(
         self,
@@ -210,9 +192,9 @@ class EvaluationLoop:
         """Apply this tick's actions (``actions[agent][lane]``) and what the approximator
         did for the agents this tick (``answered`` lane-steps, ``failures`` by reason);
         returns the episodes that ended at this tick.  When the last lane of a pass is
-        done the loop is between passes (or finished)."""
-        if not self.in_pass:
-            raise RuntimeError("between passes: begin_pass() first")
+        done the next pass begins (or the evaluation is finished)."""
+        if self.finished:
+            raise RuntimeError("the evaluation is over")
         method = self.methods[self._pass]
         self.answered[method] += answered
         if failures:
@@ -225,7 +207,7 @@ class EvaluationLoop:
             if start is None:
                 continue
             env = self.envs[r]
-            if self._done[r]:
+            if self._terminated[r] or self._truncated[r]:
                 outcome = env.outcome
                 ep = EvalEpisode(start, env.steps, outcome == DELIVERED, outcome,
                                  tuple(self._path[r]), tuple(self._frames[r]))  # fmt: skip
@@ -235,13 +217,14 @@ class EvaluationLoop:
                 continue
             res = env.step([a[r] for a in actions])  # type: ignore[misc]
             self._obs[r] = res.observations
+            self._rewards[r] = res.rewards
             self._path[r].append(res.observation)
             if self.keep_frames:
                 self._frames[r].append(env.frame())
-            self._done[r] = res.terminated or res.truncated
+            self._terminated[r] = res.terminated
+            self._truncated[r] = res.truncated
         if all(s is None for s in self._start):
-            self.in_pass = False
-            self.finished = self._pass + 1 == len(self.methods)
+            self._next_pass()
         return ended
 
     def episodes(self, method: str) -> list[EvalEpisode]:

@@ -1,0 +1,312 @@
+"""What a run tells whoever joins or watches it: ``world/info`` (what an agent needs to
+join), ``world/scene``, per-tick ``state``s (and their ``states`` batches), ``episode``
+summaries, the ``world/history`` pages late observers catch up from, agents' ``snapshot``s,
+and the evaluation's results on ``world/evaluation``."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import msgpack
+
+from bus.codec import (
+    MAX_LANES,
+    Message,
+    MessageError,
+    blob,
+    boolean,
+    field_of,
+    inner_messages,
+    ints,
+    mapping,
+    maps,
+    number,
+    numbers,
+    optional_field,
+    optional_uint,
+    some_of,
+    string,
+    uint,
+)
+from bus.ticks import EVAL_METHODS
+
+
+@dataclass(frozen=True)
+class WorldState(Message):
+    """world -> viewers, each tick (never blocks the tick).  Version 2: any world."""
+
+    kind: ClassVar[str] = "state"
+    max_bytes: ClassVar[int] = 64 * 1024
+    schema_version: ClassVar[int] = 2
+    retired: ClassVar[dict[int, str]] = {
+        1: "was the grid-only state with a `target` cell; since version 2 the world's "
+        "`frame` map carries what a viewer draws, and `world` names the world kind"
+    }
+    tick: int = field_of(uint)
+    episode: int = field_of(uint)
+    step: int = field_of(uint)
+    world: str = field_of(string, "world kind (grid, arena): how to read frame")
+    observation: tuple[int, ...] = field_of(
+        ints, "the joint observation (world/scene's state_space)"
+    )
+    rewards: tuple[float, ...] = field_of(numbers, "per-agent reward of the step into this state")
+    terminated: bool = field_of(boolean, "a terminal state: delivered, or (arena) a collision")
+    truncated: bool = field_of(boolean, "the step limit ended the episode")
+    frame: dict = field_of(
+        mapping, "the world's dynamic state for viewers (README: per world kind)"
+    )
+
+
+@dataclass(frozen=True)
+class EpisodeEnd(Message):
+    """world -> anyone: the summary of a finished episode; ``final`` on the run's last."""
+
+    kind: ClassVar[str] = "episode"
+    max_bytes: ClassVar[int] = 16 * 1024
+    episode: int = field_of(uint)
+    steps: int = field_of(uint)
+    returns: tuple[float, ...] = field_of(numbers, "per-agent return")
+    delivered: bool = field_of(boolean)
+    tick: int = field_of(uint, "the tick that ended the episode")
+    final: bool = field_of(boolean, "the last episode of the run")
+    replica: int | None = optional_field(
+        optional_uint, "replicated runs: the replica that played it"
+    )
+
+
+@dataclass(frozen=True)
+class SnapshotMsg(Message):
+    """agent -> anyone: a learner snapshot (learner.snapshot format) of one agent."""
+
+    kind: ClassVar[str] = "snapshot"
+    max_bytes: ClassVar[int] = 256 * 1024 * 1024
+    agent: int = field_of(uint)
+    episode: int = field_of(uint, "episodes the learner had finished when the snapshot was taken")
+    snapshot_version: int = field_of(uint, "1 for the agent's first snapshot of the run, +1 each")
+    data: bytes = field_of(blob, "learner snapshot bytes (learner/snapshot.py format)")
+
+
+def space_of(name: str, v: Any) -> dict:
+    d = mapping(name, v)
+    low = ints(f"{name}.low", d.get("low"))
+    high = ints(f"{name}.high", d.get("high"))
+    if len(low) != len(high) or not low or any(lo > hi for lo, hi in zip(low, high, strict=True)):
+        raise MessageError("range", f"{name}: low and high must be equal-length, low <= high")
+    return {"low": list(low), "high": list(high)}
+
+
+def action_space_of(name: str, v: Any) -> dict:
+    d = mapping(name, v)
+    n = uint(f"{name}.n", d.get("n"))
+    if not 2 <= n < 65536:
+        raise MessageError("range", f"{name}.n = {n} outside [2, 65536)")
+    names = d.get("names", [])
+    if not isinstance(names, list) or not all(isinstance(s, str) for s in names):
+        raise MessageError("field", f"{name}.names must be a list of strings")
+    return {"n": n, "names": names}
+
+
+def agent_ids(name: str, v: Any) -> tuple[int, ...]:
+    ids = ints(name, v)
+    if not ids or any(i < 0 for i in ids) or len(set(ids)) != len(ids):
+        raise MessageError("range", f"{name} must be distinct non-negative ids")
+    return ids
+
+
+def _optional_announcement(name: str, v: Any) -> dict | None:
+    """``info.evaluation`` (see :func:`_announcement`, with the evaluation's messages)."""
+    return None if v is None else _announcement(name, v)
+
+
+@dataclass(frozen=True)
+class WorldInfo(Message):
+    """Reply of the ``world/info`` queryable: what an agent needs to join the run."""
+
+    kind: ClassVar[str] = "info"
+    max_bytes: ClassVar[int] = 1024 * 1024
+    run: str = field_of(string)
+    world: str = field_of(string, "world kind, e.g. grid")
+    spec: dict = field_of(mapping, "the resolved run spec (TOML tables as maps)")
+    spec_digest: str = field_of(string, "content hash of the resolved spec")
+    agents: tuple[int, ...] = field_of(agent_ids, "ids of the agents the world waits for")
+    observation_space: dict = field_of(space_of, "{low: [...], high: [...]}, inclusive bounds")
+    action_space: dict = field_of(action_space_of, "{n: int, names: [...]}")
+    episodes: int = field_of(uint, "episodes in the run")
+    max_steps: int = field_of(uint, "step limit of an episode")
+    replicas: int | None = optional_field(
+        optional_uint, "copies of the task the world steps each tick (absent: 1; obs/act v2)"
+    )
+    evaluation: dict | None = optional_field(
+        _optional_announcement, "the evaluation after training (absent: none); agents stay"
+    )
+
+
+def _lanes(name: str, v: Any) -> int:
+    n = uint(name, v)
+    if not 1 <= n <= MAX_LANES:
+        raise MessageError("range", f"{name} = {n} outside [1, {MAX_LANES}]")
+    return n
+
+
+def _eval_methods(name: str, v: Any) -> tuple[str, ...]:
+    return some_of(name, v, EVAL_METHODS)
+
+
+def _announcement(name: str, v: Any) -> dict:
+    """``info.evaluation``: what the evaluation after training will be."""
+    d = mapping(name, v)
+    return {
+        "starts": string(f"{name}.starts", d.get("starts")),
+        "n_starts": uint(f"{name}.n_starts", d.get("n_starts")),
+        "methods": list(_eval_methods(f"{name}.methods", d.get("methods"))),
+        "lanes": _lanes(f"{name}.lanes", d.get("lanes")),
+    }
+
+
+@dataclass(frozen=True)
+class Scene(Message):
+    """Reply of the ``world/scene`` queryable: the static picture of the run's world, for
+    viewers (walls, obstacles, regions, sizes; README: per world kind)."""
+
+    kind: ClassVar[str] = "scene"
+    max_bytes: ClassVar[int] = 1024 * 1024
+    run: str = field_of(string)
+    world: str = field_of(string, "world kind (grid, arena)")
+    agents: tuple[int, ...] = field_of(agent_ids, "ids of the run's agents")
+    state_space: dict = field_of(space_of, "bounds of world/state's joint observation, inclusive")
+    scene: dict = field_of(mapping, "the world's static description")
+
+
+HISTORY_PAGE = 1000
+"""Most episode summaries in one ``history`` reply; ask again with ``since`` for more."""
+
+
+def _episodes(name: str, v: Any) -> tuple[EpisodeEnd, ...]:
+    if v.__class__ is not list or len(v) > HISTORY_PAGE:
+        raise MessageError("field", f"{name} must be a list of at most {HISTORY_PAGE} maps")
+    out = inner_messages(name, v, EpisodeEnd)
+    episodes = [e.episode for e in out]
+    if any(b != a + 1 for a, b in itertools.pairwise(episodes)):
+        raise MessageError("range", f"{name}: episodes must be consecutive")
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class History(Message):
+    """Reply of the ``world/history`` queryable: what an observer that attaches mid-run needs
+    to catch up, the summaries of the episodes so far (the picture of the world is
+    ``world/scene``'s).  Also published on ``world/history`` after each episode, holding just
+    that one, while anything subscribes.
+
+    Selector parameter ``since=<episode>`` (default 0): the reply holds the summaries of
+    episodes ``first, first + 1, ...`` (at most :data:`HISTORY_PAGE`), where ``first`` is
+    ``since``, or the oldest episode the world still holds if that is later (the world keeps
+    a bounded number, see ``retained_from``).  Ask again from ``first + len(records)`` while
+    that is below ``finished``."""
+
+    kind: ClassVar[str] = "history"
+    max_bytes: ClassVar[int] = 8 * 1024 * 1024
+    agents: tuple[int, ...] = field_of(agent_ids, "ids of the run's agents")
+    episodes: int = field_of(uint, "episodes in the run")
+    finished: int = field_of(uint, "episodes finished so far")
+    tick: int = field_of(uint, "the world's tick when it answered")
+    retained_from: int = field_of(uint, "oldest episode the world still holds")
+    first: int = field_of(uint, "episode number of records[0]")
+    records: tuple[EpisodeEnd, ...] = field_of(_episodes, "episode messages, in order")
+
+    def __post_init__(self) -> None:
+        if self.records and self.records[0].episode != self.first:
+            raise ValueError("records[0] must be episode `first`")
+
+    @classmethod
+    def _from_body(cls, body: dict) -> History:
+        msg = super()._from_body(body)
+        if msg.records and msg.records[0].episode != msg.first:
+            raise MessageError("range", "history: records[0] is not episode `first`")
+        if msg.first + len(msg.records) > msg.finished or msg.finished > msg.episodes:
+            raise MessageError("range", "history: more episodes than finished, or than the run")
+        return msg
+
+    def encode(self) -> bytes:
+        return self.pack(
+            **{k: v for k, v in self.__dict__.items() if k != "records"},
+            records=[r.encode() for r in self.records],
+        )
+
+    @classmethod
+    def pack(cls, *, records: Sequence[bytes], **fields: Any) -> bytes:
+        """Encode with ``records`` given as encoded ``episode`` messages, spliced in as they
+        are (the world keeps the bytes it published, so answering costs no re-encoding)."""
+        if len(records) > HISTORY_PAGE:
+            raise MessageError("oversized", f"{len(records)} records > {HISTORY_PAGE}")
+        head = {"v": cls.schema_version, "kind": cls.kind, **fields}
+        packer = msgpack.Packer(use_bin_type=True)
+        parts = [packer.pack_map_header(len(head) + 1)]
+        for k, v in head.items():
+            parts += (packer.pack(k), packer.pack(v))
+        parts += (packer.pack("records"), packer.pack_array_header(len(records)), *records)
+        data = b"".join(parts)
+        if len(data) > cls.max_bytes:
+            raise MessageError("oversized", f"history of {len(data)} bytes > {cls.max_bytes}")
+        return data
+
+
+STATE_BATCH = 256
+"""Most ``state`` messages in one ``states`` batch."""
+
+
+def _world_states(name: str, v: Any) -> tuple[WorldState, ...]:
+    if v.__class__ is not list or not v or len(v) > STATE_BATCH:
+        raise MessageError("field", f"{name} must be a list of 1 to {STATE_BATCH} maps")
+    return tuple(inner_messages(name, v, WorldState))
+
+
+@dataclass(frozen=True)
+class StateBatch(Message):
+    """world -> viewers on ``world/states``: the ``state`` messages of the last few ticks (at
+    most :data:`STATE_BATCH`, or 50 ms of them) in one message.  The same states as
+    ``world/state``'s, for observers that draw every tick: one message every 50 ms costs a
+    subscriber, the router and the world far less than one per tick."""
+
+    kind: ClassVar[str] = "states"
+    max_bytes: ClassVar[int] = 8 * 1024 * 1024
+    records: tuple[WorldState, ...] = field_of(_world_states, "state messages, in tick order")
+
+    def encode(self) -> bytes:
+        return self.pack([r.encode() for r in self.records])
+
+    @classmethod
+    def pack(cls, records: Sequence[bytes]) -> bytes:
+        """Encode from encoded ``state`` messages, spliced in as they are."""
+        if not 0 < len(records) <= STATE_BATCH:
+            raise MessageError("oversized", f"{len(records)} states in a batch, 1-{STATE_BATCH}")
+        packer = msgpack.Packer(use_bin_type=True)
+        head = packer.pack_map_header(3) + packer.pack("v") + packer.pack(cls.schema_version)
+        head += packer.pack("kind") + packer.pack(cls.kind) + packer.pack("records")
+        return b"".join([head, packer.pack_array_header(len(records)), *records])
+
+
+@dataclass(frozen=True)
+class EvaluationResult(Message):
+    """world -> anyone (on ``world/evaluation``) when the evaluation is over: per method,
+    what ``wolfpack eval`` reports (``eval-<starts>.json``).  Agents leave on it.  With
+    ``error`` the evaluation could not be done (``methods`` holds what was finished)."""
+
+    kind: ClassVar[str] = "evaluation"
+    max_bytes: ClassVar[int] = 1024 * 1024
+    run: str = field_of(string)
+    starts: str = field_of(string, "the start set")
+    n_starts: int = field_of(uint)
+    methods: tuple[dict, ...] = field_of(
+        maps,
+        "per method: method, starts, delivered, success_rate, mean_steps, mean_ratio, "
+        "within_2x, approximator_share, fallback_failures (eval-<starts>.json's)",
+    )
+    ticks: int = field_of(uint, "evaluation ticks")
+    seconds: float = field_of(number, "wall-clock seconds of the evaluation")
+    error: str | None = optional_field(
+        lambda n, v: None if v is None else string(n, v), "why the evaluation failed, if it did"
+    )
