@@ -94,7 +94,7 @@ def bus_ask(client: ApproximatorClient, agent_id: int, method: str, *, timeout: 
     """``agents.policy.Greedy``'s ask over the bus: one ``approximator/act`` query for
     a batch of states, waiting at most ``timeout``; this agent's column of the answer, or
     ``AskFailed`` with the reason (``timeout``, or the service's error reply's)."""
-    from agents.evaluate import AskFailed
+    from agents.policy import AskFailed
 
     def ask(observations: Sequence[Sequence[int]]) -> list[int]:
         try:

@@ -41,6 +41,7 @@ from pathlib import Path
 
 from _machine import machine_info, machine_line
 
+from agents.policy import Learning, lane_states
 from deploy.local import make_robots
 from deploy.spec import load_spec
 from world.arena import FAR_MM, ROBOT_RADIUS, SENSOR_ANGLES, Arena
@@ -135,15 +136,17 @@ class Training:
         spec = replace(spec, world=replace(spec.world, agents=n, observation=observation))
         self.env = spec.world.build(spec.world_seed())
         self.robots = make_robots(spec, self.env.n_actions, self.env.observation_space)
+        self.policies = [Learning(r) for r in self.robots]
         self.loop = Lockstep(self.env, 2**62)
 
     def run(self, steps: int) -> None:
-        loop, robots = self.loop, self.robots
+        loop, robots, policies = self.loop, self.robots, self.policies
         for _ in range(steps):
-            actions = [
-                r.observe(v.observation, v.reward, v.terminated, v.truncated)
-                for r, v in zip(robots, loop.views(), strict=True)
-            ]
+            actions = []
+            for r, p, v in zip(robots, policies, loop.views(), strict=True):
+                acts, _, _ = p.decide(v, lane_states(r, v))
+                p.after()
+                actions.append(acts)
             loop.advance(actions)
 
 

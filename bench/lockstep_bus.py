@@ -80,8 +80,8 @@ AGENT_RSS_TARGET_BYTES = 150 * 10**6
 def payload_sizes(n: int) -> dict:
     """Bytes of our encoded messages for n agents, with values typical mid-run."""
     obs_vec = (5, 3, 1) * n  # x, y, grasp of every agent, as the grid observes
-    obs = Obs(20_000, 50, 250, obs_vec, 0.0, False, False).encode()
-    act = Act(20_000, 3).encode()
+    obs = Obs(20_000, (50,), (250,), (obs_vec,), (0.0,), (False,), (False,)).encode()
+    act = Act(20_000, (3,), 50).encode()
     frame = {"cells": [[5, 3]] * n, "grasps": [1] * n, "target": [4, 4]}  # the grid's
     state = WorldState(20_000, 50, 250, "grid", obs_vec, (0.0,) * n, False, False, frame).encode()
     return {"obs": len(obs), "act": len(act), "state": len(state)}

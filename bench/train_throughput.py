@@ -173,15 +173,14 @@ def run_lockstep(spec: RunSpec, budget: int) -> dict:
     env = spec.world.build(spec.world_seed())
     rng = random.Random(spec.run.seed)
     agents, n_actions = range(env.n_agents), env.n_actions
-    idle = [None] * env.n_agents
+    idle = [(None,)] * env.n_agents
     loop = Lockstep(env, 2**62)
     steps = episodes = deliveries = 0
     t0, c0 = time.perf_counter(), time.process_time()
     while steps < budget:
-        views = loop.views()
-        actions = idle if views[0].done else [rng.randrange(n_actions) for _ in agents]
-        summary = loop.advance(actions)
-        if summary is not None:
+        loop.views()
+        actions = idle if loop.expected_nil()[0] else [(rng.randrange(n_actions),) for _ in agents]
+        for summary in loop.advance(actions):
             steps += summary.steps
             episodes += 1
             deliveries += summary.delivered

@@ -4,7 +4,8 @@ Every message is a msgpack map with ``"v"`` (the schema version of its kind,
 ``Message.schema_version``) and ``"kind"`` (the message type) beside its fields.  Decoding checks,
 in order: payload size, msgpack, map, version, kind, then every field's type and range.  Any
 failure raises :class:`MessageError`, whose ``reason`` says which check failed (for drop
-counters).  Unknown extra fields are ignored, so a minor addition does not need a new
+counters); a kind this build retired in favour of this one is refused as a version.  Unknown
+extra fields are ignored, so a minor addition does not need a new
 version; a change that old readers would misread gets a new version of that kind only, and
 a version (or a kind) this build no longer speaks is refused saying what changed.
 
@@ -200,19 +201,17 @@ class Message:
             raise MessageError(
                 "malformed", f"{cls.kind}: expected a map, got {type(body).__name__}"
             )
-        v = body.get("v")
-        if (v.__class__ is not int or v != cls.schema_version) and body.get("kind") == cls.kind:
+        v, kind = body.get("v"), body.get("kind")
+        if kind.__class__ is str and kind != cls.kind and kind in cls.retired_kinds:
+            raise MessageError("version", f"{kind!r} is retired: {cls.retired_kinds[kind]}")
+        if v.__class__ is not int or v != cls.schema_version:
             why = (cls.retired.get(v) or cls.siblings.get(v)) if v.__class__ is int else None
             raise MessageError(
                 "version",
                 f"{cls.kind}: schema version {v!r}, this build speaks {cls.schema_version}"
                 + (f" (version {v} {why})" if why else ""),
             )
-        kind = body.get("kind")
         if kind != cls.kind:
-            why = cls.retired_kinds.get(kind) if kind.__class__ is str else None
-            if why:
-                raise MessageError("version", f"{kind!r} is retired: {why}")
             raise MessageError("kind", f"expected a {cls.kind} message, got {kind!r}")
         return body
 

@@ -75,7 +75,7 @@ class Obs(Message):
     (answered nil)."""
 
     kind: ClassVar[str] = "obs"
-    max_bytes: ClassVar[int] = 1024 * 1024
+    max_bytes: ClassVar[int] = 256 * 1024  # 1,024 lanes of the arena's joint observation: ~100 KiB
     schema_version: ClassVar[int] = 3
     retired: ClassVar[dict[int, str]] = {
         1: _RETIRED_OBS.format(what="one world"),
@@ -236,13 +236,15 @@ class Act(Message):
     def pack(
         tick: int,
         action: tuple,
-        saved: int,
-        answered: int = 0,
+        saved: int | None,
+        answered: int | None = 0,
         fallbacks: dict | None = None,
     ) -> bytes:
         """``Act(...).encode()`` without building the message (an agent's hot path): the same
         bytes, for values the agent itself produced."""
-        body = {"v": 3, "kind": "act", "tick": tick, "action": action, "saved": saved}
+        body = {"v": 3, "kind": "act", "tick": tick, "action": action}
+        if saved is not None:
+            body["saved"] = saved
         if answered:
             body["answered"] = answered
         if fallbacks:

@@ -242,8 +242,8 @@ def loop_results(loop, env: World, starts: Sequence) -> list[MethodResult]:
 
 
 def model_ask(model, col: int):
-    """``agents.policy.Greedy``'s ask answered by a fitted model in this process: one batch, exactly as
-    the service answers an ``approximator/act`` query (the same array, the same call)."""
+    """``agents.policy.Greedy``'s ask answered by a fitted model in this process: one batch,
+    exactly as the service answers an ``approximator/act`` query (the same array and call)."""
 
     def ask(observations):
         acts, _ = model.act(np.array([list(o) for o in observations], dtype=np.int64))

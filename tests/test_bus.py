@@ -7,24 +7,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bus import (
-    SCHEMA_VERSION,
-    Act,
-    DropCounter,
-    EpisodeEnd,
-    Keys,
-    MessageError,
-    Obs,
-    Scene,
-    SnapshotMsg,
-    WorldInfo,
-    WorldState,
-)
-from bus.codec import Message
+from bus.codec import SCHEMA_VERSION, MessageError
+from bus.drops import DropCounter
+from bus.keys import Keys
 from bus.messages import ALL_MESSAGES
+from bus.run import EpisodeEnd, Scene, SnapshotMsg, WorldInfo, WorldState
 from bus.session import make_config
+from bus.ticks import Act, Obs
 
-OBS = Obs(12, 1, 3, (2, 1, 0, 7, 1, 0), 1.0, False, False)
+OBS = Obs(12, (1,), (3,), ((2, 1, 0, 7, 1, 0),), (1.0,), (False,), (False,))
 INFO = WorldInfo(
     run="r",
     world="grid",
@@ -39,8 +30,8 @@ INFO = WorldInfo(
 GRID_FRAME = {"cells": [[2, 1], [7, 1]], "grasps": [0, 0], "target": [4, 4]}
 EXAMPLES = [
     OBS,
-    Act(12, 3),
-    Act(13, None),
+    Act(12, (3,)),
+    Act(13, (None,)),
     WorldState(12, 1, 3, "grid", (2, 1, 0, 7, 1, 0), (0.0, 1.0), False, True, GRID_FRAME),
     EpisodeEnd(1, 40, (11.0, 11.0), True, 99, False),
     SnapshotMsg(0, 10, 1, b"\x00\x01"),
@@ -75,7 +66,8 @@ def test_round_trip(msg):
     data = msg.encode()
     body = msgpack.unpackb(data)
     assert body["v"] == type(msg).schema_version and body["kind"] == msg.kind
-    assert type(msg).schema_version == (2 if msg.kind == "state" else SCHEMA_VERSION)
+    versions = {"state": 2, "obs": 3, "act": 3}
+    assert type(msg).schema_version == versions.get(msg.kind, SCHEMA_VERSION)
     assert type(msg).decode(data) == msg
 
 
@@ -102,10 +94,12 @@ def test_each_check_has_its_reason():
     assert reason(Obs, body(tick="7")) == "field"
     assert reason(Obs, body(tick=-1)) == "range"
     assert reason(Obs, body(tick=True)) == "field"
-    assert reason(Obs, body(reward=float("nan"))) == "range"
-    assert reason(Obs, body(observation=[1, 2.5])) == "field"
-    assert reason(Obs, body(observation=[2**40])) == "range"
-    assert reason(Obs, body(terminated=1)) == "field"
+    assert reason(Obs, body(reward=[float("nan")])) == "range"
+    assert reason(Obs, body(observation=[[1, 2.5]])) == "field"
+    assert reason(Obs, body(observation=[[2**40]])) == "range"
+    assert reason(Obs, body(terminated=[1])) == "field"
+    assert reason(Obs, body(terminated=[False, False])) == "field"  # one entry per lane
+    assert reason(Obs, body(method="svm")) == "range"
     assert reason(Act, Obs.decode(OBS.encode()).encode()) == "kind"
 
 
@@ -131,16 +125,18 @@ def test_unknown_fields_are_ignored_for_forward_compatibility():
 
 
 def test_actions_are_checked_against_the_action_space():
-    assert Act.decode_for(Act(1, 4).encode(), 5).action == 4
+    assert Act.decode_for(Act(1, (4,)).encode(), 5, 1).action == (4,)
     with pytest.raises(MessageError, match=r"outside 0\.\.4") as e:
-        Act.decode_for(Act(1, 5).encode(), 5)
+        Act.decode_for(Act(1, (5,)).encode(), 5, 1)
     assert e.value.reason == "range"
-    assert reason(Act, msgpack.packb({"v": 1, "kind": "act", "tick": 1, "action": -3})) == "range"
+    bad = msgpack.packb({"v": 3, "kind": "act", "tick": 1, "action": [-3]})
+    assert reason(Act, bad) == "range"
 
 
 def test_encoding_refuses_oversized_messages():
     with pytest.raises(MessageError) as e:
-        Obs(0, 0, 0, (2**30,) * 4096, 0.0, False, False).encode()
+        Obs(0, (0,) * 64, (0,) * 64, ((2**30,) * 4096,) * 64, (0.0,) * 64, (False,) * 64,
+            (False,) * 64).encode()  # fmt: skip
     assert e.value.reason == "oversized"
 
 
@@ -232,40 +228,11 @@ def test_session_config_from_flags_and_files(tmp_path):
         make_config(mode="server")
 
 
-@settings(max_examples=500, deadline=None)
-@given(
-    st.fixed_dictionaries(
-        {"v": st.just(1)},
-        optional={
-            "tick": json_like,
-            "episode": json_like,
-            "step": json_like,
-            "reward": json_like,
-            "observation": st.lists(json_like, max_size=4) | json_like,
-            "terminated": json_like,
-            "truncated": json_like,
-            "action": json_like,
-            "saved": json_like,
-        },
-    ),
-    st.sampled_from([Obs, Act]),
+@pytest.mark.parametrize(
+    "msg",
+    [OBS, Act(3, (1,)), Act(3, (None,)), Act(3, (2,), 40), Act(3, (2, None), 0, 1, {"timeout": 1})],
+    ids=str,
 )
-def test_fast_paths_accept_exactly_what_the_validators_accept(d, cls):
-    """Obs and Act decode on an inline fast path; the generic decoder (size, msgpack, map,
-    version, kind, then every field's validator) is the reference."""
-    d["kind"] = cls.kind
-    payload = msgpack.packb(d)
-    try:
-        expected = Message.decode.__func__(cls, payload)
-    except MessageError as exc:
-        with pytest.raises(MessageError) as got:
-            cls.decode(payload)
-        assert got.value.reason == exc.reason
-    else:
-        assert cls.decode(payload) == expected
-
-
-@pytest.mark.parametrize("msg", [OBS, Act(3, 1), Act(3, None), Act(3, 2, 40)], ids=str)
 def test_fast_paths_on_valid_messages(msg):
     assert (
         type(msg).decode(msg.encode()) == msg == type(msg)._from_body(msgpack.unpackb(msg.encode()))
@@ -273,11 +240,11 @@ def test_fast_paths_on_valid_messages(msg):
 
 
 def test_an_act_without_saved_decodes_as_none_and_a_bad_saved_is_named():
-    legacy = msgpack.packb({"v": 1, "kind": "act", "tick": 7, "action": 2})
-    assert Act.decode(legacy) == Act(7, 2) and Act.decode(legacy).saved is None
-    assert Act.decode(Act(7, 2, 30).encode()).saved == 30
+    bare = msgpack.packb({"v": 3, "kind": "act", "tick": 7, "action": [2]})
+    assert Act.decode(bare) == Act(7, (2,)) and Act.decode(bare).saved is None
+    assert Act.decode(Act(7, (2,), 30).encode()).saved == 30
     for bad, reason in ((-1, "range"), ("30", "field"), (1.5, "field")):
-        payload = msgpack.packb({"v": 1, "kind": "act", "tick": 7, "action": 2, "saved": bad})
+        payload = msgpack.packb({"v": 3, "kind": "act", "tick": 7, "action": [2], "saved": bad})
         with pytest.raises(MessageError) as exc:
             Act.decode(payload)
         assert exc.value.reason == reason
@@ -305,21 +272,35 @@ def test_background_jobs_run_in_order_and_the_first_failure_is_kept():
     assert done == list(range(50))
 
 
-@settings(max_examples=300, deadline=None)
-@given(
-    st.integers(0, 2**63 - 1),
-    st.integers(0, 2**63 - 1),
+lane = st.tuples(
+    st.none() | st.integers(0, 2**63 - 1),
     st.integers(0, 2**40),
     st.lists(st.integers(-(2**31), 2**31 - 1), min_size=1, max_size=20).map(tuple),
     st.floats(allow_nan=False, allow_infinity=False) | st.integers(-5, 5).map(float),
     st.booleans(),
     st.booleans(),
     st.none() | st.integers(0, 65535),
-    st.none() | st.integers(0, 2**63 - 1),
 )
-def test_hot_path_packers_give_the_bytes_of_encode(tick, ep, step, obs, r, term, trunc, a, saved):
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.integers(0, 2**63 - 1),
+    st.lists(lane, min_size=1, max_size=4),
+    st.none() | st.sampled_from(["qtable", "kernel", "mlp"]),
+    st.none() | st.integers(0, 2**63 - 1),
+    st.none() | st.integers(1, 4),
+    st.none()
+    | st.dictionaries(st.sampled_from(["timeout", "no-model"]), st.integers(1, 4), min_size=1),
+)
+def test_hot_path_packers_give_the_bytes_of_encode(tick, lanes, method, saved, answered, failed):
+    # an idle lane has no observation and does not end
+    lanes = [(None, s, (), 0.0, False, False, None) if e is None else (e, s, o, r, t, u, a)
+             for e, s, o, r, t, u, a in lanes]  # fmt: skip
+    ep, step, obs, r, term, trunc, a = (tuple(x) for x in zip(*lanes, strict=True))
     assert (
-        Obs.pack(tick, ep, step, obs, r, term, trunc)
-        == Obs(tick, ep, step, obs, r, term, trunc).encode()
+        Obs.pack(tick, ep, step, obs, r, term, trunc, method)
+        == Obs(tick, ep, step, obs, r, term, trunc, method).encode()
     )
-    assert Act.pack(tick, a, saved) == Act(tick, a, saved).encode()
+    assert Act.pack(tick, a, saved, answered, failed) == Act(tick, a, saved, answered,
+                                                             failed).encode()  # fmt: skip

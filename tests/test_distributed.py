@@ -110,16 +110,17 @@ def foreign_agent(endpoint: str, run: str, agent_id: int, result: dict) -> None:
 
         def on_obs(sample):
             m = msgpack.unpackb(sample.payload.to_bytes())
-            if m.get("v") != 1 or m.get("kind") != "obs":
+            if m.get("v") != 3 or m.get("kind") != "obs":
                 return
             if m["tick"] in last:  # the world sent it again: same answer
                 act.put(last[m["tick"]])
                 return
-            over = m["terminated"] or m["truncated"]
-            reply = msgpack.packb(
-                {"v": 1, "kind": "act", "tick": m["tick"],
-                 "action": None if over else rng.randrange(n_actions)}
-            )  # fmt: skip
+            # one action per lane; nil where the lane is idle or its episode ended here
+            actions = [
+                None if e is None or t or u else rng.randrange(n_actions)
+                for e, t, u in zip(m["episode"], m["terminated"], m["truncated"], strict=True)
+            ]
+            reply = msgpack.packb({"v": 3, "kind": "act", "tick": m["tick"], "action": actions})
             last.clear()
             last[m["tick"]] = reply
             act.put(reply)
@@ -202,31 +203,36 @@ def fuzz_payloads(rng: random.Random, tick: int) -> dict[str, list[bytes]]:
         return msgpack.packb(d)
 
     garbage = [rng.randbytes(rng.randrange(0, 200)) for _ in range(4)]
-    obs = {"v": 1, "kind": "obs", "tick": 0, "episode": 0, "step": 0,
-           "observation": [2, 1, 0, 7, 1, 0], "reward": 0.0, "terminated": False,
-           "truncated": False}  # fmt: skip
+    obs = {"v": 3, "kind": "obs", "tick": 0, "episode": [0], "step": [0],
+           "observation": [[2, 1, 0, 7, 1, 0]], "reward": [0.0], "terminated": [False],
+           "truncated": [False]}  # fmt: skip
+    act = {"v": 3, "kind": "act", "tick": tick, "action": [1]}
     return {
         "obs": [
             *garbage,
             pack(obs),  # a stale tick
-            pack({**obs, "v": 2, "tick": tick + 1}),  # a future schema version
-            pack({**obs, "tick": tick, "observation": [99, 1, 0, 7, 1, 0]}),  # out of range
+            pack({**obs, "v": 4, "tick": tick + 1}),  # a future schema version
+            pack({**obs, "v": 1, "tick": tick + 1}),  # a retired one
+            pack({**obs, "tick": tick, "observation": [[99, 1, 0, 7, 1, 0]]}),  # out of range
             pack({**obs, "tick": tick}),  # not what the world sent for this tick
             pack({**obs, "tick": 10**12}),  # far future
             pack({**obs, "tick": "soon"}),  # wrong type
-            pack({"v": 1, "kind": "act", "tick": tick, "action": 1}),  # wrong kind
-            pack({**obs, "tick": tick + 1, "reward": float("nan")}),  # NaN
-            pack({**obs, "tick": tick + 1, "reward": float("inf")}),  # infinity
+            pack({**obs, "tick": tick + 1, "episode": [0, 1]}),  # lists of other lengths
+            pack({"v": 3, "kind": "act", "tick": tick, "action": [1]}),  # wrong kind
+            pack({**obs, "tick": tick + 1, "reward": [float("nan")]}),  # NaN
+            pack({**obs, "tick": tick + 1, "reward": [float("inf")]}),  # infinity
             pack({**obs, "tick": -1}),  # negative
-            rng.randbytes(200_000),  # oversized
+            rng.randbytes(300_000),  # oversized
         ],
         "act": [
             *garbage,
-            pack({"v": 1, "kind": "act", "tick": 0, "action": 1}),  # stale
-            pack({"v": 1, "kind": "act", "tick": tick, "action": 77}),  # out of range
-            pack({"v": 1, "kind": "act", "tick": tick, "action": -1}),  # out of range
-            pack({"v": 1, "kind": "act", "tick": 10**12, "action": 1}),  # future
-            pack({"v": 7, "kind": "act", "tick": tick, "action": 1}),  # wrong version
+            pack({**act, "tick": 0}),  # stale
+            pack({**act, "action": [77]}),  # out of range
+            pack({**act, "action": [-1]}),  # out of range
+            pack({**act, "action": [1, 2]}),  # more lanes than the run's
+            pack({**act, "tick": 10**12}),  # future
+            pack({**act, "v": 7}),  # wrong version
+            pack({**act, "v": 1, "action": 1}),  # retired
             rng.randbytes(100_000),  # oversized
         ],
         "other": [*garbage, rng.randbytes(100_000), pack({"v": 1, "kind": "episode"}),
@@ -389,7 +395,7 @@ def test_an_agent_drops_a_conflicting_observation_and_answers_a_resend_again():
     obs handler runs on a real Zenoh session whose act publisher we watch."""
     from agents.process import AgentProcess
     from bus.keys import Keys
-    from bus.messages import Act, Obs
+    from bus.ticks import Act, Obs
     from deploy.local import make_robot
     from deploy.spec import load_spec
 
@@ -408,11 +414,11 @@ def test_an_agent_drops_a_conflicting_observation_and_answers_a_resend_again():
         proc._act_pub = session.declare_publisher(keys.act(0))
         env.reset(episode=0)
         seen = tuple(int(v) for v in env.observations()[0])
-        obs = Obs(0, 0, 0, seen, 0.0, False, False).encode()
-        other = Obs(0, 0, 0, seen, -1.0, False, False).encode()
-        proc._handle_obs(obs)
-        proc._handle_obs(other)  # a different observation for the tick it answered
-        proc._handle_obs(obs)  # the world's resend
+        obs = Obs(0, (0,), (0,), (seen,), (0.0,), (False,), (False,)).encode()
+        other = Obs(0, (0,), (0,), (seen,), (-1.0,), (False,), (False,)).encode()
+        proc._handle(obs)
+        proc._handle(other)  # a different observation for the tick it answered
+        proc._handle(obs)  # the world's resend
         deadline = time.monotonic() + 5
         while len(replies) < 2 and time.monotonic() < deadline:
             time.sleep(0.01)

@@ -37,7 +37,7 @@ class Up:
             wolfpack_argv("up", "--run", run, "--runs-dir", str(tmp_path), "--listen",
                           f"tcp/127.0.0.1:{self.port}", "--no-progress", *args),
             cwd=tmp_path, stdout=self.log.open("w"), stderr=subprocess.STDOUT,
-            env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])},
+            env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])}, start_new_session=True,
         )  # fmt: skip
 
     def episodes(self) -> int:
@@ -66,8 +66,10 @@ class Up:
         try:
             return self.proc.wait(timeout)
         finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
+            if self.proc.poll() is None:  # a hung run: stop it and every child it started
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(10)
 
 
 def spec_with(tmp_path: Path, **supervision) -> Path:

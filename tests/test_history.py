@@ -4,8 +4,8 @@
 import msgpack
 import pytest
 
-from bus import EpisodeEnd, History, MessageError, StateBatch, WorldState
-from bus.run import HISTORY_PAGE, STATE_BATCH
+from bus.codec import MessageError
+from bus.run import HISTORY_PAGE, STATE_BATCH, EpisodeEnd, History, StateBatch, WorldState
 from world.history import EpisodeHistory
 
 

@@ -91,9 +91,10 @@ def test_lockstep_gives_each_agent_its_own_observation(kind):
     rng = random.Random(1)
     while not loop.finished:
         views = loop.views()
-        assert [v.observation for v in views] == list(env.observations())
+        assert [v.observation[0] for v in views] == list(env.observations())  # lane 0
         env.state_space.index(loop.observation)  # the joint observation, for viewers
-        acts = [None if v.done else rng.randrange(env.n_actions) for v in views]
+        nil = loop.expected_nil()[0]
+        acts = [(None if nil else rng.randrange(env.n_actions),) for _ in views]
         loop.advance(acts)
 
 
