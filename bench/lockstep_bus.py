@@ -134,9 +134,8 @@ class Spawner:
         out = (self.log_dir / f"{name}.out").open("w")
         err = (self.log_dir / f"{name}.err").open("w")
         with out, err:
-            proc = subprocess.Popen(
-                argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, cwd=ROOT, **kw
-            )
+            kw.setdefault("cwd", ROOT)
+            proc = subprocess.Popen(argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, **kw)
         self.procs.append((name, proc))
         return proc
 
@@ -254,7 +253,11 @@ def spec_with_agents(spec: Path, n: int, work: Path) -> Path:
     return out
 
 
-def wolfpack_argv() -> list[str]:
+def wolfpack_argv(baseline: Path | None = None) -> list[str]:
+    """How to start ``wolfpack``: this checkout's, or a ``baseline`` checkout's (its own
+    ``.venv``, its own code: run with that checkout as the working directory)."""
+    if baseline is not None:
+        return [str(baseline / ".venv" / "bin" / "python"), "-m", "deploy.cli"]
     exe = Path(sys.executable).with_name("wolfpack")
     if exe.is_file():
         return [str(exe)]
@@ -263,7 +266,14 @@ def wolfpack_argv() -> list[str]:
 
 
 def run_real(
-    n: int, episodes: int, spec: Path, work: Path, tag: str, timeout: float, mode: str = "peer"
+    n: int,
+    episodes: int,
+    spec: Path,
+    work: Path,
+    tag: str,
+    timeout: float,
+    mode: str = "peer",
+    baseline: Path | None = None,
 ) -> dict:
     spec_path = spec_with_agents(spec, n, work)
     runs_dir = work / "runs"
@@ -272,13 +282,15 @@ def run_real(
     sp = Spawner(log_dir)
     port = free_port()
     argv = [
-        *wolfpack_argv(), "up", "--spec", str(spec_path), "--episodes", str(episodes),
+        *wolfpack_argv(baseline), "up", "--spec", str(spec_path), "--episodes", str(episodes),
         "--seed", "0", "--run", run, "--runs-dir", str(runs_dir),
         "--listen", f"tcp/127.0.0.1:{port}", "--no-progress", "--mode", mode,
     ]  # fmt: skip
     t0 = time.perf_counter()
     try:
-        proc = sp.start("up", argv, start_new_session=True)
+        extra = {} if baseline is None else {
+            "cwd": baseline, "env": {**os.environ, "PYTHONPATH": str(baseline)}}  # fmt: skip
+        proc = sp.start("up", argv, start_new_session=True, **extra)
         try:
             rc = proc.wait(timeout)
         except subprocess.TimeoutExpired:
@@ -303,7 +315,7 @@ def run_real(
     lat = w["tick_latency_us"]
     return {
         "kind": "real",
-        "mode": mode,
+        "mode": mode if baseline is None else f"baseline {baseline.name}",
         "agents": n,
         "episodes": w["episodes"],
         "ticks": w["ticks"],
@@ -353,6 +365,8 @@ def round_ratios(results: dict) -> dict:
         out[f"p99 real/fast-{n}"] = ratio(f"real-{n}", f"probe-fast-{n}", "p99_us")
         out[f"client/probe-client-{n}"] = ratio(f"real-client-{n}", f"probe-client-{n}")
         out[f"client/fast-{n}"] = ratio(f"real-client-{n}", f"probe-fast-{n}")
+        out[f"real/base-{n}"] = ratio(f"real-{n}", f"base-{n}")
+        out[f"base/fast-{n}"] = ratio(f"base-{n}", f"probe-fast-{n}")
     return {k: v for k, v in out.items() if v is not None}
 
 
@@ -396,11 +410,12 @@ def summarise(rounds: list[dict]) -> dict:
     return {"configs": summary, "ratios": ratios}
 
 
-ROW_ORDER = ("probe-fast", "probe-same", "real", "probe-client", "real-client")
+ROW_ORDER = ("probe-fast", "probe-same", "real", "base", "probe-client", "real-client")
 ROW_NAMES = {
     "probe-fast": "fastest bare probe",
     "probe-same": "bare probe, topology of `up`",
     "real": "**`wolfpack up`**",
+    "base": "`wolfpack up` of the baseline checkout",
     "probe-client": "bare probe, clients of the router",
     "real-client": "`wolfpack up --mode client`",
 }
@@ -410,9 +425,9 @@ def format_table(summary: dict) -> str:
     head = (
         "| run | agents | ticks/s | mean tick us | p50 us | p99 us | max us | ticks > 5 ms "
         "(per 10k; share of the time) | vs fastest probe | vs probe of its topology "
-        "| resends | drops | peak RSS world / agent / router MiB |"
+        "| vs baseline checkout | resends | drops | peak RSS world / agent / router MiB |"
     )
-    lines = [head, "|---|---:|---:|---:|---:|---:|---:|---|---|---|---:|---:|---|"]
+    lines = [head, "|---|---:|---:|---:|---:|---:|---:|---|---|---|---|---:|---:|---|"]
     configs, ratios = summary["configs"], summary["ratios"]
 
     def rr(key: str) -> str:
@@ -426,9 +441,12 @@ def format_table(summary: dict) -> str:
             c = configs.get(f"{row}-{n}")
             if c is None:
                 continue
-            vs_fast = vs_own = "-"
+            vs_fast = vs_own = vs_base = "-"
             if row == "real":
                 vs_fast, vs_own = rr(f"real/fast-{n}"), rr(f"real/same-{n}")
+                vs_base = rr(f"real/base-{n}")
+            elif row == "base":
+                vs_fast = rr(f"base/fast-{n}")
             elif row == "real-client":
                 vs_fast, vs_own = rr(f"client/fast-{n}"), rr(f"client/probe-client-{n}")
             name = ROW_NAMES[row] + (f" (`{c['label']}`)" if c["kind"] == "probe" else "")
@@ -439,7 +457,7 @@ def format_table(summary: dict) -> str:
             lines.append(
                 f"| {name} | {n} | {c['ticks_per_second']:,.0f} | {c['period_us']:,.0f} "
                 f"| {c['p50_us']:,.0f} | {c['p99_us']:,.0f} | {c['max_us']:,.0f} | {stalls} "
-                f"| {vs_fast} | {vs_own} "
+                f"| {vs_fast} | {vs_own} | {vs_base} "
                 f"| {c['resends']} | {c['drops']} "
                 f"| {mib(rss['world'])} / {mib(rss['agent'])} / {mib(rss['router'])} |"
             )
@@ -482,11 +500,13 @@ def check_targets(summary: dict) -> dict:
 
 
 # -- main --------------------------------------------------------------------------------------
-def round_plan(rnd: int, rng: random.Random, client: bool) -> list[tuple[str, int]]:
+def round_plan(
+    rnd: int, rng: random.Random, client: bool, baseline: bool = False
+) -> list[tuple[str, int]]:
     """The runs of one round, in a shuffled order (a paired sample of the machine's state)."""
     plan = []
     for n in AGENTS:
-        rows = ["probe-fast", "probe-same", "real"]
+        rows = ["probe-fast", "probe-same", "real"] + (["base"] if baseline else [])
         if client and n == 2:
             rows += ["probe-client", "real-client"]
         rng.shuffle(rows)
@@ -520,6 +540,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the per-round shuffles")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output path")
     p.add_argument("--keep", action="store_true", help="keep the run directories and logs")
+    p.add_argument(
+        "--baseline",
+        type=Path,
+        metavar="CHECKOUT",
+        help="also run `wolfpack up` of another checkout (with its own .venv, e.g. a `git "
+        "worktree` of an older commit) in every round: the 'vs baseline checkout' column",
+    )
     return p
 
 
@@ -534,6 +561,10 @@ def run_one(row: str, n: int, args, probe_s: float, eps: dict, work: Path, tag: 
         return run_probe(SAME_VARIANT, n, probe_s, args.probe_warmup, work)
     if row == "probe-client":
         return run_probe(CLIENT_VARIANT, n, probe_s, args.probe_warmup, work)
+    if row == "base":
+        base = args.baseline.resolve()
+        spec = base / args.spec.resolve().relative_to(ROOT)  # the same spec, of that checkout
+        return run_real(n, eps[n], spec, work, tag, args.timeout, "peer", base)
     mode = "client" if row == "real-client" else "peer"
     return run_real(n, eps[n], args.spec, work, tag, args.timeout, mode)
 
@@ -562,7 +593,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for rnd in range(repeats):
             results: dict[str, dict] = {}
-            for row, n in round_plan(rnd, rng, not args.no_client):
+            for row, n in round_plan(rnd, rng, not args.no_client, args.baseline is not None):
                 res = run_one(row, n, args, probe_s, eps, work, f"r{rnd}{row}{n}")
                 results[f"{row}-{n}"] = res
                 print(

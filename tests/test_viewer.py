@@ -163,7 +163,8 @@ def test_up_with_viewer_records_every_tick_and_writes_the_report(tmp_path):
     ]
     for i in (0, 1):
         states = got[f"/learner/states/{i}"]  # snapshots after episodes 10 and 20
-        assert states.column("episode") == [9, 19]
+        # (the order of rows follows the file's chunks, which rrd merge may reorder)
+        assert sorted(states.column("episode")) == [9, 19]
     md = (run.path / "report.md").read_text()
     for png in ("learning.png", "greedy-path.png"):
         assert f"]({png})" in md and (run.path / png).stat().st_size > 10_000
