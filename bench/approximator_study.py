@@ -61,9 +61,10 @@ METHODS = {  # name: (method, options, ask, loop escape)
 def one_seed(job: tuple[int, int]) -> dict:
     from approximator.data import from_snapshots, informed
     from approximator.models import build_model
-    from deploy.evaluation import ModelFallback, bottom_row_starts, evaluate
+    from deploy.evaluation import ModelFallback, evaluate
     from deploy.local import train_local
     from deploy.spec import load_spec
+    from world.grid import bottom_row_starts
 
     seed, episodes = job
     spec = load_spec(ROOT / "deploy" / "specs" / "grid-paper-trace.toml")

@@ -96,7 +96,8 @@ def _warm_start(robot, holder: dict) -> None:
 
 def _evaluate(env, robots, starts, model, optima):
     from agents.evaluate import greedy_rollout
-    from deploy.evaluation import ModelFallback, _start_state
+    from deploy.evaluation import ModelFallback
+    from deploy.starts import start_state
     from world.solver import optimal_steps
 
     cache: dict = {}
@@ -108,7 +109,7 @@ def _evaluate(env, robots, starts, model, optima):
         if roll.delivered:
             ok += 1
             if s not in optima:
-                optima[s] = optimal_steps(env.layout, env.n_agents, _start_state(env.layout, s))
+                optima[s] = optimal_steps(env.layout, env.n_agents, start_state(env.layout, s))
             ratios.append(roll.steps / optima[s])
     for r in robots:
         r.fallback = None
@@ -116,10 +117,9 @@ def _evaluate(env, robots, starts, model, optima):
 
 
 def one(job: tuple) -> dict:
-    from deploy.evaluation import bottom_row_starts
     from deploy.local import make_robots, train_local
     from deploy.spec import load_spec
-    from world.grid import GridTransport
+    from world.grid import GridTransport, bottom_row_starts
 
     seed, variant, first, episodes, check, refit, kernel, ask = job
     spec = load_spec(ROOT / "deploy" / "specs" / "grid-paper-trace.toml")

@@ -12,81 +12,34 @@ greedy action shifted by k (mod the number of actions) instead, so a determinist
 cannot repeat a dead end or a cycle forever.  It is not the paper's policy (eq. 26) and is
 reported separately.
 
-Start sets are the world's own (``World.evaluation_starts``): on the grid ``bottom-row`` is
-every ordered choice of distinct bottom-row cells, one per agent (56 pairs for two agents on
-the paper's grid; the paper tests "from a random initial position on the bottom line"), and
-here ``random-free`` adds a seeded sample of distinct free cells anywhere below the home row,
-a harder set; the arena has ``tests`` (Table 2) and ``random``.  Paths are compared with the
-exact optimum where the world has one (``World.optimal_steps``, the grid's solver); the
-arena's are kept as the rollouts' frames (where its robots went) and drawn from those.
+Start sets (:mod:`deploy.starts`) are the world's own (``World.evaluation_starts``): on the
+grid ``bottom-row`` is every ordered choice of distinct bottom-row cells, one per agent (56
+pairs for two agents on the paper's grid; the paper tests "from a random initial position on
+the bottom line"), and ``random-free``, a harder set; the arena has ``tests`` (Table 2) and
+``random``.  The figures and their report are :mod:`deploy.eval_report`'s: paths are compared
+with the exact optimum where the world has one (``World.optimal_steps``, the grid's solver);
+the arena's are kept as the rollouts' frames (where its robots went) and drawn from those.
+
+Two evaluators: :func:`run_evaluation` plays the evaluation phase's lanes in this process
+(what the agent processes do when the world drives it), the models found saved by the
+service, fitted here, or asked over the bus; :func:`evaluate` plays one greedy rollout at a
+time with each robot's ``Robot.fallback`` (the studies in ``bench/`` use it).
 """
 
 from __future__ import annotations
 
-import itertools
-import random
-import statistics
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from agents.evaluate import greedy_rollout
 from agents.robot import Robot
+from deploy.eval_report import MethodResult, loop_results, write_evaluation
+from deploy.starts import start_set
 from learner.wolf_phc import WoLFPHC
 from world.base import World
-from world.grid import FREE, GridState, Layout
-from world.solver import optimal_steps
 
 METHODS = ("qtable", "kernel", "mlp")
-
-
-def bottom_row_starts(layout: Layout, n_agents: int) -> list[tuple[tuple[int, int], ...]]:
-    cells = [
-        (x, 1)
-        for x in range(1, layout.width + 1)
-        if (x, 1) not in layout.obstacles and (x, 1) != layout.target
-    ]
-    return list(itertools.permutations(cells, n_agents))
-
-
-def random_free_starts(
-    layout: Layout, n_agents: int, count: int = 100, seed: int = 0
-) -> list[tuple[tuple[int, int], ...]]:
-    cells = [
-        (x, y)
-        for y in range(1, layout.home_row)
-        for x in range(1, layout.width + 1)
-        if (x, y) not in layout.obstacles and (x, y) != layout.target
-    ]
-    rng = random.Random(seed)
-    out: list[tuple[tuple[int, int], ...]] = []
-    tries = 0
-    while len(out) < count and tries < 50 * count:
-        tries += 1
-        s = tuple(rng.sample(cells, n_agents))
-        if s not in out and optimal_steps(layout, n_agents, _start_state(layout, s)) is not None:
-            out.append(s)
-    return out
-
-
-def start_sets(env: World) -> list[str]:
-    names = list(env.evaluation_starts())
-    return [*names, "random-free"] if env.kind == "grid" else names
-
-
-def start_set(env: World, name: str, *, count: int = 100, seed: int = 0) -> list:
-    """The named set of starts of ``env`` (ValueError naming the sets it has)."""
-    sets = env.evaluation_starts()
-    if name in sets:
-        return list(sets[name])
-    if name == "random-free" and env.kind == "grid":
-        return random_free_starts(env.layout, env.n_agents, count, seed)
-    raise ValueError(f"the {env.kind} world has no start set {name!r}; it has {start_sets(env)}")
-
-
-def _start_state(layout: Layout, starts) -> GridState:
-    return GridState(tuple(starts), (FREE,) * len(starts), layout.target)
 
 
 class ModelFallback:
@@ -105,40 +58,6 @@ class ModelFallback:
             acts = self.cache[key] = self.model.act(np.array([key]))[0][0]
         self.answered += 1
         return int(acts[self.col])
-
-
-@dataclass
-class MethodResult:
-    method: str
-    starts: int
-    delivered: int
-    steps: list[int] = field(default_factory=list)  # of delivered episodes
-    ratios: list[float] = field(default_factory=list)
-    agent_steps: int = 0
-    answered: int = 0
-    failures: dict = field(default_factory=dict)
-    paths: list[tuple[tuple[int, ...], ...]] = field(default_factory=list)
-    outcomes: list[bool] = field(default_factory=list)
-    episode_steps: list[int] = field(default_factory=list)  # per start, delivered or not
-
-    def to_dict(self) -> dict:
-        return {
-            "method": self.method,
-            "starts": self.starts,
-            "delivered": self.delivered,
-            "success_rate": round(self.delivered / self.starts, 4) if self.starts else None,
-            "mean_steps": round(statistics.mean(self.steps), 2) if self.steps else None,
-            "mean_ratio": round(statistics.mean(self.ratios), 4) if self.ratios else None,
-            "within_2x": round(sum(1 for x in self.ratios if x <= 2.0) / self.starts, 4)
-            if self.starts
-            else None,
-            "approximator_share": round(self.answered / self.agent_steps, 4)
-            if self.agent_steps
-            else 0.0,
-            "fallback_failures": dict(self.failures),
-            "steps_by_start": list(self.episode_steps),
-            "delivered_by_start": list(self.outcomes),
-        }
 
 
 def robots_from_snapshots(snapshots: dict[int, bytes], env: World, ask: str) -> list[Robot]:
@@ -190,57 +109,6 @@ def evaluate(
     return res
 
 
-def method_result(
-    method: str,
-    episodes: Sequence,
-    n_agents: int,
-    env: World,
-    starts: Sequence,
-    *,
-    answered: int = 0,
-    failures: dict | None = None,
-    optima: dict | None = None,
-) -> MethodResult:
-    """A method's result from its episodes (``world.evaluation.EvalEpisode``, in the order of
-    ``starts``): what :func:`evaluate` reports, for the lanes of the evaluation phase."""
-    res = MethodResult(method, len(episodes), 0, answered=answered, failures=dict(failures or {}))
-    optima = {} if optima is None else optima
-    frames = env.kind != "grid"  # the arena's paths are where its robots went
-    for ep in episodes:
-        s = starts[ep.start]
-        res.agent_steps += ep.steps * n_agents
-        res.paths.append(ep.frames if frames else ep.path)
-        res.outcomes.append(ep.delivered)
-        res.episode_steps.append(ep.steps)
-        if ep.delivered:
-            res.delivered += 1
-            res.steps.append(ep.steps)
-            if s not in optima:
-                optima[s] = env.optimal_steps(s)
-            if optima[s]:
-                res.ratios.append(ep.steps / optima[s])
-    return res
-
-
-def loop_results(loop, env: World, starts: Sequence) -> list[MethodResult]:
-    """Every finished pass of an ``EvaluationLoop`` as a :class:`MethodResult`."""
-    optima: dict = {}
-    return [
-        method_result(
-            m,
-            loop.episodes(m),
-            loop.n_agents,
-            env,
-            starts,
-            answered=loop.answered[m],
-            failures=dict(loop.failures[m]),
-            optima=optima,
-        )
-        for m in loop.methods
-        if m in loop.results and all(e is not None for e in loop.results[m])
-    ]
-
-
 def model_ask(model, col: int):
     """``agents.policy.Greedy``'s ask answered by a fitted model in this process: one batch,
     exactly as the service answers an ``approximator/act`` query (the same array and call)."""
@@ -275,43 +143,6 @@ def play_lanes(
     ]  # fmt: skip
     play(loop, robots, team)
     return loop
-
-
-def evaluation_failure(ev: dict) -> str | None:
-    """Why an evaluation's figures are not what was asked for (it stopped early, or the
-    approximator fitted no models, so its rows are the tables' own), or None."""
-    if ev.get("error"):
-        return f"it stopped early: {ev['error']}"
-    unfit = [f for f in ev.get("fits", []) if "error" in f]
-    if unfit:
-        return (
-            f"the approximator fitted no models ({unfit[0]['error']}); the kernel and MLP rows "
-            "are the Q-tables' own"
-        )
-    return None
-
-
-def format_table(results: Sequence, title: str) -> str:
-    """The evaluation table; ``results``: :class:`MethodResult` objects or their
-    ``to_dict()`` (as ``eval-<starts>.json`` holds them)."""
-    lines = [
-        title,
-        "  method   delivered        within 2x optimum  mean steps  mean ratio  "
-        "steps answered by the approximator",
-    ]
-    for r in results:
-        d = r if isinstance(r, dict) else r.to_dict()
-        steps = f"{d['mean_steps']:.1f}" if d["mean_steps"] is not None else "-"
-        ratio = f"{d['mean_ratio']:.2f}" if d["mean_ratio"] is not None else "-"
-        fails = sum(d["fallback_failures"].values())
-        extra = f" ({fails} fallbacks to the table)" if fails else ""
-        lines.append(
-            f"  {d['method']:7s}  {d['delivered']:3d}/{d['starts']:<3d} "
-            f"({100 * d['success_rate']:5.1f} %)"
-            f"  {100 * d['within_2x']:15.1f} %  {steps:>10s}  {ratio:>10s}  "
-            f"{100 * d['approximator_share']:5.1f} %{extra}"
-        )
-    return "\n".join(lines)
 
 
 DEFAULT_LANES = 128
@@ -349,58 +180,6 @@ def evaluation_plan(
         escape=escape,
         timeout=spec.approximator.timeout if timeout is None else timeout,
     )
-
-
-def evaluation_title(run: str, plan, *, where: str) -> str:
-    return (
-        f"evaluation of {run} from {len(plan.starts)} {plan.starts_name} starts "
-        f"(greedy Q-tables{', loop escape' if plan.escape else ''}, approximator where a table "
-        f"does not know the state: {plan.ask}; {where})"
-    )
-
-
-def write_evaluation(
-    spec,
-    run_dir,
-    env: World,
-    plan,
-    results: Sequence[MethodResult],
-    *,
-    where: str,
-    via_bus: bool,
-    png=None,
-    extra: dict | None = None,
-) -> dict:
-    """``eval-<starts>.json`` (and a PNG of the paths, if the viewer extra is installed) in
-    the run directory; returns the report, with its table."""
-    report = {
-        "run": spec.run.name,
-        "starts": plan.starts_name,
-        "n_starts": len(plan.starts),
-        "ask": plan.ask,
-        "via_bus": via_bus,
-        "robots": where,
-        "lanes": plan.lanes,
-        "escape": plan.escape,
-        "methods": [r.to_dict() for r in results],
-        **(extra or {}),
-    }
-    run_dir.write_json(f"eval-{plan.starts_name}.json", report)
-    if png is not False and results:  # an evaluation stopped before its first pass: no paths
-        try:
-            from viewer.plots import arena_paths, evaluation_paths
-
-            out = png or run_dir.path / f"eval-{plan.starts_name}.png"
-            title = f"{spec.run.name}: {plan.starts_name} starts"
-            if env.kind == "grid":
-                evaluation_paths(env.layout, results, out, title=title)
-            else:
-                arena_paths(env.scene(), results, out, title=title)
-            report["png"] = str(out)
-        except ImportError:
-            pass
-    report["table"] = format_table(results, evaluation_title(spec.run.name, plan, where=where))
-    return report
 
 
 def run_evaluation(

@@ -27,7 +27,7 @@ from bus.codec import MessageError
 from bus.keys import Keys
 from bus.run import EpisodeEnd
 from bus.session import make_config, open_session, payload_bytes
-from deploy.evaluation import evaluation_failure
+from deploy.eval_report import evaluation_failure
 from deploy.local import build_report, write_run_report
 from deploy.progress import TrainingProgress
 from deploy.report import format_report
@@ -370,7 +370,7 @@ def _stop_viewer(sup: Supervisor, write, timeout: float = 60.0) -> None:
 def _read_evaluation(spec: RunSpec, run_dir: RunDir, starts: str) -> dict:
     """The evaluation the world played after training (``eval-<starts>.json``), with its
     table."""
-    from deploy.evaluation import format_table
+    from deploy.eval_report import format_table
 
     path = run_dir.path / f"eval-{starts}.json"
     try:

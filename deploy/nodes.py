@@ -199,7 +199,7 @@ def _evaluation_hooks(spec: RunSpec, env, run_dir: RunDir, session, keys: Keys, 
     """The world's side of the evaluation: fit the plan's models on the approximator service
     (over the world's session) before the passes, write ``eval-<starts>.json`` after them."""
     from approximator.client import ApproximatorClient, ServiceError
-    from deploy.evaluation import loop_results, write_evaluation
+    from deploy.eval_report import loop_results, write_evaluation
 
     fits: list = []
 

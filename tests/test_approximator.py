@@ -23,12 +23,12 @@ from approximator.data import TrainingData, from_snapshots, informed
 from approximator.kernel import CV_FACTORS, NadarayaWatson, nearest_distance, paper_bandwidth
 from approximator.mlp import MLPApproximator
 from approximator.models import KernelApproximator, ModelError, build_model, load_model
-from deploy.evaluation import bottom_row_starts, evaluate
+from deploy.evaluation import evaluate
 from deploy.local import train_local
 from deploy.rundir import RunDir
 from deploy.spec import load_spec
 from learner.wolf_phc import WoLFPHC
-from world.grid import GridTransport
+from world.grid import GridTransport, bottom_row_starts
 from world.spaces import MultiDiscrete
 
 from conftest import ROOT, run_wolfpack

@@ -19,10 +19,10 @@ from approximator.data import from_snapshots
 from approximator.models import build_model
 from approximator.store import ModelStore
 from bus.keys import Keys
-from deploy.evaluation import ModelFallback, bottom_row_starts, evaluate
+from deploy.evaluation import ModelFallback, evaluate
 from deploy.rundir import RunDir
 from deploy.spec import load_spec
-from world.grid import GridTransport
+from world.grid import GridTransport, bottom_row_starts
 
 from conftest import PAPER, wait_for_port
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib import image
 
-from deploy.evaluation import MethodResult
+from deploy.eval_report import MethodResult
 from viewer import plots
 from world.arena import Arena, load_arena
 from world.grid import load_layout

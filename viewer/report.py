@@ -16,7 +16,7 @@ import json
 import logging
 from pathlib import Path
 
-from deploy.evaluation import evaluation_failure
+from deploy.eval_report import evaluation_failure
 from deploy.rundir import RunDir
 
 log = logging.getLogger("wolfpack.report")

@@ -149,6 +149,17 @@ def builtin_layouts() -> list[str]:
     return builtin_names("layouts")
 
 
+def bottom_row_starts(layout: Layout, n_agents: int) -> list[tuple[tuple[int, int], ...]]:
+    """Every assignment of ``n_agents`` agents to distinct free bottom-row cells, in
+    lexicographic order (the paper's random starts of Figures 6-7)."""
+    cells = [
+        (x, 1)
+        for x in range(1, layout.width + 1)
+        if (x, 1) not in layout.obstacles and (x, 1) != layout.target
+    ]
+    return list(itertools.permutations(cells, n_agents))
+
+
 def load_layout(name_or_path: str | Path) -> Layout:
     """A built-in layout by name (``paper``) or a layout TOML file by path."""
     table = read_layout_toml(name_or_path, "layouts", "layout")
@@ -428,14 +439,9 @@ class GridTransport(World):
         lexicographic order."""
         if self._starts is None:
             lay = self.layout
-            bottom = [
-                (x, 1)
-                for x in range(1, lay.width + 1)
-                if (x, 1) not in lay.obstacles and (x, 1) != lay.target
-            ]
             self._starts = {
                 "layout": (tuple(lay.starts[: self.n_agents]),),
-                "bottom-row": tuple(itertools.permutations(bottom, self.n_agents)),
+                "bottom-row": tuple(bottom_row_starts(lay, self.n_agents)),
             }
         return self._starts
 
