@@ -9,7 +9,7 @@
 
 Snapshots are cached as they arrive on the bus, so the service can fit (and be restarted,
 and refit) after the agents have left and their queryables are gone.  Every file is written
-atomically (``deploy.rundir.atomic_write``).
+atomically (``storage.rundir.atomic_write``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 
 from approximator.models import ModelError, load_model
 from bus.messages import MessageError, SnapshotMsg, WorldInfo
-from deploy.rundir import atomic_write
+from storage.rundir import atomic_write
 
 log = logging.getLogger("wolfpack.approximator")
 

@@ -1,6 +1,6 @@
 """Work a process shell must do but must not do on a tick: disk writes, in order, on a thread.
 
-A snapshot or checkpoint file is written with fsync (``deploy.rundir.atomic_write``), which
+A snapshot or checkpoint file is written with fsync (``storage.rundir.atomic_write``), which
 takes 3-90 ms on this kind of machine; done inside the callback that answers a tick, it
 holds up every process of the run.  :class:`Background` runs such jobs one after another on
 a thread of its own; the shell learns when each is done (its callback) and reports it (an

@@ -189,7 +189,7 @@ def zenoh_config(
 
 
 def _write(path: Path, data: bytes, mode: int) -> None:
-    from deploy.rundir import atomic_write
+    from storage.rundir import atomic_write
 
     atomic_write(path, data)
     os.chmod(path, mode)

@@ -92,7 +92,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         return up_from_args(args)
     from deploy.local import train_local
     from deploy.report import format_report
-    from deploy.rundir import RunDir
+    from storage.rundir import RunDir
 
     spec = spec_from_args(args, dated=True)
     run_dir = RunDir(args.runs_dir / spec.run.name)
@@ -287,7 +287,7 @@ def cmd_query(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from deploy.evaluation import run_evaluation
-    from deploy.rundir import RunDir
+    from storage.rundir import RunDir
 
     check_run_name(args.run)
     run_dir = RunDir(args.runs_dir / args.run)

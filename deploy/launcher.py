@@ -30,9 +30,9 @@ from deploy.evaluation import evaluation_failure
 from deploy.local import build_report, write_run_report
 from deploy.progress import TrainingProgress
 from deploy.report import format_report
-from deploy.rundir import RunDir
 from deploy.spec import RunSpec
 from learner.wolf_phc import WoLFPHC
+from storage.rundir import RunDir
 
 log = logging.getLogger("wolfpack.up")
 

@@ -16,9 +16,9 @@ from agents.evaluate import greedy_rollout
 from agents.robot import Robot
 from deploy.progress import TrainingProgress
 from deploy.report import convergence, greedy_check
-from deploy.rundir import RunDir
 from deploy.spec import RunSpec
 from learner.wolf_phc import WoLFPHC
+from storage.rundir import RunDir
 from world.base import World
 from world.episodes import EpisodeSummary, Lockstep, ReplicatedLockstep
 from world.spaces import MultiDiscrete

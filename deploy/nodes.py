@@ -22,9 +22,9 @@ from bus.keys import Keys
 from bus.messages import WorldInfo
 from bus.session import open_session, query_one, wait_alive
 from deploy.local import make_robot
-from deploy.rundir import RunDir
 from deploy.spec import RunSpec, SpecError, spec_from_dict
 from learner.wolf_phc import WoLFPHC
+from storage.rundir import RunDir
 from world.history import DEFAULT_LIMIT as DEFAULT_HISTORY
 from world.server import WorldServer
 from world.spaces import MultiDiscrete

@@ -25,9 +25,9 @@ from approximator.mlp import MLPApproximator
 from approximator.models import KernelApproximator, ModelError, build_model, load_model
 from deploy.evaluation import bottom_row_starts, evaluate
 from deploy.local import train_local
-from deploy.rundir import RunDir
 from deploy.spec import load_spec
 from learner.wolf_phc import WoLFPHC
+from storage.rundir import RunDir
 from world.grid import GridTransport
 from world.spaces import MultiDiscrete
 

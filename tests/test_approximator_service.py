@@ -20,8 +20,8 @@ from approximator.models import build_model
 from approximator.store import ModelStore
 from bus.keys import Keys
 from deploy.evaluation import ModelFallback, bottom_row_starts, evaluate
-from deploy.rundir import RunDir
 from deploy.spec import load_spec
+from storage.rundir import RunDir
 from world.grid import GridTransport
 
 from conftest import PAPER, wait_for_port

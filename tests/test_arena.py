@@ -16,9 +16,9 @@ import pytest
 
 from agents.evaluate import greedy_rollout
 from agents.robot import Robot
-from deploy.rundir import RunDir
 from deploy.spec import SpecError, load_spec, spec_from_dict
 from learner.wolf_phc import WoLFPHC
+from storage.rundir import RunDir
 from world.arena import (
     COLLISION,
     DELIVERY_REWARD,

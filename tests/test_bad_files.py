@@ -10,9 +10,9 @@ import msgpack
 import pytest
 
 from deploy.cli import main
-from deploy.rundir import RunDir
 from learner.snapshot import SnapshotError
 from learner.wolf_phc import WoLFPHC, WoLFPHCConfig
+from storage.rundir import RunDir
 
 from conftest import PAPER, child_env, wolfpack_argv
 

@@ -19,7 +19,7 @@ import psutil
 import pytest
 import zenoh
 
-from deploy.rundir import RunDir
+from storage.rundir import RunDir
 
 from conftest import PAPER, free_port, run_wolfpack, wait_for_port, wolfpack_argv
 

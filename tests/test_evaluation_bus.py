@@ -19,8 +19,8 @@ import zenoh
 from test_faults import Up, kill_after_the_last_episode
 
 from deploy.evaluation import run_evaluation
-from deploy.rundir import RunDir
 from deploy.spec import load_spec
+from storage.rundir import RunDir
 
 from conftest import PAPER, free_port, wait_for_port
 

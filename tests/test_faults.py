@@ -20,7 +20,7 @@ import pytest
 import zenoh
 
 from bus.session import make_config
-from deploy.rundir import RunDir, atomic_write
+from storage.rundir import RunDir, atomic_write
 
 from conftest import PAPER, free_port, wait_for_port, wolfpack_argv
 from test_distributed import assert_same_snapshots, strip_greedy, train_locally
@@ -169,7 +169,7 @@ def test_a_failing_disk_is_named_and_loses_nothing_earlier(tmp_path):
 WRITER = """
 import sys
 from pathlib import Path
-from deploy.rundir import atomic_write
+from storage.rundir import atomic_write
 path = Path(sys.argv[1])
 print("writing", flush=True)
 atomic_write(path, b"N" * (256 << 20))

@@ -19,7 +19,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from deploy.rundir import RunDir
+from storage.rundir import RunDir
 
 from conftest import PAPER, wolfpack_argv
 from test_distributed import assert_clean_world, strip_greedy, train_locally

@@ -9,7 +9,7 @@ import subprocess
 import sys
 import sysconfig
 
-from deploy.rundir import RunDir
+from storage.rundir import RunDir
 
 from conftest import ROOT
 

@@ -18,8 +18,8 @@ from test_faults import Up
 from agents.robot import Robot
 from bus.messages import Message, MessageError, Obs, ReplicatedAct, ReplicatedObs
 from deploy.local import make_robots, run_episodes, run_replicated
-from deploy.rundir import RunDir
 from deploy.spec import load_spec
+from storage.rundir import RunDir
 from world.config import WorldConfig
 from world.episodes import ReplicatedLockstep
 

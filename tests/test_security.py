@@ -16,7 +16,7 @@ import zenoh
 
 from bus.session import make_config
 from deploy.certs import access_rules, identity_names, make_certs
-from deploy.rundir import RunDir
+from storage.rundir import RunDir
 
 from conftest import PAPER, free_port, run_wolfpack, wait_for_port, wolfpack_argv
 from test_distributed import (

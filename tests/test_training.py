@@ -10,9 +10,9 @@ import pytest
 
 from deploy.local import train_local
 from deploy.report import draw_path
-from deploy.rundir import RunDir
 from deploy.spec import SpecError, load_spec, spec_from_dict
 from learner import WoLFPHC
+from storage.rundir import RunDir
 from world.grid import load_layout
 
 ROOT = Path(__file__).resolve().parents[1]

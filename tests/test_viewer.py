@@ -19,8 +19,8 @@ import zenoh
 
 from bus.messages import Answer, EpisodeEnd, SnapshotMsg, StateBatch, WorldState
 from deploy.local import train_local
-from deploy.rundir import RunDir
 from deploy.spec import load_spec
+from storage.rundir import RunDir
 from viewer import draw
 from viewer.blueprint import blueprint
 from viewer.qtable import QTable

@@ -14,8 +14,8 @@ import rerun.chunk
 
 from bus.messages import SnapshotMsg, WorldState
 from deploy.local import make_robots, run_episodes
-from deploy.rundir import RunDir
 from deploy.spec import load_spec
+from storage.rundir import RunDir
 from viewer import draw
 from viewer.blueprint import blueprint
 from viewer.worlds import READING_COLORS, ArenaDrawing, drawing_for

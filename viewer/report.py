@@ -17,7 +17,7 @@ import logging
 from pathlib import Path
 
 from deploy.evaluation import evaluation_failure
-from deploy.rundir import RunDir
+from storage.rundir import RunDir
 
 log = logging.getLogger("wolfpack.report")
 
