@@ -148,7 +148,7 @@ def write_run_report(run_dir: RunDir, env=None) -> None:
     directory, from what the run left there (:mod:`viewer.report`); ``env`` is the run's
     world (for drawing on its map)."""
     try:
-        from viewer.report import write_report
+        from deploy.report import write_report
     except ImportError:  # the viewer extra is not installed
         return
     write_report(run_dir, env)
