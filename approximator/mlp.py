@@ -26,16 +26,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from approximator.data import FEATURES, TrainingData, features
-from approximator.kernel import NearestDistance
-from approximator.models import (
+from approximator.base import (
     FitReport,
     ModelError,
-    _pack,
     pack_array,
+    pack_model,
     training_accuracy,
     unpack_array,
 )
+from approximator.data import FEATURES, TrainingData, features
+from approximator.kernel import NearestDistance
 from world.spaces import MultiDiscrete
 
 PAPER_HIDDEN = {6: (50, 20, 10), 16: (40, 25, 15, 10)}  # Table 2 (grid), Table 5 (arena)
@@ -267,7 +267,7 @@ class MLPApproximator:
             "train_obs": pack_array(self._train_obs),
             "weights": {k: pack_array(v) for k, v in self.weights().items()},
         }
-        return _pack(self.method, body)
+        return pack_model(self.method, body)
 
     @classmethod
     def from_body(cls, body: dict) -> MLPApproximator:

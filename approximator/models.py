@@ -5,61 +5,34 @@ Every approximator has ``fit(data, space)``, ``act(observations) -> (actions, di
 (actions (M, n_agents), distance (M,) from each query to its nearest training state, in
 observation units), ``summary()`` and ``to_bytes()``; :func:`load_model` reads the bytes
 back.  Two methods: ``kernel`` (Nadaraya-Watson, eq. 18, here) and ``mlp`` (eq. 22,
-:mod:`approximator.mlp`, needs torch).  The bytes are versioned msgpack with arrays as raw
-little-endian buffers, like the learner's snapshots.
+:mod:`approximator.mlp`, needs torch).  The bytes are a model file of
+:mod:`approximator.base`.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 
 import msgpack
 import numpy as np
 
 from approximator import actions
+from approximator.base import (
+    FORMAT,
+    VERSION,
+    FitReport,
+    ModelError,
+    pack_array,
+    pack_model,
+    training_accuracy,
+    unpack_array,
+)
 from approximator.data import FEATURES, TrainingData, agent_groups, features, informed
 from approximator.kernel import NadarayaWatson, NearestDistance
 from world.spaces import MultiDiscrete
 
-FORMAT = "wolfpack.approximator"
-VERSION = 1
 METHODS = ("kernel", "mlp")
 SAMPLES = ("visited", "informed")
-
-
-class ModelError(ValueError):
-    """Bytes that are not a model this build can read, or options that make no model."""
-
-
-def pack_array(a: np.ndarray) -> dict:
-    a = np.ascontiguousarray(a)
-    dt = a.dtype.newbyteorder("<") if a.dtype.byteorder == ">" else a.dtype
-    return {"dtype": dt.str, "shape": list(a.shape), "data": a.astype(dt).tobytes()}
-
-
-def unpack_array(d: dict) -> np.ndarray:
-    try:
-        return np.frombuffer(d["data"], dtype=np.dtype(d["dtype"])).reshape(d["shape"]).copy()
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ModelError(f"a model array is malformed: {exc}") from exc
-
-
-def training_accuracy(model, data: TrainingData) -> float:
-    """Share of (visited state, agent) pairs whose greedy action the model reproduces."""
-    if data.n_samples == 0:
-        return 0.0
-    pred, _ = model.act(data.observations)
-    ok = data.visited
-    return float((pred[ok] == data.actions[ok]).mean()) if ok.any() else 0.0
-
-
-@dataclass
-class FitReport:
-    samples: int
-    accuracy: float
-    seconds: float
-    extra: dict = field(default_factory=dict)
 
 
 class KernelApproximator:
@@ -211,7 +184,7 @@ class KernelApproximator:
                 for cols, w, nw in self._groups
             ],
         }
-        return _pack(self.method, body)
+        return pack_model(self.method, body)
 
     @classmethod
     def from_body(cls, body: dict) -> KernelApproximator:
@@ -226,12 +199,6 @@ class KernelApproximator:
             nw.bandwidth = m.options["bandwidth"]
             m._groups.append((list(g["cols"]), unpack_array(g["weights"]), nw))
         return m
-
-
-def _pack(method: str, body: dict) -> bytes:
-    return msgpack.packb(
-        {"format": FORMAT, "version": VERSION, "method": method, "body": body}, use_bin_type=True
-    )
 
 
 def build_model(method: str, options: dict | None = None):

@@ -32,8 +32,9 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
+from approximator.base import ModelError
 from approximator.data import from_snapshots
-from approximator.models import ModelError, build_model
+from approximator.models import build_model
 from approximator.store import ModelStore
 from bus.drops import DropCounter
 from bus.keys import Keys

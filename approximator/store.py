@@ -18,7 +18,8 @@ import json
 import logging
 from pathlib import Path
 
-from approximator.models import ModelError, load_model
+from approximator.base import ModelError
+from approximator.models import load_model
 from bus.messages import MessageError, SnapshotMsg, WorldInfo
 from storage.rundir import atomic_write
 

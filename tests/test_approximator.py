@@ -19,10 +19,11 @@ from hypothesis.extra.numpy import arrays
 from agents.evaluate import greedy_rollout
 from agents.robot import Robot
 from approximator import actions
+from approximator.base import ModelError
 from approximator.data import TrainingData, from_snapshots, informed
 from approximator.kernel import CV_FACTORS, NadarayaWatson, nearest_distance, paper_bandwidth
 from approximator.mlp import MLPApproximator
-from approximator.models import KernelApproximator, ModelError, build_model, load_model
+from approximator.models import KernelApproximator, build_model, load_model
 from deploy.evaluation import bottom_row_starts, evaluate
 from deploy.local import train_local
 from deploy.spec import load_spec
