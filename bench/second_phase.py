@@ -97,7 +97,7 @@ def _warm_start(robot, holder: dict) -> None:
 def _evaluate(env, robots, starts, model, optima):
     from agents.evaluate import greedy_rollout
     from deploy.evaluation import ModelFallback, _start_state
-    from world.solver import optimal_steps
+    from world.grid import optimal_steps
 
     cache: dict = {}
     for col, r in enumerate(robots):

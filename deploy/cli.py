@@ -262,7 +262,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 def cmd_query(args: argparse.Namespace) -> int:
     from approximator.client import ServiceError
-    from world.grid import ACTION_NAMES
+    from world.grid_types import ACTION_NAMES
 
     try:
         states = [[int(x) for x in s.split(",")] for s in args.state]
@@ -319,8 +319,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_layout(args: argparse.Namespace) -> int:
-    from world.grid import GridTransport, builtin_layouts, load_layout
-    from world.solver import optimal_steps
+    from world.grid import GridTransport, builtin_layouts, load_layout, optimal_steps
 
     if args.arena:
         return _show_arena(args)

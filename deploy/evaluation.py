@@ -36,8 +36,8 @@ from agents.evaluate import Rollout, greedy_rollout
 from agents.robot import Robot
 from learner.wolf_phc import WoLFPHC
 from world.base import DELIVERED, World
-from world.grid import FREE, GridState, Layout
-from world.solver import optimal_steps
+from world.grid import optimal_steps
+from world.grid_types import FREE, GridState, Layout
 
 METHODS = ("qtable", "kernel", "mlp")
 

@@ -4,9 +4,15 @@ import pytest
 
 from world.grid import (
     DELIVERY_REWARD,
+    GRASP_REWARD,
+    GridTransport,
+    load_layout,
+    optimal_steps,
+    random_layout,
+)
+from world.grid_types import (
     DOWN,
     FREE,
-    GRASP_REWARD,
     HOLD_ABOVE,
     HOLD_BELOW,
     HOLD_LEFT,
@@ -16,12 +22,8 @@ from world.grid import (
     STAND,
     UP,
     GridState,
-    GridTransport,
     Layout,
-    load_layout,
-    random_layout,
 )
-from world.solver import optimal_steps
 
 OPEN = Layout(
     name="open",

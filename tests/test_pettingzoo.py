@@ -21,9 +21,9 @@ from pettingzoo.test import (
     state_test,
 )
 
-from world.grid import DELIVERY_REWARD, GRASP_REWARD, LEFT, RIGHT, STAND, UP, load_layout
+from world.grid import DELIVERY_REWARD, GRASP_REWARD, load_layout, optimal_steps
+from world.grid_types import LEFT, RIGHT, STAND, UP
 from world.pettingzoo import grid_transport
-from world.solver import optimal_steps
 
 AGENT_COUNTS = [2, 3, 4]
 

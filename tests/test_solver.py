@@ -2,8 +2,9 @@
 
 import pytest
 
-from world.grid import HOLD_LEFT, HOLD_RIGHT, GridState, GridTransport, load_layout, random_layout
-from world.solver import carry_distances, optimal_plan, optimal_steps
+from world.grid import GridTransport, load_layout, optimal_plan, optimal_steps, random_layout
+from world.grid_types import HOLD_LEFT, HOLD_RIGHT, GridState, Layout
+from world.solver import carry_distances
 
 
 def run_plan(layout, n, plan, state=None):
@@ -46,8 +47,6 @@ def test_solves_from_any_state_including_mid_carry():
 
 
 def test_unsolvable_layouts_give_none():
-    from world.grid import Layout
-
     boxed = Layout("boxed", (4, 4), frozenset({(4, 5), (3, 5), (5, 5)}), ((1, 1), (8, 1)))
     blocked_home = Layout(
         "blocked", (4, 3), frozenset((x, 6) for x in range(1, 9)), ((1, 1), (8, 1))

@@ -28,20 +28,28 @@ from __future__ import annotations
 import itertools
 import random
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from world import solver
 from world.base import DELIVERED, STEP_LIMIT, Observation, Start, StepResult, World
+from world.grid_types import (
+    ACTION_NAMES,
+    FREE,
+    GRASP_NAMES,
+    HOLD_ABOVE,
+    HOLD_BELOW,
+    HOLD_LEFT,
+    HOLD_RIGHT,
+    N_ACTIONS,
+    STAND,
+    GridState,
+    Layout,
+    grasp_sides,
+)
 from world.layout_files import builtin_names, read_layout_toml
 from world.spaces import MultiDiscrete
 
-LEFT, RIGHT, DOWN, UP, STAND = range(5)
-ACTION_NAMES = ("left", "right", "down", "up", "stand")
-N_ACTIONS = 5
-
-FREE, HOLD_LEFT, HOLD_RIGHT, HOLD_BELOW, HOLD_ABOVE = range(5)
-GRASP_NAMES = ("free", "left", "right", "below", "above")
 # The side an agent ends up holding when it moves into the target with a given action.
 _SIDE_OF_ACTION = (HOLD_RIGHT, HOLD_LEFT, HOLD_ABOVE, HOLD_BELOW, FREE)
 
@@ -50,99 +58,6 @@ _new = tuple.__new__
 GRASP_REWARD = 1.0
 DELIVERY_REWARD = 10.0
 MAX_AGENTS = 4
-
-
-def grasp_sides(n_agents: int) -> int:
-    """How many sides of the target can be held: left/right, then below, then above."""
-    return max(2, n_agents)
-
-
-@dataclass(frozen=True)
-class Layout:
-    """A grid map: size, home row, target cell, obstacle cells and agent start cells."""
-
-    name: str
-    target: tuple[int, int]
-    obstacles: frozenset[tuple[int, int]]
-    starts: tuple[tuple[int, int], ...]
-    width: int = 8
-    height: int = 7
-    home_row: int = 7
-
-    def __post_init__(self) -> None:
-        w, h = self.width, self.height
-        if not (3 <= w <= 64 and 3 <= h <= 64):
-            raise ValueError(f"layout {self.name!r}: size {w}x{h} outside 3..64")
-        if not 1 <= self.home_row <= h:
-            raise ValueError(f"layout {self.name!r}: home_row {self.home_row} outside 1..{h}")
-        cells = [self.target, *self.obstacles, *self.starts]
-        for x, y in cells:
-            if not (1 <= x <= w and 1 <= y <= h):
-                raise ValueError(f"layout {self.name!r}: cell ({x}, {y}) outside the grid")
-        if self.target in self.obstacles:
-            raise ValueError(f"layout {self.name!r}: the target is on an obstacle")
-        if self.target[1] == self.home_row:
-            raise ValueError(f"layout {self.name!r}: the target starts in the home row")
-        if len(set(self.starts)) != len(self.starts):
-            raise ValueError(f"layout {self.name!r}: two agents start on one cell")
-        for s in self.starts:
-            if s in self.obstacles or s == self.target:
-                raise ValueError(f"layout {self.name!r}: start {s} is not a free cell")
-        if not self.starts:
-            raise ValueError(f"layout {self.name!r}: no start cells")
-
-    def to_dict(self) -> dict:
-        return {
-            "name": self.name,
-            "width": self.width,
-            "height": self.height,
-            "home_row": self.home_row,
-            "target": list(self.target),
-            "obstacles": [list(c) for c in sorted(self.obstacles)],
-            "starts": [list(c) for c in self.starts],
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict) -> Layout:
-        """A layout from its TOML table; ValueError naming the field that is wrong."""
-        known = {"name", "width", "height", "home_row", "target", "obstacles", "starts"}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown key(s) {unknown}; known: {sorted(known)}")
-        for key in ("target", "starts"):
-            if key not in d:
-                raise ValueError(f"missing {key!r}")
-        name = d.get("name", "custom")
-        if not isinstance(name, str):
-            raise ValueError(f"name must be a string, got {name!r}")
-        width = _int_field(d, "width", 8)
-        height = _int_field(d, "height", 7)
-        obstacles, starts = d.get("obstacles", []), d["starts"]
-        for key, cells in (("obstacles", obstacles), ("starts", starts)):
-            if not isinstance(cells, list):
-                raise ValueError(f"{key} must be a list of [x, y] cells, got {cells!r}")
-        return cls(
-            name=name,
-            width=width,
-            height=height,
-            home_row=_int_field(d, "home_row", height),
-            target=_cell(d["target"], "target"),
-            obstacles=frozenset(_cell(c, f"obstacles[{i}]") for i, c in enumerate(obstacles)),
-            starts=tuple(_cell(c, f"starts[{i}]") for i, c in enumerate(starts)),
-        )
-
-
-def _int_field(d: dict, key: str, default: int) -> int:
-    v = d.get(key, default)
-    if v.__class__ is not int:
-        raise ValueError(f"{key} must be an integer, got {v!r}")
-    return v
-
-
-def _cell(c: Sequence[int], where: str = "cell") -> tuple[int, int]:
-    if not isinstance(c, list | tuple) or len(c) != 2 or any(v.__class__ is not int for v in c):
-        raise ValueError(f"{where} must be a cell [x, y] of two integers, got {c!r}")
-    return c[0], c[1]
 
 
 def builtin_layouts() -> list[str]:
@@ -172,8 +87,6 @@ def random_layout(
     Agents start on distinct bottom-row cells; the target lies strictly between the bottom
     and home rows, with room for its holders.
     """
-    from world.solver import optimal_steps  # the solver is built on this module
-
     if not 1 <= n_agents <= MAX_AGENTS:
         raise ValueError(f"n_agents must be in 1..{MAX_AGENTS}")
     rng = random.Random(seed)
@@ -197,16 +110,6 @@ def random_layout(
         if optimal_steps(layout, n_agents) is not None:
             return layout
     raise RuntimeError(f"no solvable random layout found in {max_tries} tries (seed {seed})")
-
-
-@dataclass(frozen=True)
-class GridState:
-    """Everything that determines the future of an episode (for solvers and tests)."""
-
-    cells: tuple[tuple[int, int], ...]
-    grasps: tuple[int, ...]
-    target: tuple[int, int]
-    steps: int = 0
 
 
 class GridTransport(World):
@@ -441,8 +344,6 @@ class GridTransport(World):
 
     def optimal_steps(self, start: Start | None = None) -> int | None:
         """The exact optimum from ``start`` (default: the layout's starts), by the solver."""
-        from world.solver import optimal_steps  # the solver is built on this module
-
         if start is None:
             return optimal_steps(self.layout, self.n_agents)
         cells = tuple((int(c[0]), int(c[1])) for c in start)
@@ -509,3 +410,33 @@ def draw_path(layout: Layout, path: Sequence[Sequence[int]]) -> str:
                 row.append("=" if y == layout.home_row else ".")
         rows.append(" ".join(row))
     return "\n".join(rows)
+
+
+# -- the exact optimum: the solver searching with these rules ---------------------------------
+def optimal_steps(
+    layout: Layout,
+    n_agents: int = 2,
+    state: GridState | None = None,
+    *,
+    heuristic: bool = True,
+    max_expansions: int = 2_000_000,
+) -> int | None:
+    """Minimum number of joint steps from ``state`` (default: the layout's start) to delivery,
+    or None if delivery is impossible.  See :func:`optimal_plan`."""
+    plan = optimal_plan(layout, n_agents, state, heuristic=heuristic, max_expansions=max_expansions)
+    return None if plan is None else len(plan)
+
+
+def optimal_plan(
+    layout: Layout,
+    n_agents: int = 2,
+    state: GridState | None = None,
+    *,
+    heuristic: bool = True,
+    max_expansions: int = 2_000_000,
+) -> list[tuple[int, ...]] | None:
+    """A shortest list of joint actions from ``state`` (default: the layout's start) to
+    delivery, or None if delivery is impossible (:func:`world.solver.shortest_plan` with a
+    :class:`GridTransport` of its own).  RuntimeError past ``max_expansions``."""
+    rules = GridTransport(layout, n_agents, max_steps=1 << 30)
+    return solver.shortest_plan(rules, state, heuristic=heuristic, max_expansions=max_expansions)

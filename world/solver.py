@@ -1,8 +1,9 @@
 """Exact minimum-step solver for the grid transport task (evaluation only).
 
 It searches the joint state (every agent's cell and grasp, the target's cell) with the very
-rules of :class:`world.grid.GridTransport`, so it can never disagree with the environment.
-The agents never see it; it gives the optimum that learned paths are compared against.
+rules of the :class:`world.grid.GridTransport` it is given, so it can never disagree with the
+environment.  The agents never see it; it gives the optimum that learned paths are compared
+against (:func:`world.grid.optimal_steps`, ``GridTransport.optimal_steps``).
 
 The search is A* with a consistent heuristic, so the first delivery it pops is optimal:
 ``h = max_i d_i + c``, where ``d_i`` is agent i's obstacle-aware distance to the nearest
@@ -18,15 +19,7 @@ import heapq
 import itertools
 from collections import deque
 
-from world.grid import (
-    FREE,
-    N_ACTIONS,
-    STAND,
-    GridState,
-    GridTransport,
-    Layout,
-    grasp_sides,
-)
+from world.grid_types import FREE, N_ACTIONS, STAND, GridState, Layout
 
 _GROUP_MOVES = ((-1, 0), (1, 0), (0, -1), (0, 1))
 # Offsets of the holder on each side (left, right, below, above) relative to the target.
@@ -83,40 +76,23 @@ def _cell_distances(layout: Layout, sources: list[tuple[int, int]]) -> dict:
     return dist
 
 
-def optimal_steps(
-    layout: Layout,
-    n_agents: int = 2,
-    state: GridState | None = None,
-    *,
-    heuristic: bool = True,
-    max_expansions: int = 2_000_000,
-) -> int | None:
-    """Minimum number of joint steps from ``state`` (default: the layout's start) to delivery,
-    or None if delivery is impossible.  See :func:`optimal_plan`."""
-    plan = optimal_plan(layout, n_agents, state, heuristic=heuristic, max_expansions=max_expansions)
-    return None if plan is None else len(plan)
-
-
-def optimal_plan(
-    layout: Layout,
-    n_agents: int = 2,
-    state: GridState | None = None,
-    *,
-    heuristic: bool = True,
-    max_expansions: int = 2_000_000,
+def shortest_plan(
+    env, state: GridState | None = None, *, heuristic: bool = True, max_expansions: int = 2_000_000
 ) -> list[tuple[int, ...]] | None:
     """A shortest list of joint actions from ``state`` (default: the layout's start) to
     delivery, or None if delivery is impossible.  RuntimeError past ``max_expansions``.
 
-    A ``state`` whose agents all hold may have the target anywhere; before that the target
-    is on its layout cell.
+    ``env`` is a :class:`world.grid.GridTransport` given to the search: its rules expand every
+    state (it is reset and moved around, so give it one of its own, with a large
+    ``max_steps``).  A ``state`` whose agents all hold may have the target anywhere; before
+    that the target is on its layout cell.
     """
-    env = GridTransport(layout, n_agents, max_steps=1 << 30)
+    layout, n_agents = env.layout, env.n_agents
     if state is None:
         env.reset()
         state = env.state()
     state = GridState(state.cells, state.grasps, state.target, 0)
-    n_sides = grasp_sides(n_agents)
+    n_sides = env.n_sides
     # Side sets a fully-grasped group can end up with: all sides for two or more agents (one
     # agent a side), either side for a lone agent.
     full_sets = [tuple(range(1, n_sides + 1))] if n_agents >= 2 else [(1,), (2,)]

@@ -34,7 +34,8 @@ from typing import Any, ClassVar
 
 from pettingzoo import AECEnv
 
-from world.grid import GridTransport, Layout, load_layout
+from world.grid import GridTransport, load_layout
+from world.grid_types import Layout
 from world.pettingzoo._world_env import WorldParallelEnv, aec_env
 
 __all__ = ["GridTransportParallelEnv", "env", "parallel_env"]
@@ -55,7 +56,7 @@ class GridTransportParallelEnv(WorldParallelEnv):
 
     Args:
         layout: a built-in layout name (``"paper"``), a path to a layout TOML file, or a
-            :class:`world.grid.Layout`.
+            :class:`world.grid_types.Layout`.
         n_agents: number of robots, 1..4 (the layout must have that many start cells).
         max_cycles: steps after which an episode is truncated.
         render_mode: ``None``, ``"ansi"`` (``render()`` returns the grid as text) or
