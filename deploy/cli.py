@@ -87,8 +87,6 @@ def _seconds(p: argparse.ArgumentParser, flag: str, default: float, what: str) -
 # -- commands --------------------------------------------------------------------------------
 def cmd_train(args: argparse.Namespace) -> int:
     if not args.local:
-        from deploy.launcher import up_from_args
-
         return up_from_args(args)
     from deploy.local import train_local
     from deploy.report import format_report
@@ -106,9 +104,67 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from deploy.launcher import up_from_args
-
     return up_from_args(args)
+
+
+def up_from_args(args: argparse.Namespace) -> int:
+    from deploy.evaluation import evaluation_failure
+    from deploy.launcher import DEFAULT_LISTEN, ChildFailed, up
+    from deploy.report import format_report
+    from storage.rundir import RunDir
+
+    resume = getattr(args, "resume", None)
+    if resume is not None:
+        # the run's own resolved spec; its name is the directory's
+        spec = load_spec(resume / "spec.toml")
+        if spec.run.name != resume.name:
+            raise ValueError(f"{resume / 'spec.toml'}: run.name = {spec.run.name!r}, but the "
+                             f"run directory is {resume.name!r}")  # fmt: skip
+        args.runs_dir = resume.parent
+    else:
+        spec = spec_from_args(args, dated=True)
+    listen = args.listen[0] if getattr(args, "listen", None) else DEFAULT_LISTEN
+    try:
+        report = up(
+            spec,
+            args.runs_dir,
+            listen=listen,
+            progress=not getattr(args, "no_progress", False),
+            log_level=getattr(args, "child_log_level", "INFO"),
+            secure=getattr(args, "secure", False),
+            certs=getattr(args, "certs", None),
+            approximator=not getattr(args, "no_approximator", False),
+            viewer=getattr(args, "viewer", False),
+            evaluate=getattr(args, "evaluate", None),
+            resume=resume is not None,
+            mode=getattr(args, "mode", None) or "peer",
+        )
+    except ChildFailed as exc:
+        print(f"wolfpack up: {exc}", file=sys.stderr)
+        return 1
+    print(format_report(report, spec.world.build(spec.world_seed())))
+    bus = report.get("bus", {})
+    if bus:
+        lat = bus["tick_latency_us"]
+        print(
+            f"  bus                      {bus['ticks_per_second']:,.0f} ticks/s, tick latency "
+            f"p50 {lat['p50']} us, p99 {lat['p99']} us, {bus['resends']} resends, "
+            f"{sum(bus['drops'].values())} drops"
+        )
+    ev = report.get("evaluation")
+    if ev is not None:
+        print(ev["table"])
+        if "png" in ev:
+            print(f"  paths drawn in {ev['png']}")
+    run_path = RunDir(args.runs_dir / spec.run.name).path
+    print(f"  run directory            {run_path}")
+    if (run_path / "report.md").is_file():
+        print(f"  report                   {run_path / 'report.md'}")
+    failed = evaluation_failure(ev) if ev is not None else None
+    if failed:
+        print(f"wolfpack up: the evaluation failed: {failed}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def cmd_router(args: argparse.Namespace) -> int:
