@@ -1,0 +1,158 @@
+"""``wolfpack router|world|agent|approximator``: one process of a run each, for runs that
+span machines (``wolfpack up`` starts the same commands as its children)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from bus.session import add_session_args
+from deploy.commands.common import add_seconds, add_spec_args, spec_from_args
+from deploy.spec import SpecError, check_run_name
+
+
+def add_router(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "router",
+        help="run a Zenoh router (one per site)",
+        description="A Zenoh router in this process (zenoh-python in router mode). World, "
+        "agents and viewers connect to it. Stops on Ctrl-C or SIGTERM.",
+    )
+    p.add_argument("--run", metavar="NAME", help="also announce alive/router/0 for this run")
+    p.add_argument(
+        "--runs-dir",
+        type=Path,
+        help="with --run: write router-0.stats.json into RUNS_DIR/NAME/ on exit",
+    )
+    add_session_args(p, default_mode="router")
+    p.set_defaults(func=cmd_router)
+
+
+def add_world(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "world",
+        help="run the world simulator of a run",
+        description="Serve the world of a spec: wait until every agent is alive, run the "
+        "lockstep ticks, end after the spec's episodes. Writes episodes.jsonl and "
+        "world-0.stats.json into runs/<NAME>/.",
+    )
+    add_spec_args(p, dated=False)
+    add_session_args(p)
+    add_seconds(p, "--join-timeout", 120, "to wait for every agent to join")
+    add_seconds(p, "--agent-timeout", 30, "an agent may be gone mid-run before the run fails")
+    add_seconds(p, "--resend-after", 0.25, "before an unanswered observation is sent again")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in RUNS_DIR/NAME from its newest consistent checkpoint "
+        "(every agent is rolled back to it), or from the start if it has none",
+    )
+    p.add_argument(
+        "--history-episodes",
+        type=int,
+        default=50_000,
+        metavar="N",
+        help="episode summaries world/history keeps for late viewers (default 50000, "
+        "about 8 MiB; older ones are forgotten)",
+    )
+    p.add_argument(
+        "--evaluate",
+        metavar="STARTS",
+        help="after training: fit kernel and MLP on the approximator service, then evaluate "
+        "every method from this start set (e.g. bottom-row) with the agent processes, which "
+        "stay for it; writes eval-<STARTS>.json",
+    )
+    p.set_defaults(func=cmd_world)
+
+
+def add_agent(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "agent",
+        help="run one robot of a run",
+        description="One robot: joins the run through world/info, learns with WoLF-PHC, "
+        "writes its snapshots to runs/<NAME>/agent-<ID>/. Without --spec it takes the "
+        "world's spec (then --run is required).",
+    )
+    p.add_argument("--id", type=int, required=True, help="agent id, 0..agents-1")
+    add_spec_args(p, dated=False, spec_default=None)
+    add_session_args(p)
+    add_seconds(p, "--join-timeout", 120, "to wait for the world to answer")
+    add_seconds(p, "--world-timeout", 30, "the world may be gone mid-run before giving up")
+    p.set_defaults(func=cmd_agent)
+
+
+def add_approximator(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "approximator",
+        help="run the approximator service of a run",
+        description="Kernel smoothing and MLP models fitted on demand from the agents' "
+        "Q-table snapshots (queryable approximator/fit), answering actions for any state "
+        "(queryable approximator/act). Caches snapshots as agents publish them, so it can fit "
+        "after they left; models, cached snapshots and stats live in "
+        "runs/<NAME>/approximator/ and are reloaded on restart. Stops on Ctrl-C or SIGTERM.",
+    )
+    p.add_argument("--run", metavar="NAME", required=True, help="the run to serve")
+    p.add_argument("--runs-dir", default="runs", type=Path, help="run directories (default ./runs)")
+    add_session_args(p)
+    p.set_defaults(func=cmd_approximator)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from bus.session import config_from_args
+    from deploy.nodes import run_router
+
+    if not args.listen and args.zenoh_config is None:  # a config file says where it listens
+        args.listen = ["tcp/0.0.0.0:7447"]
+    run_router(config_from_args(args), args.run, args.runs_dir)
+    return 0
+
+
+def cmd_world(args: argparse.Namespace) -> int:
+    from bus.session import config_from_args
+    from deploy.nodes import run_world
+
+    spec = spec_from_args(args, dated=False)
+    run_world(
+        spec,
+        config_from_args(args),
+        args.runs_dir,
+        resend_after=args.resend_after,
+        join_timeout=args.join_timeout,
+        agent_timeout=args.agent_timeout,
+        resume=args.resume,
+        history_limit=args.history_episodes,
+        evaluate=args.evaluate,
+    )
+    return 0
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from bus.session import config_from_args
+    from deploy.nodes import run_agent
+
+    if args.spec is None:
+        if args.run is None:
+            raise SpecError("give --run NAME (the world's run) or --spec")
+        spec, run = None, args.run
+    else:
+        spec = spec_from_args(args, dated=False)
+        run = spec.run.name
+    run_agent(
+        args.id,
+        run,
+        spec,
+        config_from_args(args),
+        args.runs_dir,
+        info_timeout=args.join_timeout,
+        world_timeout=args.world_timeout,
+    )
+    return 0
+
+
+def cmd_approximator(args: argparse.Namespace) -> int:
+    from bus.session import config_from_args
+    from deploy.nodes import run_approximator
+
+    check_run_name(args.run)
+    run_approximator(args.run, config_from_args(args), args.runs_dir)
+    return 0
