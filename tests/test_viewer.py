@@ -24,7 +24,9 @@ from storage.rundir import RunDir
 from viewer import draw
 from viewer.blueprint import blueprint
 from viewer.qtable import QTable
-from viewer.worlds import HOME_CELL, PATH_CHUNK, UNVISITED_CELL, drawing_for
+from viewer.worlds import drawing_for
+from viewer.worlds.common import PATH_CHUNK, UNVISITED_CELL
+from viewer.worlds.grid import HOME_CELL
 
 import rrd
 from conftest import PAPER, free_port, run_wolfpack

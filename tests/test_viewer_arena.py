@@ -18,7 +18,8 @@ from deploy.spec import load_spec
 from storage.rundir import RunDir
 from viewer import draw
 from viewer.blueprint import blueprint
-from viewer.worlds import READING_COLORS, ArenaDrawing, drawing_for
+from viewer.worlds import drawing_for
+from viewer.worlds.arena import READING_COLORS, ArenaDrawing
 
 import rrd
 from conftest import ROOT, free_port, run_wolfpack

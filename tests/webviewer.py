@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from viewer.worlds import AGENT_COLORS, HOME_CELL, OBSTACLE_CELL
+from viewer.worlds.common import AGENT_COLORS
+from viewer.worlds.grid import HOME_CELL, OBSTACLE_CELL
 
 # What only a drawn run puts on the screen: the home row, obstacles, agents and their paths.
 RUN_COLOURS = {

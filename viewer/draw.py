@@ -30,7 +30,7 @@ import rerun as rr
 
 from bus.messages import Answer, EpisodeEnd, SnapshotMsg, WorldState
 from viewer.qtable import QValues
-from viewer.worlds import METHOD_COLORS, agent_color
+from viewer.worlds.common import METHOD_COLORS, agent_color
 
 
 def log_series_styles(rec: rr.RecordingStream, agents: Sequence[int]) -> None:
