@@ -35,7 +35,9 @@ import msgpack
 import psutil
 import zenoh
 from _machine import machine_info, machine_line
-from lockstep_bus import free_port, wait_for_port, wolfpack_argv
+from lockstep_bus import wolfpack_argv
+
+from bus.net import free_port, wait_for_port
 
 ROOT = Path(__file__).resolve().parent.parent
 SPECS = ROOT / "deploy" / "specs"
@@ -136,7 +138,7 @@ def run_one(name: str, work: Path) -> dict:
                             start_new_session=True)  # fmt: skip
     stop, counts, smaps = threading.Event(), {}, {}
     try:
-        wait_for_port(port, proc, 30)
+        wait_for_port(port, timeout=30, exited=proc.poll)
         flooder = None
         if flooded:
             flooder = threading.Thread(target=flood, args=(endpoint, run, stop, counts))

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import statistics
 import subprocess
 import sys
@@ -26,13 +25,9 @@ sys.path.insert(0, str(ROOT))
 import zenoh  # noqa: E402
 from _machine import machine_info, machine_line  # noqa: E402
 
+from bus.net import free_port  # noqa: E402
+
 RUN = "bench-act"
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _session(endpoint: str) -> zenoh.Session:
@@ -79,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     m0 = machine_info()
     runs = ROOT / "bench" / "out" / "runs"
-    port = _port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     cli = [sys.executable, "-m", "deploy.cli", "--log-level", "WARNING"]
     router = subprocess.Popen([*cli, "router", "--listen", endpoint], cwd=ROOT)

@@ -40,7 +40,6 @@ import random
 import re
 import shutil
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -52,6 +51,7 @@ from pathlib import Path
 from _machine import machine_info, machine_line
 
 from bus.messages import Act, Obs, WorldState
+from bus.net import free_port, wait_for_port
 
 from _lockstep_probe import VARIANTS, variant_argv, variant_settings
 
@@ -87,25 +87,6 @@ def payload_sizes(n: int) -> dict:
 
 
 # -- processes ---------------------------------------------------------------------------------
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for_port(port: int, proc: subprocess.Popen, timeout: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"the router exited with code {proc.returncode} before listening")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                return
-        except OSError:
-            time.sleep(0.05)
-    raise RuntimeError(f"nothing listens on 127.0.0.1:{port} after {timeout}s")
-
-
 def stop_process(proc: subprocess.Popen, timeout: float = 5.0, *, group: bool = False) -> None:
     """SIGTERM ``proc``, SIGKILL it (and with ``group`` its process group) after timeout."""
     if proc.poll() is None:
@@ -194,11 +175,11 @@ def run_probe(variant: str, n: int, seconds: float, warmup: int, work: Path) -> 
         router = None
         if v["topology"] in ("router", "client"):
             router = sp.start("router", [*py, "router", "--listen", endpoint])
-            wait_for_port(port, router)
+            wait_for_port(port, exited=router.poll)
             world = sp.start("world", world_argv)
         else:  # direct topologies: the world listens, the agents dial it
             world = sp.start("world", world_argv)
-            wait_for_port(port, world)
+            wait_for_port(port, exited=world.poll)
         agents = [sp.start(f"agent-{i}", [*agent_argv, "--id", str(i)]) for i in range(n)]
         wait_or_fail(sp, "world", world, seconds + 120)
         for i, proc in enumerate(agents):

@@ -47,7 +47,9 @@ from pathlib import Path
 import msgpack
 import zenoh
 from _machine import machine_info, machine_line
-from lockstep_bus import Spawner, free_port, wait_for_port, wolfpack_argv
+from lockstep_bus import Spawner, wolfpack_argv
+
+from bus.net import free_port, wait_for_port
 
 ROOT = Path(__file__).resolve().parent.parent
 SPECS = ROOT / "deploy" / "specs"
@@ -207,7 +209,7 @@ def seconds_to_episode(spec: Path, seed: int, work: Path, name: str, target: int
     proc = sp.start("up", up_argv(spec, seed, work, name, port), env=child_env(),
                     start_new_session=True)  # fmt: skip
     try:
-        wait_for_port(port, proc, 30)
+        wait_for_port(port, timeout=30, exited=proc.poll)
         conf = zenoh.Config()
         conf.insert_json5("mode", '"client"')
         conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))

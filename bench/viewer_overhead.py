@@ -35,7 +35,6 @@ import hashlib
 import json
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -44,6 +43,8 @@ import time
 from pathlib import Path
 
 from _machine import machine_info, machine_line
+
+from bus.net import free_port, wait_for_port
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEC = ROOT / "deploy" / "specs" / "grid-paper.toml"
@@ -67,25 +68,8 @@ with zenoh.open(c) as s:
 """
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wolfpack(*args: str) -> list[str]:
     return [sys.executable, "-m", "deploy.cli", "--log-level", "WARNING", *args]
-
-
-def wait_port(port: int, timeout: float = 20) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                return
-        except OSError:
-            time.sleep(0.1)
-    raise RuntimeError(f"nothing listens on {port}")
 
 
 def episodes_done(run_dir: Path) -> int:
@@ -113,7 +97,7 @@ def one_run(condition: str, episodes: int, work: Path, index: int) -> dict:
     viewer = None
     try:
         start(wolfpack("router", "--listen", endpoint), stdout=devnull, stderr=devnull)
-        wait_port(port)
+        wait_for_port(port, timeout=20)
         if condition in ("viewer", "stopped", "killed"):
             viewer = start(
                 wolfpack(

@@ -24,7 +24,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 
-from viewer_overhead import free_port, wait_port, wait_token, wolfpack  # noqa: E402
+from viewer_overhead import wait_token, wolfpack  # noqa: E402
+
+from bus.net import free_port, wait_for_port  # noqa: E402
 
 from webviewer import screenshot_when_drawn  # noqa: E402
 
@@ -52,7 +54,7 @@ def main() -> int:
                     stdout=subprocess.DEVNULL,
                 )
             )
-            wait_port(port)
+            wait_for_port(port, timeout=20)
             with log.open("w") as f:
                 procs.append(
                     subprocess.Popen(

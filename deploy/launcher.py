@@ -12,7 +12,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -24,6 +23,7 @@ from pathlib import Path
 from agents.robot import Robot
 from bus.keys import Keys
 from bus.messages import EpisodeEnd, MessageError
+from bus.net import wait_for_port
 from bus.session import make_config, open_session, payload_bytes
 from deploy.evaluation import evaluation_failure
 from deploy.local import build_report, write_run_report
@@ -63,16 +63,16 @@ def _connect_endpoint(listen: str) -> str:
 def _wait_for_port(endpoint: str, timeout: float, child: Child) -> None:
     _, _, addr = endpoint.partition("/")
     host, _, port = addr.rpartition(":")
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if child.proc is not None and child.proc.poll() is not None:
-            raise ChildFailed(f"{child.name} exited with code {child.proc.returncode}")
-        try:
-            with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
-                return
-        except OSError:
-            time.sleep(0.1)
-    raise ChildFailed(f"{child.name} is not listening on {endpoint} after {timeout}s")
+
+    def exited() -> int | None:
+        return child.proc.poll() if child.proc is not None else None
+
+    try:
+        wait_for_port(int(port), host=host.strip("[]"), timeout=timeout, exited=exited)
+    except ChildProcessError:
+        raise ChildFailed(f"{child.name} exited with code {child.proc.returncode}") from None
+    except TimeoutError:
+        raise ChildFailed(f"{child.name} is not listening on {endpoint} after {timeout}s") from None
 
 
 class Supervisor:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,6 +12,8 @@ from pathlib import Path
 
 import pytest
 from hypothesis import settings
+
+from bus.net import free_port, wait_for_port
 
 # Property tests search the same examples on every run (CI included), so a failure is
 # reproducible; HYPOTHESIS_PROFILE=explore searches new ones.
@@ -22,12 +23,6 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "specs" / "grid-paper.toml"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wolfpack_argv(*args: str) -> list[str]:
@@ -93,17 +88,6 @@ def procs(tmp_path):
     p = Procs(tmp_path)
     yield p
     p.stop_all()
-
-
-def wait_for_port(port: int, timeout: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                return
-        except OSError:
-            time.sleep(0.1)
-    raise AssertionError(f"nothing listens on port {port} after {timeout}s")
 
 
 @pytest.fixture

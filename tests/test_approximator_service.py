@@ -19,12 +19,13 @@ from approximator.data import from_snapshots
 from approximator.models import build_model
 from approximator.store import ModelStore
 from bus.keys import Keys
+from bus.net import wait_for_port
 from deploy.evaluation import ModelFallback, bottom_row_starts, evaluate
 from deploy.spec import load_spec
 from storage.rundir import RunDir
 from world.grid import GridTransport
 
-from conftest import PAPER, wait_for_port
+from conftest import PAPER
 
 pytestmark = pytest.mark.multiprocess
 

@@ -16,6 +16,7 @@ import pytest
 
 from agents.evaluate import greedy_rollout
 from agents.robot import Robot
+from bus.net import free_port
 from deploy.spec import SpecError, load_spec, spec_from_dict
 from learner.wolf_phc import WoLFPHC
 from storage.rundir import RunDir
@@ -39,7 +40,7 @@ from world.arena import (
 )
 from world.base import DELIVERED, STEP_LIMIT
 
-from conftest import ROOT, free_port, run_wolfpack
+from conftest import ROOT, run_wolfpack
 from test_distributed import assert_same_snapshots, strip_greedy
 
 R = ROBOT_RADIUS

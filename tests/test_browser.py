@@ -7,7 +7,8 @@ import time
 
 import pytest
 
-from conftest import free_port
+from bus.net import free_port
+
 from test_distributed import client_session
 from test_viewer import wait_token
 from webviewer import chromium, screenshot_when_drawn

@@ -6,9 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from bus.net import free_port
 from bus.session import make_config, open_session
-
-from conftest import free_port
 
 CONFIGS = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 

@@ -19,9 +19,10 @@ import psutil
 import pytest
 import zenoh
 
+from bus.net import free_port, wait_for_port
 from storage.rundir import RunDir
 
-from conftest import PAPER, free_port, run_wolfpack, wait_for_port, wolfpack_argv
+from conftest import PAPER, run_wolfpack, wolfpack_argv
 
 
 def client_session(endpoint: str) -> zenoh.Session:

@@ -18,11 +18,12 @@ import pytest
 import zenoh
 from test_faults import Up, kill_after_the_last_episode
 
+from bus.net import free_port, wait_for_port
 from deploy.evaluation import run_evaluation
 from deploy.spec import load_spec
 from storage.rundir import RunDir
 
-from conftest import PAPER, free_port, wait_for_port
+from conftest import PAPER
 
 TRACE = PAPER.with_name("grid-paper-trace.toml")
 

@@ -19,10 +19,11 @@ import psutil
 import pytest
 import zenoh
 
+from bus.net import free_port, wait_for_port
 from bus.session import make_config
 from storage.rundir import RunDir, atomic_write
 
-from conftest import PAPER, free_port, wait_for_port, wolfpack_argv
+from conftest import PAPER, wolfpack_argv
 from test_distributed import assert_same_snapshots, strip_greedy, train_locally
 
 

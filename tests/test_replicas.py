@@ -17,13 +17,14 @@ from test_faults import Up
 
 from agents.robot import Robot
 from bus.messages import Message, MessageError, Obs, ReplicatedAct, ReplicatedObs
+from bus.net import free_port
 from deploy.local import make_robots, run_episodes, run_replicated
 from deploy.spec import load_spec
 from storage.rundir import RunDir
 from world.config import WorldConfig
 from world.episodes import ReplicatedLockstep
 
-from conftest import PAPER, ROOT, free_port, run_wolfpack
+from conftest import PAPER, ROOT, run_wolfpack
 from test_distributed import assert_same_snapshots
 
 

@@ -14,11 +14,12 @@ import msgpack
 import pytest
 import zenoh
 
+from bus.net import free_port, wait_for_port
 from bus.session import make_config
 from deploy.certs import access_rules, identity_names, make_certs
 from storage.rundir import RunDir
 
-from conftest import PAPER, free_port, run_wolfpack, wait_for_port, wolfpack_argv
+from conftest import PAPER, run_wolfpack, wolfpack_argv
 from test_distributed import (
     assert_clean_world,
     assert_same_snapshots,

@@ -18,6 +18,7 @@ import rerun.chunk
 import zenoh
 
 from bus.messages import Answer, EpisodeEnd, SnapshotMsg, StateBatch, WorldState
+from bus.net import free_port
 from deploy.local import train_local
 from deploy.spec import load_spec
 from storage.rundir import RunDir
@@ -29,7 +30,7 @@ from viewer.worlds.common import PATH_CHUNK, UNVISITED_CELL
 from viewer.worlds.grid import HOME_CELL
 
 import rrd
-from conftest import PAPER, free_port, run_wolfpack
+from conftest import PAPER, run_wolfpack
 from test_distributed import assert_same_snapshots, client_session, train_locally
 
 BLOCK = zenoh.CongestionControl.BLOCK

@@ -13,6 +13,7 @@ import rerun as rr
 import rerun.chunk
 
 from bus.messages import SnapshotMsg, WorldState
+from bus.net import free_port
 from deploy.local import make_robots, run_episodes
 from deploy.spec import load_spec
 from storage.rundir import RunDir
@@ -22,7 +23,7 @@ from viewer.worlds import drawing_for
 from viewer.worlds.arena import READING_COLORS, ArenaDrawing
 
 import rrd
-from conftest import ROOT, free_port, run_wolfpack
+from conftest import ROOT, run_wolfpack
 
 SPEC = ROOT / "deploy" / "specs" / "arena-paper.toml"
 
