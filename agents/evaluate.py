@@ -9,6 +9,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from agents.robot import Robot
+from bus.errors import ReasonError
 from world.base import DELIVERED, Observation, Start, World
 
 
@@ -47,7 +48,7 @@ def greedy_rollout(
 
 
 # -- the evaluation phase: one robot in every lane of a tick -------------------------------------
-class AskFailed(Exception):
+class AskFailed(ReasonError):
     """The approximator did not answer (``reason``: timeout, or its error reply's reason)."""
 
     def __init__(self, reason: str, message: str = "") -> None:

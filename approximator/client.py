@@ -10,6 +10,7 @@ from collections.abc import Sequence
 
 import zenoh
 
+from bus.errors import ReasonError
 from bus.keys import Keys
 from bus.messages import ActRequest, ActResult, ErrorReply, FitRequest, FitResult, MessageError
 from bus.session import payload_bytes
@@ -17,12 +18,8 @@ from bus.session import payload_bytes
 log = logging.getLogger("wolfpack.approximator")
 
 
-class ServiceError(RuntimeError):
+class ServiceError(ReasonError, RuntimeError):
     """The service refused a request (``reason`` as in its error reply) or did not answer."""
-
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
 
 
 class ApproximatorClient:

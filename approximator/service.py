@@ -37,6 +37,7 @@ from approximator.data import from_snapshots
 from approximator.models import build_model
 from approximator.store import ModelStore
 from bus.drops import DropCounter
+from bus.errors import ReasonError
 from bus.keys import Keys
 from bus.messages import (
     ActRequest,
@@ -56,10 +57,8 @@ from world.spaces import MultiDiscrete
 log = logging.getLogger("wolfpack.approximator")
 
 
-class RequestError(Exception):
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
+class RequestError(ReasonError):
+    """A request the service refuses; ``reason`` goes into its error reply."""
 
 
 class ApproximatorService:

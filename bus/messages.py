@@ -26,6 +26,8 @@ from typing import Any, ClassVar, TypeVar
 
 import msgpack
 
+from bus.errors import ReasonError
+
 _packb = msgpack.packb
 
 SCHEMA_VERSION = 1  # the version of every kind that never changed
@@ -34,7 +36,7 @@ _I31 = 2**31
 MAX_VECTOR = 4096
 
 
-class MessageError(ValueError):
+class MessageError(ReasonError, ValueError):
     """A payload that is not a valid message; ``reason`` is one of oversized, malformed,
     version, kind, field, range."""
 
