@@ -7,12 +7,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bus import (
+from bus.drops import DropCounter
+from bus.keys import Keys
+from bus.messages import (
+    ALL_MESSAGES,
     SCHEMA_VERSION,
     Act,
-    DropCounter,
     EpisodeEnd,
-    Keys,
+    Message,
     MessageError,
     Obs,
     Scene,
@@ -20,7 +22,6 @@ from bus import (
     WorldInfo,
     WorldState,
 )
-from bus.messages import ALL_MESSAGES, Message
 from bus.session import make_config
 
 OBS = Obs(12, 1, 3, (2, 1, 0, 7, 1, 0), 1.0, False, False)

@@ -4,8 +4,15 @@
 import msgpack
 import pytest
 
-from bus import EpisodeEnd, History, MessageError, StateBatch, WorldState
-from bus.messages import HISTORY_PAGE, STATE_BATCH
+from bus.messages import (
+    HISTORY_PAGE,
+    STATE_BATCH,
+    EpisodeEnd,
+    History,
+    MessageError,
+    StateBatch,
+    WorldState,
+)
 from world.history import EpisodeHistory
 
 
