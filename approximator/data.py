@@ -12,7 +12,7 @@ model input with the named scheme of :data:`FEATURES`.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -159,16 +159,3 @@ def agent_groups(visited: np.ndarray) -> list[list[int]]:
             groups.append([col])
             masks.append(visited[:, col])
     return groups
-
-
-def check_observations(observations: Sequence[Sequence[int]], space: MultiDiscrete) -> np.ndarray:
-    """Observations as an (M, d) int array; ValueError naming the first bad row."""
-    arr = np.asarray(observations)
-    d = len(space.low)
-    if arr.ndim != 2 or arr.shape[1] != d:
-        raise ValueError(f"states must be a list of {d}-element vectors, got shape {arr.shape}")
-    lo, hi = np.array(space.low), np.array(space.high)
-    bad = np.nonzero(np.any((arr < lo) | (arr > hi), axis=1))[0]
-    if len(bad):
-        raise ValueError(f"state {arr[bad[0]].tolist()} lies outside {space.low}..{space.high}")
-    return arr.astype(np.int64)
