@@ -1,0 +1,213 @@
+"""The house's layout, read from the source with ``ast``: every ``import`` and ``from ...
+import`` of every project module, at module level and inside functions alike (an import
+inside a function is an arrow all the same, only a later one).
+
+* no import cycles between the project's modules;
+* the pure core never imports Zenoh, not even through another project module;
+* no arrows up: ``storage/`` and ``learner/`` import nothing above them, ``bus/`` nothing of
+  the packages built on it.
+
+A module's edges go to the project modules it names; importing ``a.b.c`` also runs the
+packages ``a`` and ``a.b`` first, which is not counted (a package's ``__init__`` may import
+its own modules without making a circle).
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("world", "learner", "agents", "approximator", "bus", "storage", "viewer", "deploy")
+
+# Import cycles allowed for now: none.  (A cycle the tick refactor of issue 15 has still to
+# remove would be listed here, as the set of its modules, with why it is there.)
+ALLOWED_CYCLES: list[frozenset[str]] = []
+
+# the pure core: these packages and modules (with their submodules), except the shells
+PURE_CORE_EXCEPT = {"world.server", "approximator.service", "approximator.client"}
+PURE_CORE_PACKAGES = ("world", "learner", "approximator", "storage")
+PURE_CORE_MODULES = {"agents.robot", "agents.evaluate"}
+
+# package -> the packages it must not import
+NOT_ABOVE = {
+    "storage": {"world", "agents", "approximator", "bus", "viewer", "deploy"},
+    "learner": {"world", "agents", "approximator", "bus", "viewer", "deploy", "storage"},
+    "bus": {"world", "agents", "approximator", "viewer", "deploy"},
+}
+
+
+def _modules() -> dict[str, Path]:
+    """Every module of the project by dotted name (a package by its own name)."""
+    out = {}
+    for pkg in PACKAGES:
+        for f in sorted((ROOT / pkg).rglob("*.py")):
+            parts = list(f.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts.pop()
+            out[".".join(parts)] = f
+    return out
+
+
+MODULES = _modules()
+
+
+def _imports(name: str, path: Path) -> list[str]:
+    """The dotted names ``name`` imports, wherever in the file (``from x import y`` gives
+    ``x.y`` and ``x``: ``y`` may be a module or a name in ``x``)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:  # relative: from the package, up level - 1
+                up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join([*up, base] if base else up)
+            out += [f"{base}.{a.name}" for a in node.names] + [base]
+    return out
+
+
+def _project_module(dotted: str) -> str | None:
+    """The project module a dotted import name lands in: itself, or the longest prefix."""
+    while dotted:
+        if dotted in MODULES:
+            return dotted
+        dotted = dotted.rpartition(".")[0]
+    return None
+
+
+def _graph() -> tuple[dict[str, set[str]], set[str]]:
+    """(module -> project modules it imports, modules that import zenoh themselves)."""
+    edges: dict[str, set[str]] = {}
+    zenoh: set[str] = set()
+    for name, path in MODULES.items():
+        names = _imports(name, path)
+        if any(n == "zenoh" or n.startswith("zenoh.") for n in names):
+            zenoh.add(name)
+        targets = {_project_module(n) for n in names}
+        edges[name] = {t for t in targets if t is not None and t != name}
+    return edges, zenoh
+
+
+EDGES, IMPORTS_ZENOH = _graph()
+
+
+def _cycles(edges: dict[str, set[str]]) -> list[frozenset[str]]:
+    """The strongly connected components of more than one module (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found = []
+    for root in sorted(edges):
+        if root in index:
+            continue
+        work = [(root, iter(sorted(edges[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            v, children = work[-1]
+            w = next(children, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w)
+                    on_stack.add(w)
+                    work.append((w, iter(sorted(edges[w]))))
+                elif w in on_stack:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = set()
+                while True:
+                    w = stack.pop()
+                    on_stack.discard(w)
+                    comp.add(w)
+                    if w == v:
+                        break
+                if len(comp) > 1:
+                    found.append(frozenset(comp))
+    return found
+
+
+def _reachable(start: str) -> dict[str, str]:
+    """Every project module ``start`` imports, directly or not: module -> who imports it."""
+    seen = {start: start}
+    todo = [start]
+    while todo:
+        m = todo.pop()
+        for t in EDGES[m]:
+            if t not in seen:
+                seen[t] = m
+                todo.append(t)
+    return seen
+
+
+def _chain(seen: dict[str, str], end: str) -> str:
+    path = [end]
+    while seen[path[-1]] != path[-1]:
+        path.append(seen[path[-1]])
+    return " -> ".join(reversed(path))
+
+
+def test_the_graph_holds_function_level_imports_and_finds_cycles():
+    # approximator.models imports approximator.mlp (torch) only inside functions, the CLI's
+    # run commands the launcher: both are edges
+    assert "approximator.mlp" in EDGES["approximator.models"]
+    assert "deploy.launcher" in EDGES["deploy.commands.run"]
+    assert {"world.server", "bus.session"} <= IMPORTS_ZENOH
+    toy = {"a": {"b"}, "b": {"c"}, "c": {"a", "d"}, "d": set(), "e": {"e"}}
+    assert _cycles(toy) == [frozenset("abc")]
+
+
+def test_no_import_cycles_between_the_projects_modules():
+    cycles = _cycles(EDGES)
+    unexpected = [c for c in cycles if c not in ALLOWED_CYCLES]
+    shown = [
+        "; ".join(f"{m} -> {', '.join(sorted(EDGES[m] & c))}" for m in sorted(c))
+        for c in unexpected
+    ]
+    assert not unexpected, "import cycles:\n" + "\n".join(shown)
+    gone = [sorted(c) for c in ALLOWED_CYCLES if c not in cycles]
+    assert not gone, f"cycles allowed but gone, remove them from ALLOWED_CYCLES: {gone}"
+
+
+def _within(module: str, names) -> bool:
+    """``module`` is one of ``names`` or inside one of them (a package's modules)."""
+    return any(module == n or module.startswith(n + ".") for n in names)
+
+
+def _pure_core() -> list[str]:
+    return sorted(
+        m
+        for m in MODULES
+        if _within(m, (*PURE_CORE_PACKAGES, *PURE_CORE_MODULES))
+        and not _within(m, PURE_CORE_EXCEPT)
+    )
+
+
+def test_the_pure_core_never_imports_zenoh():
+    core = _pure_core()
+    assert {"world.grid", "learner.wolf_phc", "approximator.kernel", "agents.robot"} <= set(core)
+    assert "storage.rundir" in core
+    bad = []
+    for m in core:
+        seen = _reachable(m)
+        bad += [f"{_chain(seen, z)} imports zenoh" for z in sorted(IMPORTS_ZENOH & set(seen))]
+    assert not bad, "\n".join(bad)
+
+
+def test_no_arrows_up():
+    bad = [
+        f"{m} imports {t}"
+        for m in sorted(EDGES)
+        for t in sorted(EDGES[m])
+        if _within(t, NOT_ABOVE.get(m.split(".")[0], ()))
+    ]
+    assert not bad, "\n".join(bad)
