@@ -22,16 +22,13 @@ from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 
 from agents.robot import Robot
+from bus.errors import ReasonError
 from world.base import Observation
 from world.episodes import LaneViews
 
 
-class AskFailed(Exception):
+class AskFailed(ReasonError):
     """The approximator did not answer (``reason``: timeout, or its error reply's reason)."""
-
-    def __init__(self, reason: str, message: str = "") -> None:
-        super().__init__(message or reason)
-        self.reason = reason
 
 
 Ask = Callable[[Sequence[Observation]], Sequence[int]]

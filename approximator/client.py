@@ -12,18 +12,15 @@ import zenoh
 
 from bus.approximation import ActRequest, ActResult, ErrorReply, FitRequest, FitResult
 from bus.codec import MessageError
+from bus.errors import ReasonError
 from bus.keys import Keys
 from bus.session import payload_bytes
 
 log = logging.getLogger("wolfpack.approximator")
 
 
-class ServiceError(RuntimeError):
+class ServiceError(ReasonError, RuntimeError):
     """The service refused a request (``reason`` as in its error reply) or did not answer."""
-
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
 
 
 class ApproximatorClient:

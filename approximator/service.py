@@ -32,12 +32,14 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
+from approximator.base import ModelError
 from approximator.data import from_snapshots
-from approximator.models import ModelError, build_model
+from approximator.models import build_model
 from approximator.store import ModelStore
 from bus.approximation import ActRequest, ActResult, Answer, ErrorReply, FitRequest, FitResult
 from bus.codec import MessageError
 from bus.drops import DropCounter
+from bus.errors import ReasonError
 from bus.keys import Keys
 from bus.run import SnapshotMsg, WorldInfo
 from bus.session import payload_bytes
@@ -47,10 +49,8 @@ from world.spaces import MultiDiscrete
 log = logging.getLogger("wolfpack.approximator")
 
 
-class RequestError(Exception):
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
+class RequestError(ReasonError):
+    """A request the service refuses; ``reason`` goes into its error reply."""
 
 
 class ApproximatorService:

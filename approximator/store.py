@@ -9,7 +9,7 @@
 
 Snapshots are cached as they arrive on the bus, so the service can fit (and be restarted,
 and refit) after the agents have left and their queryables are gone.  Every file is written
-atomically (``deploy.rundir.atomic_write``).
+atomically (``storage.rundir.atomic_write``).
 """
 
 from __future__ import annotations
@@ -18,10 +18,11 @@ import json
 import logging
 from pathlib import Path
 
-from approximator.models import ModelError, load_model
+from approximator.base import ModelError
+from approximator.models import load_model
 from bus.codec import MessageError
 from bus.run import SnapshotMsg, WorldInfo
-from deploy.rundir import atomic_write
+from storage.rundir import atomic_write
 
 log = logging.getLogger("wolfpack.approximator")
 

@@ -98,7 +98,7 @@ def _evaluate(env, robots, starts, model, optima):
     from agents.evaluate import greedy_rollout
     from deploy.evaluation import ModelFallback
     from deploy.starts import start_state
-    from world.solver import optimal_steps
+    from world.grid import optimal_steps
 
     cache: dict = {}
     for col, r in enumerate(robots):

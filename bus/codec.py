@@ -23,6 +23,8 @@ from typing import Any, ClassVar, TypeVar
 
 import msgpack
 
+from bus.errors import ReasonError
+
 _packb = msgpack.packb
 
 SCHEMA_VERSION = 1  # the version of every kind that never changed
@@ -31,13 +33,9 @@ I31 = 2**31
 MAX_VECTOR = 4096
 
 
-class MessageError(ValueError):
+class MessageError(ReasonError, ValueError):
     """A payload that is not a valid message; ``reason`` is one of oversized, malformed,
     version, kind, field, range."""
-
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
 
 
 # -- field validators: return the normalised value or raise MessageError("field"|"range") ----

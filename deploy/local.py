@@ -19,9 +19,9 @@ from agents.policy import Learning, lane_states
 from agents.robot import Robot
 from deploy.progress import TrainingProgress
 from deploy.report import convergence, greedy_check
-from deploy.rundir import RunDir
 from deploy.spec import RunSpec
 from learner.wolf_phc import WoLFPHC
+from storage.rundir import RunDir
 from world.base import World
 from world.episodes import EpisodeSummary, Lockstep
 from world.spaces import MultiDiscrete
@@ -144,10 +144,10 @@ def train_local(
 
 def write_run_report(run_dir: RunDir, env=None) -> None:
     """``report.md`` with its PNG plots (learning curves, greedy path, evaluations) in the run
-    directory, from what the run left there (:mod:`viewer.report`); ``env`` is the run's
+    directory, from what the run left there (:mod:`deploy.report`); ``env`` is the run's
     world (for drawing on its map)."""
     try:
-        from viewer.report import write_report
+        from deploy.report import write_report
     except ImportError:  # the viewer extra is not installed
         return
     write_report(run_dir, env)

@@ -7,8 +7,8 @@ from __future__ import annotations
 import random
 
 from world.base import World
-from world.grid import FREE, GridState, Layout
-from world.solver import optimal_steps
+from world.grid import optimal_steps
+from world.grid_types import FREE, GridState, Layout
 
 
 def random_free_starts(

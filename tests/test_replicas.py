@@ -17,14 +17,15 @@ from test_faults import Up
 
 from agents.robot import Robot
 from bus.codec import Message, MessageError
+from bus.net import free_port
 from bus.ticks import Act, Obs
 from deploy.local import make_robots, run_episodes
-from deploy.rundir import RunDir
 from deploy.spec import load_spec
+from storage.rundir import RunDir
 from world.config import WorldConfig
 from world.episodes import Lockstep
 
-from conftest import PAPER, ROOT, free_port, run_wolfpack
+from conftest import PAPER, ROOT, run_wolfpack
 from test_distributed import assert_same_snapshots
 
 

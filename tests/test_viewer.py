@@ -18,17 +18,20 @@ import rerun.chunk
 import zenoh
 
 from bus.approximation import Answer
+from bus.net import free_port
 from bus.run import EpisodeEnd, SnapshotMsg, StateBatch, WorldState
 from deploy.local import train_local
-from deploy.rundir import RunDir
 from deploy.spec import load_spec
+from storage.rundir import RunDir
 from viewer import draw
 from viewer.blueprint import blueprint
 from viewer.qtable import QTable
-from viewer.worlds import HOME_CELL, PATH_CHUNK, UNVISITED_CELL, drawing_for
+from viewer.worlds import drawing_for
+from viewer.worlds.common import PATH_CHUNK, UNVISITED_CELL
+from viewer.worlds.grid import HOME_CELL
 
 import rrd
-from conftest import PAPER, free_port, run_wolfpack
+from conftest import PAPER, run_wolfpack
 from test_distributed import assert_same_snapshots, client_session, train_locally
 
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -258,7 +261,8 @@ def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs,
         assert [e["episode"] for e in page["records"]][:3] == [2, 3, 4]
         assert page["agents"] == [0, 1] and page["episodes"] == episodes
         time.sleep(1.0)  # the late viewer has the world's info and draws
-        _flood(router, run)
+        for _ in range(3):  # bursts apart: at load 10 a viewer's link may miss a lease briefly
+            _flood(router, run)
         assert seen[-1] < episodes - 5, "the run ended before the checks; make it longer"
         codes = {n: procs.wait(n, 120) for n in ("world", "agent-0", "agent-1")}
         assert codes == {"world": 0, "agent-0": 0, "agent-1": 0}, procs.log("world")

@@ -12,16 +12,18 @@ import pytest
 import rerun as rr
 import rerun.chunk
 
+from bus.net import free_port
 from bus.run import SnapshotMsg, WorldState
 from deploy.local import make_robots, run_episodes
-from deploy.rundir import RunDir
 from deploy.spec import load_spec
+from storage.rundir import RunDir
 from viewer import draw
 from viewer.blueprint import blueprint
-from viewer.worlds import READING_COLORS, ArenaDrawing, drawing_for
+from viewer.worlds import drawing_for
+from viewer.worlds.arena import READING_COLORS, ArenaDrawing
 
 import rrd
-from conftest import ROOT, free_port, run_wolfpack
+from conftest import ROOT, run_wolfpack
 
 SPEC = ROOT / "deploy" / "specs" / "arena-paper.toml"
 

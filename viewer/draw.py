@@ -31,7 +31,7 @@ import rerun as rr
 from bus.approximation import Answer
 from bus.run import EpisodeEnd, SnapshotMsg, WorldState
 from viewer.qtable import QValues
-from viewer.worlds import METHOD_COLORS, agent_color
+from viewer.worlds.common import METHOD_COLORS, agent_color
 
 
 def log_series_styles(rec: rr.RecordingStream, agents: Sequence[int]) -> None:
