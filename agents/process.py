@@ -185,11 +185,9 @@ class AgentProcess:
             self._expected_tick = msg.tick + 1
             if ev is None:  # training: the learner's state is the lock's
                 actions, _, _ = policy.decide(msg, states)
-                ended = sum(
-                    1
-                    for e, t, u in zip(msg.episode, msg.terminated, msg.truncated, strict=True)
-                    if e is not None and (t or u)
-                )
+                ended = 0
+                if True in msg.terminated or True in msg.truncated:  # idle lanes never end
+                    ended = sum(t or u for t, u in zip(msg.terminated, msg.truncated, strict=True))
                 if ended:
                     policy.after()  # a snapshot may be due: the tick's updates come first
                     for _ in range(ended):

@@ -67,6 +67,21 @@ def _optional_counts(name: str, v: Any) -> dict | None:
 _LISTS = ("episode", "step", "observation", "reward", "terminated", "truncated")
 
 
+def _ints_ok(o: list) -> bool:
+    """A non-empty list of 32-bit ints (bools excluded)."""
+    for x in o:
+        if x.__class__ is not int:
+            return False
+    return min(o) >= -I31 and max(o) < I31
+
+
+def _actions_ok(action: list) -> bool:
+    for a in action:
+        if a is not None and (a.__class__ is not int or not 0 <= a < 65536):
+            return False
+    return True
+
+
 @dataclass(frozen=True)
 class Obs(Message):
     """world -> one agent, each tick: what it observes in every lane, and the outcome of its
@@ -140,7 +155,7 @@ class Obs(Message):
         tick, episode, step, obs = get("tick"), get("episode"), get("step"), get("observation")
         reward, terminated, truncated = get("reward"), get("terminated"), get("truncated")
         method = get("method")
-        # the validators' checks, inline: this message arrives every tick
+        # the validators' checks, inline (one pass over the lanes): this arrives every tick
         if (
             tick.__class__ is int
             and 0 <= tick < I63
@@ -153,36 +168,72 @@ class Obs(Message):
             and truncated.__class__ is list
             and len(step) == n == len(obs) == len(reward) == len(terminated) == len(truncated)
             and (method is None or method in EVAL_METHODS)
-            and all(e is None or (e.__class__ is int and 0 <= e < I63) for e in episode)
-            and all(s.__class__ is int and 0 <= s < I63 for s in step)
-            and all(
-                o.__class__ is list
-                and len(o) <= MAX_VECTOR
-                and all(x.__class__ is int and -I31 <= x < I31 for x in o)
-                for o in obs
-            )
-            and all(
-                (x.__class__ is float or x.__class__ is int) and math.isfinite(x) for x in reward
-            )
-            and all(x.__class__ is bool for x in terminated)
-            and all(x.__class__ is bool for x in truncated)
-            and all(
-                (e is None) == (not o) and (e is not None or not (t or u))
-                for e, o, t, u in zip(episode, obs, terminated, truncated, strict=True)
-            )
         ):
-            return cls._fill(
-                {
-                    "tick": tick,
-                    "episode": tuple(episode),
-                    "step": tuple(step),
-                    "observation": tuple(map(tuple, obs)),
-                    "reward": tuple(map(float, reward)),
-                    "terminated": tuple(terminated),
-                    "truncated": tuple(truncated),
-                    "method": method,
-                }
-            )
+            if n == 1:  # one lane (a plain run): no per-lane loop
+                e, s, o, r = episode[0], step[0], obs[0], reward[0]
+                t, u = terminated[0], truncated[0]
+                if (
+                    e.__class__ is int
+                    and 0 <= e < I63
+                    and s.__class__ is int
+                    and 0 <= s < I63
+                    and o.__class__ is list
+                    and 0 < len(o) <= MAX_VECTOR
+                    and (r.__class__ is float or r.__class__ is int)
+                    and math.isfinite(r)
+                    and t.__class__ is bool
+                    and u.__class__ is bool
+                    and _ints_ok(o)
+                ):
+                    return cls._fill(
+                        {
+                            "tick": tick,
+                            "episode": (e,),
+                            "step": (s,),
+                            "observation": (tuple(o),),
+                            "reward": (float(r),),
+                            "terminated": (t,),
+                            "truncated": (u,),
+                            "method": method,
+                        }
+                    )
+                return cls._from_body(body)  # raises with the precise reason
+            for e, s, o, r, t, u in zip(
+                episode, step, obs, reward, terminated, truncated, strict=False
+            ):
+                if not (
+                    (e is None or (e.__class__ is int and 0 <= e < I63))
+                    and s.__class__ is int
+                    and 0 <= s < I63
+                    and o.__class__ is list
+                    and len(o) <= MAX_VECTOR
+                    and (r.__class__ is float or r.__class__ is int)
+                    and math.isfinite(r)
+                    and t.__class__ is bool
+                    and u.__class__ is bool
+                    and (e is None) == (not o)
+                    and (e is not None or not (t or u))
+                ):
+                    break
+                for x in o:
+                    if x.__class__ is not int or not -I31 <= x < I31:
+                        break
+                else:
+                    continue
+                break
+            else:
+                return cls._fill(
+                    {
+                        "tick": tick,
+                        "episode": tuple(episode),
+                        "step": tuple(step),
+                        "observation": tuple(map(tuple, obs)),
+                        "reward": tuple(map(float, reward)),
+                        "terminated": tuple(terminated),
+                        "truncated": tuple(truncated),
+                        "method": method,
+                    }
+                )
         return cls._from_body(body)  # raises with the precise reason
 
     @classmethod
@@ -262,10 +313,10 @@ class Act(Message):
             and 0 <= tick < I63
             and action.__class__ is list
             and 0 < len(action) <= MAX_LANES
-            and all(a is None or (a.__class__ is int and 0 <= a < 65536) for a in action)
             and (saved is None or (saved.__class__ is int and 0 <= saved < I63))
             and (answered is None or (answered.__class__ is int and 0 <= answered < I63))
             and fallbacks is None
+            and _actions_ok(action)
         ):
             return cls._fill(
                 {
@@ -282,7 +333,11 @@ class Act(Message):
     def decode_for(cls, payload: bytes, n_actions: int, lanes: int) -> Act:
         """Decode and check against the world's action space and the tick's lanes."""
         msg = cls.decode(payload)
-        check_actions(msg.action, n_actions, lanes)
+        action = msg.action
+        one = lanes == 1 and len(action) == 1  # a plain run's answer: no loop
+        if one and (action[0] is None or action[0] < n_actions):
+            return msg
+        check_actions(action, n_actions, lanes)
         return msg
 
     @property

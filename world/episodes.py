@@ -147,6 +147,8 @@ class Lockstep:
 
     def expected_nil(self) -> tuple[bool, ...]:
         """Per lane: agents answer None there this tick (idle, or its episode ended)."""
+        if self.lanes == 1:  # the plain run's fast path (every tick)
+            return (self._episode[0] is None or self._terminated[0] or self._truncated[0],)
         return tuple(
             e is None or t or u
             for e, t, u in zip(self._episode, self._terminated, self._truncated, strict=True)
@@ -171,6 +173,8 @@ class Lockstep:
         """What each agent observes at the current tick, in every lane."""
         if self.finished:
             raise RuntimeError("the run is finished")
+        if self.lanes == 1:  # the plain run's fast path: no per-lane loops
+            return self._one_lane_views()
         episode = tuple(self._episode)
         step = tuple(
             0 if e is None else env.steps for e, env in zip(episode, self.envs, strict=True)
@@ -194,6 +198,17 @@ class Lockstep:
             )
             for i in range(self.n_agents)
         ]
+
+    def _one_lane_views(self) -> list[LaneViews]:
+        e = self._episode[0]
+        head = (self.tick, (e,), (0 if e is None else self.envs[0].steps,))
+        tail = ((self._terminated[0],), (self._truncated[0],), None)
+        obs, rewards = self._obs[0], self._rewards[0]
+        if e is None:
+            return [_new(LaneViews, (*head, ((),), (rewards[i],), *tail))
+                    for i in range(self.n_agents)]  # fmt: skip
+        return [_new(LaneViews, (*head, (obs[i],), (rewards[i],), *tail))
+                for i in range(self.n_agents)]  # fmt: skip
 
     def advance(
         self, actions: Sequence[Sequence[int | None]], *_reports: object

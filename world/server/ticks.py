@@ -94,6 +94,7 @@ class TickDriver:
         self.done = threading.Event()
         self.fatal: BaseException | None = None
         self._nil: tuple[bool, ...] = ()
+        self._nil_list: list[bool] = []
         self._pending: set[int] = set()
         self._actions: dict[int, tuple] = {}
         self._reports: dict[int, tuple[int, dict]] = {}
@@ -140,6 +141,7 @@ class TickDriver:
         views = sched.views()
         self.tick = sched.tick
         self._nil = sched.expected_nil()
+        self._nil_list = list(self._nil)
         self._pending = set(self.agent_ids)
         self._actions = {}
         self._reports = {}
@@ -194,7 +196,7 @@ class TickDriver:
                 self.drops.drop("act", why, f"agent {aid} tick {msg.tick}, world at {self.tick}")
             elif aid not in self._pending:
                 self.stats.duplicates += 1
-            elif tuple(a is None for a in msg.action) != self._nil:
+            elif [a is None for a in msg.action] != self._nil_list:
                 nil = [r for r, d in enumerate(self._nil) if d]
                 self.drops.drop(
                     "act", "protocol", f"agent {aid} tick {msg.tick}: expected nil exactly at "
@@ -204,7 +206,8 @@ class TickDriver:
                 self.drops.drop("act", "range", f"agent {aid}: more answers than lanes")
             else:
                 self._actions[aid] = msg.action
-                self._reports[aid] = (msg.answered or 0, msg.failed)
+                if msg.answered or msg.fallbacks:
+                    self._reports[aid] = (msg.answered or 0, msg.fallbacks or {})
                 self._pending.discard(aid)
                 if msg.saved is not None and self._on_saved is not None:
                     self._on_saved(aid, msg.saved)
@@ -224,12 +227,13 @@ class TickDriver:
                     stats.stalls += 1
                     stats.stall_seconds += dt
             answered, failures = 0, Counter()
-            for n, f in self._reports.values():
+            for n, f in self._reports.values():  # what the approximator did (evaluation)
                 answered += n
                 failures.update(f)
             sched = self.schedule
             ended = sched.advance([self._actions[i] for i in self.agent_ids], answered, failures)
-            self._on_advanced(ended)
+            if ended:
+                self._on_advanced(ended)
             if sched.finished:
                 self._pending = set()
                 self.done.set()
