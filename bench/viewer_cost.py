@@ -18,7 +18,7 @@ episodes.  Timed per phase (thread CPU of the draw loop), and the process's CPU 
 (Rerun's own threads encoding and writing the recording)::
 
     world encode   the world's side: one ``state`` message encoded per tick (WorldState)
-    decode         the viewer's: a world/states batch decoded and checked (drops counted)
+    decode         the viewer's: world/states batches decoded and checked (drops counted)
     draw           the ticks drawn (the world drawing's columns, ``send_columns``)
     values         value maps redrawn (after a snapshot, or teammates moved)
     snapshots      snapshots decoded (Q-tables read)
@@ -123,6 +123,20 @@ def make_run(episodes: int, seed: int, rate: float) -> dict:
             "episodes": episodes}  # fmt: skip
 
 
+def thread_cpu() -> dict[str, float]:
+    """CPU seconds of each thread of this process so far, by thread name (Linux)."""
+    out: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            name = (task / "comm").read_text().strip()
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
 class Timed:
     """Thread-CPU seconds spent in a bridge method (wrapped on the instance), exclusive of
     the other timed methods it calls (a value map redrawn after a batch is "values")."""
@@ -176,10 +190,10 @@ def view(run: dict, rate: float, paced: bool, profile: int, save: Path | None = 
         bridge._episodes_total = run["episodes"]
         bridge.drawing.log_static(rec)
         draw.log_series_styles(rec, bridge.agents)
-        timers = {n: Timed(bridge, m) for n, m in (("decode", "_decode_states"),
-                  ("draw", "_draw_states"), ("snapshots", "_snapshot"),
-                  ("episodes", "_episodes"),
-                  ("values", "_refresh_values"))}  # fmt: skip
+        methods = (("decode", "_decode_states"), ("decode", "_check_states"),
+                   ("draw", "_draw_states"), ("snapshots", "_snapshot"),
+                   ("episodes", "_episodes"), ("values", "_refresh_values"))  # fmt: skip
+        timers = [(n, Timed(bridge, m)) for n, m in methods if hasattr(bridge, m)]
         prof = cProfile.Profile() if profile else None
         events, k = run["events"], 0
         tick0, sim = (events[0][0] if events else 0), 0.0
@@ -206,18 +220,20 @@ def view(run: dict, rate: float, paced: bool, profile: int, save: Path | None = 
             prof.disable()
         main = time.thread_time() - main0
         rec.flush()
+        threads = thread_cpu()
         rec.disconnect()
         cpu = time.process_time() - cpu0
         size = path.stat().st_size
     st = bridge.stats
     assert st.ticks == run["ticks"] and st.missed == 0, (st.ticks, run["ticks"], st.missed)
     assert bridge.drops.total == 0, bridge.drops.as_dict()
-    out = {n: t.seconds for n, t in timers.items()}
+    out = {n: sum(t.seconds for m, t in timers if m == n) for n, _ in methods}
     out["world encode"] = run["encode_s"]
     out["rerun threads"] = max(0.0, cpu - main)
     out["draw loop"] = main
     out["process"] = cpu
     out["rrd_bytes"] = size
+    out["threads"] = {k: round(v, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1])}
     out["ticks"] = run["ticks"]
     if prof:
         stats = pstats.Stats(prof)
@@ -253,7 +269,7 @@ def one(args) -> dict:
 def compare(args) -> int:
     """Record the same run with this checkout and ``--compare``'s (unpaced, value maps
     redrawn only for new Q-tables, so that both draw the same); every entity's every column
-    must be equal."""
+    (but the wall-clock log_time) must be equal."""
     sys.path.insert(0, str(ROOT / "tests"))
     import rrd
 
@@ -267,10 +283,10 @@ def compare(args) -> int:
     bad = sorted(set(this) ^ set(other))
     for path in sorted(set(this) & set(other)):
         a, b = this[path], other[path]
-        if a.components != b.components or a.timelines != b.timelines or a.static != b.static:
+        if (a.components, a.timelines, a.static) != (b.components, b.timelines, b.static):
             bad.append(f"{path}: components/timelines differ")
             continue
-        for col in sorted(a.components | a.timelines):
+        for col in sorted(a.components | (a.timelines - {"log_time", "log_tick"})):
             if a.column(col) != b.column(col):
                 bad.append(f"{path} {col}")
     rows = sum(e.rows for e in this.values())

@@ -7,13 +7,18 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
+from operator import itemgetter
 from typing import Any, ClassVar
 
 import msgpack
+import numpy as np
 
 from bus.codec import (
+    I31,
+    I63,
     MAX_LANES,
+    MAX_VECTOR,
     Message,
     MessageError,
     blob,
@@ -58,6 +63,35 @@ class WorldState(Message):
     frame: dict = field_of(
         mapping, "the world's dynamic state for viewers (README: per world kind)"
     )
+
+    @classmethod
+    def pack(
+        cls,
+        tick: int,
+        episode: int,
+        step: int,
+        world: str,
+        observation: Sequence[int],
+        rewards: Sequence[float],
+        terminated: bool,
+        truncated: bool,
+        frame: dict,
+    ) -> bytes:
+        """The bytes of ``WorldState(...).encode()`` without building the message: the
+        world encodes one for viewers every tick.  Same map, same field order, same size
+        limit (the fields are the world's own, not checked again)."""
+        data = _packb(
+            {"v": 2, "kind": "state", "tick": tick, "episode": episode, "step": step,
+             "world": world, "observation": observation, "rewards": rewards,
+             "terminated": terminated, "truncated": truncated, "frame": frame},
+            use_bin_type=True,
+        )  # fmt: skip
+        if len(data) > cls.max_bytes:
+            raise MessageError("oversized", f"state message of {len(data)} bytes > {cls.max_bytes}")
+        return data
+
+
+_packb = msgpack.packb
 
 
 @dataclass(frozen=True)
@@ -264,6 +298,153 @@ def _world_states(name: str, v: Any) -> tuple[WorldState, ...]:
     return tuple(inner_messages(name, v, WorldState))
 
 
+@dataclass
+class StateColumns:
+    """Consecutive ``state`` messages as columns, one row per state (what a viewer draws
+    from: numpy arrays, not one object per tick).  Every row has the same world kind and
+    as many observation elements and rewards as the others; ``frames`` are the frame maps
+    as decoded, for the world's drawing to read."""
+
+    tick: np.ndarray  # (rows,) int64
+    episode: np.ndarray  # (rows,) int64
+    step: np.ndarray  # (rows,) int64
+    world: str
+    observation: np.ndarray  # (rows, elements) int64
+    rewards: np.ndarray  # (rows, agents) float64
+    terminated: np.ndarray  # (rows,) bool
+    truncated: np.ndarray  # (rows,) bool
+    frames: list = field(repr=False)
+
+    def __len__(self) -> int:
+        return len(self.tick)
+
+    def state(self, row: int) -> WorldState:
+        """Row ``row`` as a message (equal to the one it was decoded from)."""
+        return WorldState._fill({
+            "tick": int(self.tick[row]), "episode": int(self.episode[row]),
+            "step": int(self.step[row]), "world": self.world,
+            "observation": tuple(self.observation[row].tolist()),
+            "rewards": tuple(self.rewards[row].tolist()),
+            "terminated": bool(self.terminated[row]), "truncated": bool(self.truncated[row]),
+            "frame": self.frames[row],
+        })  # fmt: skip
+
+    def states(self) -> list[WorldState]:
+        return [self.state(r) for r in range(len(self))]
+
+    @classmethod
+    def from_states(cls, states: Sequence[WorldState]) -> StateColumns:
+        """Columns of ``states`` (at least one; ValueError unless they have one world kind
+        and equal numbers of observation elements and of rewards)."""
+        b = len(states)
+        if not b or len({s.world for s in states}) != 1:
+            raise ValueError("columns need at least one state, all of one world kind")
+        widths = {(len(s.observation), len(s.rewards)) for s in states}
+        if len(widths) != 1:
+            raise ValueError("columns need states of equal observation and reward lengths")
+        return cls(
+            np.array([s.tick for s in states], dtype=np.int64),
+            np.array([s.episode for s in states], dtype=np.int64),
+            np.array([s.step for s in states], dtype=np.int64),
+            states[0].world,
+            np.array([s.observation for s in states], dtype=np.int64).reshape(b, -1),
+            np.array([s.rewards for s in states], dtype=np.float64).reshape(b, -1),
+            np.array([s.terminated for s in states], dtype=bool),
+            np.array([s.truncated for s in states], dtype=bool),
+            [s.frame for s in states],
+        )
+
+    @classmethod
+    def concat(cls, parts: Sequence[StateColumns]) -> StateColumns:
+        """The rows of ``parts`` in order (ValueError if their kinds or widths differ)."""
+        if len(parts) == 1:
+            return parts[0]
+        first = parts[0]
+        same = all(
+            p.world == first.world
+            and p.observation.shape[1] == first.observation.shape[1]
+            and p.rewards.shape[1] == first.rewards.shape[1]
+            for p in parts
+        )
+        if not same:
+            raise ValueError("columns of different world kinds or widths")
+        cat = np.concatenate
+        return cls(
+            cat([p.tick for p in parts]), cat([p.episode for p in parts]),
+            cat([p.step for p in parts]), first.world, cat([p.observation for p in parts]),
+            cat([p.rewards for p in parts]), cat([p.terminated for p in parts]),
+            cat([p.truncated for p in parts]), [f for p in parts for f in p.frames],
+        )  # fmt: skip
+
+
+_STATE_FIELDS = tuple(f.name for f in fields(WorldState))
+
+
+def _types(values) -> set:
+    return set(map(type, values))
+
+
+def _flat(rows: list, width: int | None = None) -> tuple[list, int] | None:
+    """The elements of ``rows`` (lists, all of one length: ``width`` if given) in one list,
+    with that length; None if they are not lists of one length."""
+    if _types(rows) != {list}:
+        return None
+    widths = set(map(len, rows))
+    if len(widths) != 1 or (width is not None and widths != {width}):
+        return None
+    return list(itertools.chain.from_iterable(rows)), widths.pop()
+
+
+def _columns_of(records: list) -> StateColumns | None:
+    """The columns of a batch's ``state`` maps if every map is a valid version-2 state and
+    they fit columns (one world kind, equal widths); None to leave the verdict to the
+    per-state reference (``StateBatch.decode``), which says what is wrong, if anything.
+    Every check of :class:`WorldState`'s validators, made once per column."""
+    b = len(records)
+    if _types(records) != {dict}:
+        return None
+    try:
+        v, kind, tick, episode, step, world, obs, rewards, term, trunc, frames = (
+            list(map(itemgetter(name), records)) for name in ("v", "kind", *_STATE_FIELDS)
+        )
+    except KeyError:
+        return None  # a field missing
+    if _types(v) != {int} or set(v) != {WorldState.schema_version} or set(kind) != {"state"}:
+        return None
+    ints = []
+    for col in (tick, episode, step):
+        if _types(col) != {int} or min(col) < 0 or max(col) >= I63:
+            return None
+        ints.append(np.array(col, dtype=np.int64))
+    if _types(world) != {str} or len(set(world)) != 1:
+        return None
+    if _types(term) != {bool} or _types(trunc) != {bool} or _types(frames) != {dict}:
+        return None
+    got = _flat(obs)
+    if got is None or got[1] > MAX_VECTOR:
+        return None
+    flat, width = got
+    if flat and (_types(flat) != {int} or min(flat) < -I31 or max(flat) >= I31):
+        return None
+    observation = np.array(flat, dtype=np.int64).reshape(b, width)
+    got = _flat(rewards)
+    if got is None or got[1] > MAX_VECTOR:
+        return None
+    flat, width = got
+    if flat and not _types(flat) <= {float, int}:
+        return None
+    try:
+        reward = np.array(flat, dtype=np.float64).reshape(b, width)
+    except OverflowError:
+        return None
+    if not np.isfinite(reward).all():
+        return None
+    return StateColumns(
+        *ints, world[0], observation, reward, np.array(term, dtype=bool),
+        np.array(trunc, dtype=bool), frames,
+    )  # fmt: skip
+
+
 @dataclass(frozen=True)
 class StateBatch(Message):
     """world -> viewers on ``world/states``: the ``state`` messages of the last few ticks (at
@@ -287,6 +468,24 @@ class StateBatch(Message):
         head = packer.pack_map_header(3) + packer.pack("v") + packer.pack(cls.schema_version)
         head += packer.pack("kind") + packer.pack(cls.kind) + packer.pack("records")
         return b"".join([head, packer.pack_array_header(len(records)), *records])
+
+    @classmethod
+    def columns(
+        cls, payload: bytes | bytearray | memoryview
+    ) -> StateColumns | tuple[WorldState, ...]:
+        """:meth:`decode` into columns: the same payloads accepted, the same refused (the
+        same :class:`MessageError` reason), without one message object and nine validator
+        calls per state.  The checks run once per column over the whole batch.  A batch that
+        fails any of them, or does not fit columns (states of several world kinds, or of
+        unequal widths, valid as they may be), goes through :meth:`decode`, the reference,
+        which refuses it saying why, or returns its states: then those, not columns."""
+        body = cls._body(payload)  # size, msgpack, map, version, kind
+        records = body.get("records")
+        if records.__class__ is list and 0 < len(records) <= STATE_BATCH:
+            cols = _columns_of(records)
+            if cols is not None:
+                return cols
+        return cls._from_body(body).records  # MessageError saying what is wrong
 
 
 @dataclass(frozen=True)

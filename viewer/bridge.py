@@ -36,7 +36,7 @@ from bus.approximation import Answer
 from bus.codec import MessageError
 from bus.drops import DropCounter
 from bus.keys import Keys
-from bus.run import History, Scene, SnapshotMsg, StateBatch, WorldInfo, WorldState
+from bus.run import History, Scene, SnapshotMsg, StateBatch, StateColumns, WorldInfo, WorldState
 from bus.session import payload_bytes, query_one
 from learner.snapshot import SnapshotError
 from viewer import draw
@@ -239,33 +239,34 @@ class ViewerBridge:
                 if since >= page.finished or not page.records:
                     break
 
-    def _episodes(self, page: History) -> None:
-        """Draw the page's episodes this viewer has not drawn; a page that starts beyond the
-        next episode (publications dropped, or before this viewer attached) asks the poller
-        to fill the gap from the queryable instead."""
+    def _episodes(self, *pages: History) -> None:
+        """Draw the pages' episodes this viewer has not drawn, all at once; a page that
+        starts beyond the next episode (publications dropped, or before this viewer
+        attached) asks the poller to fill the gap from the queryable instead."""
         n = len(self.agents)
-        self._finished = max(self._finished, page.finished)
-        self.stats.retained_from = page.retained_from
-        start = max(self._next_episode, page.retained_from)
-        if page.first > start:
-            self._gap.set()
-            return
         records = []
-        for r in page.records:
-            if r.episode < self._next_episode:
-                continue  # already drawn
-            if len(r.returns) != n:
-                self.drops.drop(
-                    "history", "range", f"episode {r.episode}: {len(r.returns)} returns"
-                )
+        for page in pages:
+            self._finished = max(self._finished, page.finished)
+            self.stats.retained_from = page.retained_from
+            start = max(self._next_episode, page.retained_from)
+            if page.first > start:
+                self._gap.set()
                 continue
-            records.append(r)
+            for r in page.records:
+                if r.episode < self._next_episode:
+                    continue  # already drawn
+                if len(r.returns) != n:
+                    self.drops.drop(
+                        "history", "range", f"episode {r.episode}: {len(r.returns)} returns"
+                    )
+                    continue
+                records.append(r)
+                self._next_episode = r.episode + 1
         if not records:
             return
         draw.log_episodes(self.rec, self.agents, records)
         for r in records:
             self._episode_ticks[r.episode] = r.tick
-        self._next_episode = records[-1].episode + 1
         self.stats.episodes += len(records)
 
     # -- snapshots: subscribed (DROP) -----------------------------------------------------------
@@ -310,16 +311,57 @@ class ViewerBridge:
                 draw.log_values(self.rec, self.drawing, agent, learner, state)
 
     # -- states: subscribed (DROP), drawn in batches --------------------------------------------
-    def _decode_states(self, payload: bytes) -> list[WorldState]:
-        """The valid states of one world/states batch; what fails is dropped and counted."""
+    def _decode_states(self, payload: bytes) -> StateColumns | tuple[WorldState, ...] | None:
+        """One world/states batch, as columns (as messages if its states do not fit columns,
+        see :meth:`StateBatch.columns`); a batch that does not decode is dropped and counted."""
         try:
-            batch = StateBatch.decode(payload)
+            return StateBatch.columns(payload)
         except MessageError as exc:
             self.drops.drop("state", exc.reason, exc)
-            return []
-        return [st for st in map(self._check_state, batch.records) if st is not None]
+            return None
+
+    def _check_states(self, parts: list) -> tuple[StateColumns, dict] | None:
+        """The states of the batches ``parts`` (in arrival order) to draw, as columns, with
+        the drawing's arrays of their frames.  Every check once per column if every state
+        passes them all (the usual case); else state by state, as :meth:`_check_state`
+        says, each failure dropped and counted with its reason."""
+        if all(isinstance(p, StateColumns) for p in parts):
+            try:
+                cols = StateColumns.concat(parts)
+                if self._all_valid(cols):
+                    return cols, self.drawing.frame_arrays(cols)
+            except ValueError:
+                pass  # one of them is not; which, and why, is found state by state
+        kept: list[WorldState] = []
+        for part in parts:
+            for st in part.states() if isinstance(part, StateColumns) else part:
+                if self._check_state(st) is None:
+                    continue
+                if kept and st.tick <= kept[-1].tick:
+                    self.drops.drop("state", "stale-tick", f"tick {st.tick}")
+                    continue
+                kept.append(st)
+        if not kept:
+            return None
+        cols = StateColumns.from_states(kept)
+        return cols, self.drawing.frame_arrays(cols)
+
+    def _all_valid(self, cols: StateColumns) -> bool:
+        """Whether every row passes :meth:`_check_state`'s checks but the frame's (the
+        drawing's ``frame_arrays``), and the ticks increase from the last drawn on."""
+        space, obs, ticks = self.state_space, cols.observation, cols.tick
+        if obs.shape[1] != len(space.low) or cols.rewards.shape[1] != len(self.agents):
+            return False
+        if not ((obs >= space.low).all() and (obs <= space.high).all()):
+            return False
+        if len(ticks) > 1 and not (ticks[1:] > ticks[:-1]).all():
+            return False
+        last = self.stats.last_tick
+        return last is None or int(ticks[0]) > last
 
     def _check_state(self, st: WorldState) -> WorldState | None:
+        """``st`` if it can be drawn, else None, its failure dropped and counted (the
+        reference of the checks :meth:`_check_states` makes once per column)."""
         try:
             self.state_space.index(st.observation)
             if len(st.rewards) != len(self.agents):
@@ -341,43 +383,49 @@ class ViewerBridge:
             return None
         return st
 
-    def _draw_states(self, batch: list[WorldState]) -> None:
+    def _draw_states(self, cols: StateColumns, arrays: dict) -> None:
         st = self.stats
-        missed = batch[-1].tick - batch[0].tick + 1 - len(batch)
+        first, last = int(cols.tick[0]), int(cols.tick[-1])
+        missed = last - first + 1 - len(cols)
         if st.last_tick is None:
-            st.first_tick = batch[0].tick
+            st.first_tick = first
         else:
-            missed += batch[0].tick - st.last_tick - 1
-        draw.log_states(self.rec, self.drawing, batch)
-        st.ticks += len(batch)
-        st.last_tick = batch[-1].tick
-        self._last_state = batch[-1]
+            missed += first - st.last_tick - 1
+        draw.log_states(self.rec, self.drawing, cols, arrays)
+        st.ticks += len(cols)
+        st.last_tick = last
+        self._last_state = cols.state(len(cols) - 1)
         self._refresh_values()
         if missed > 0:
             st.missed += missed
-            draw.log_missed(self.rec, st.last_tick, batch[-1].episode, st.missed)
+            draw.log_missed(self.rec, st.last_tick, int(cols.episode[-1]), st.missed)
+
+    def _take_states(self, payloads: list[bytes]) -> None:
+        """Decode, check and draw the world/states batches that arrived since the last draw."""
+        parts = [p for p in map(self._decode_states, payloads) if p is not None]
+        checked = self._check_states(parts) if parts else None
+        if checked is not None:
+            self._draw_states(*checked)
 
     def _drain(self, subs: dict) -> None:
         """Draw everything the ring channels and the poller hold now."""
-        batch: list[WorldState] = []
+        payloads = []
         while (sample := subs["state"].try_recv()) is not None:
-            for st in self._decode_states(payload_bytes(sample)):
-                if batch and st.tick <= batch[-1].tick:
-                    self.drops.drop("state", "stale-tick", f"tick {st.tick}")
-                    continue
-                batch.append(st)
-        if batch:
-            self._draw_states(batch)
+            payloads.append(payload_bytes(sample))
+        self._take_states(payloads)
+        pages = []
         while (sample := subs["history"].try_recv()) is not None:
             try:
-                self._episodes(History.decode(payload_bytes(sample)))
+                pages.append(History.decode(payload_bytes(sample)))
             except MessageError as exc:
                 self.drops.drop("history", exc.reason, exc)
         while True:
             try:
-                self._episodes(self._results.get_nowait())
+                pages.append(self._results.get_nowait())
             except queue.Empty:
                 break
+        if pages:
+            self._episodes(*pages)
         while (sample := subs["snapshot"].try_recv()) is not None:
             self._snapshot(payload_bytes(sample))
         answers = []

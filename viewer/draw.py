@@ -29,7 +29,7 @@ import numpy as np
 import rerun as rr
 
 from bus.approximation import Answer
-from bus.run import EpisodeEnd, SnapshotMsg, WorldState
+from bus.run import EpisodeEnd, SnapshotMsg, StateColumns, WorldState
 from viewer.qtable import QValues
 from viewer.worlds.common import METHOD_COLORS, agent_color
 
@@ -58,9 +58,17 @@ def log_series_styles(rec: rr.RecordingStream, agents: Sequence[int]) -> None:
     )
 
 
-def log_states(rec: rr.RecordingStream, drawing, states: Sequence[WorldState]) -> None:
-    """A batch of consecutive ``state`` messages (one per tick)."""
-    drawing.log_ticks(rec, states)
+def log_states(
+    rec: rr.RecordingStream,
+    drawing,
+    states: StateColumns | Sequence[WorldState],
+    arrays: dict | None = None,
+) -> None:
+    """A batch of consecutive ``state`` messages (one per tick), as columns (``arrays``:
+    the drawing's ``frame_arrays`` of them, if already read)."""
+    if not isinstance(states, StateColumns):
+        states = StateColumns.from_states(states)
+    drawing.log_ticks(rec, states, arrays)
 
 
 def log_episodes(rec: rr.RecordingStream, agents: Sequence[int], records: Sequence[EpisodeEnd]):

@@ -9,7 +9,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from bus.messages import WorldState
+from bus.run import StateColumns, WorldState
 from viewer.qtable import QValues
 from viewer.worlds.common import CARRIED_COLOR, TARGET_COLOR, UNVISITED_CELL, Drawing, agent_color
 from world.spaces import MultiDiscrete
@@ -75,10 +75,23 @@ class ArenaDrawing(Drawing):
         """ValueError unless ``state`` is an arena state of this run: its ``frame`` holds
         ``robots`` [[x, y, heading], ...], ``grasps``, ``box`` [x, y, angle], ``carrying``,
         ``ranges`` and ``readings`` (5 a robot) of every robot, numbers in the room."""
-        f = state.frame
-        n = len(self.agents)
         if state.world != self.kind:
             raise ValueError(f"a {state.world!r} state in an {self.kind} run")
+        self._check_frame(state.frame)
+
+    def frame_arrays(self, cols: StateColumns) -> dict[str, np.ndarray]:
+        """ValueError unless every row of ``cols`` passes :meth:`check`; the robots' poses
+        (rows, robots, 3) as an array."""
+        if cols.world != self.kind:
+            raise ValueError(f"a {cols.world!r} state in an {self.kind} run")
+        for f in cols.frames:
+            self._check_frame(f)
+        n, b = len(self.agents), len(cols)
+        poses = np.array([f["robots"] for f in cols.frames], dtype=np.float64).reshape(b, n, 3)
+        return {"poses": poses}
+
+    def _check_frame(self, f: dict) -> None:
+        n = len(self.agents)
         robots, grasps, box = f.get("robots"), f.get("grasps"), f.get("box")
         ranges, readings = f.get("ranges"), f.get("readings")
         lists = (robots, grasps, box, ranges, readings)
@@ -148,20 +161,24 @@ class ArenaDrawing(Drawing):
             rec.log(f"q/{i}/values", rr.Image(blank, magnification_filter="Nearest"))
             rec.reset_time()
 
-    def log_ticks(self, rec: rr.RecordingStream, states: Sequence[WorldState]) -> None:
-        """Robots, headings, rays, box, paths and rewards of consecutive states, as columns."""
-        if not states:
+    def log_ticks(
+        self, rec: rr.RecordingStream, cols: StateColumns, arrays: dict | None = None
+    ) -> None:
+        """Robots, headings, rays, box, paths and rewards of consecutive states, as columns
+        (``arrays``: their :meth:`frame_arrays`, if already read)."""
+        if not len(cols):
             return
-        n, b = len(self.agents), len(states)
-        poses = np.array([s.frame["robots"] for s in states], dtype=np.float64).reshape(b, n, 3)
+        arrays = arrays if arrays is not None else self.frame_arrays(cols)
+        n, b, frames = len(self.agents), len(cols), cols.frames
+        poses = arrays["poses"]
         xy = np.empty((b, n, 2), dtype=np.float32)
         xy[..., 0] = poses[..., 0]
         xy[..., 1] = self.height - poses[..., 1]
         indexes = [
-            rr.TimeColumn("tick", sequence=[s.tick for s in states]),
-            rr.TimeColumn("episode", sequence=[s.episode for s in states]),
+            rr.TimeColumn("tick", sequence=cols.tick),
+            rr.TimeColumn("episode", sequence=cols.episode),
         ]
-        grasps = [g for s in states for g in s.frame["grasps"]]
+        grasps = [g for f in frames for g in f["grasps"]]
         labels = [
             f"{i} {'holds' if g else 'free'}" for i, g in zip(self.agents * b, grasps, strict=True)
         ]
@@ -173,9 +190,9 @@ class ArenaDrawing(Drawing):
         rec.send_columns("world/headings", indexes=indexes, columns=arrows.partition([n] * b))
         for k, i in enumerate(self.agents):
             strips, colors = [], []
-            for s, row in zip(states, poses[:, k, :], strict=True):
+            for f, row in zip(frames, poses[:, k, :], strict=True):
                 x, y, h = row
-                seen = zip(self.rays, s.frame["ranges"][k], s.frame["readings"][k], strict=True)
+                seen = zip(self.rays, f["ranges"][k], f["readings"][k], strict=True)
                 for a, mm, lv in seen:
                     d = self.reach if mm < 0 else mm
                     c, sn = math.cos(math.radians(h + a)), math.sin(math.radians(h + a))
@@ -185,8 +202,8 @@ class ArenaDrawing(Drawing):
                     colors.append(READING_COLORS[lv])
             rays = rr.LineStrips2D.columns(strips=strips, colors=colors, radii=[4.0] * len(strips))
             rec.send_columns(f"world/rays/{i}", indexes=indexes, columns=rays.partition([5] * b))
-        outlines = [self._box_outline(*s.frame["box"]) for s in states]
-        carried = [bool(s.frame["carrying"]) for s in states]
+        outlines = [self._box_outline(*f["box"]) for f in frames]
+        carried = [bool(f["carrying"]) for f in frames]
         box = rr.LineStrips2D.columns(
             strips=outlines,
             colors=[CARRIED_COLOR if c else TARGET_COLOR for c in carried],
@@ -194,8 +211,8 @@ class ArenaDrawing(Drawing):
             labels=["carried" if c else "box" for c in carried],
         )
         rec.send_columns("world/box", indexes=indexes, columns=box)
-        self._log_paths(rec, indexes, states, xy)
-        rewards = np.array([s.rewards for s in states], dtype=np.float64).reshape(b, -1)
+        self._log_paths(rec, indexes, cols, xy)
+        rewards = cols.rewards
         for k, i in enumerate(self.agents):
             if k < rewards.shape[1]:
                 scalars = rr.Scalars.columns(scalars=rewards[:, k])

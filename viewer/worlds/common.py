@@ -1,17 +1,16 @@
 """What the grid's and the arena's drawings share: colours, each agent's path in the
-current episode (two line strips, sent as Arrow columns)."""
+current episode (two line strips, sent as Arrow columns), reading frames into arrays."""
 
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
 
 import numpy as np
 import pyarrow as pa
 import rerun as rr
 from rerun.components import LineStrip2DBatch
 
-from bus.messages import WorldState
+from bus.run import StateColumns
 
 AGENT_COLORS = ((235, 120, 20), (30, 110, 230), (30, 165, 70), (165, 55, 205))
 TARGET_COLOR = (215, 35, 35)
@@ -47,50 +46,68 @@ def _send_strips(rec, entity: str, indexes, parts: list, lengths: list) -> None:
     rec.send_columns(entity, indexes=indexes, columns=rr.LineStrips2D.columns(strips=strips))
 
 
+def lists_of(values: list, width: int, what: str) -> list:
+    """The elements of ``values``, each a list of ``width`` elements, in one list;
+    ValueError unless they all are."""
+    if set(map(type, values)) != {list} or set(map(len, values)) != {width}:
+        raise ValueError(f"{what} must be lists of {width}")
+    return list(itertools.chain.from_iterable(values))
+
+
+def int_array(values: list, what: str) -> np.ndarray:
+    """``values`` (ints, not bools) as an int64 array; ValueError if any is not an int."""
+    if set(map(type, values)) != {int}:
+        raise ValueError(f"{what} must be ints")
+    try:
+        return np.array(values, dtype=np.int64)
+    except OverflowError:
+        raise ValueError(f"{what} outside the 64-bit range") from None
+
+
 class Drawing:
     """The part of a drawing that logs each agent's path in the current episode; a drawing's
     ``__init__`` sets ``agents``, ``_offsets``, ``_paths``, ``_heads`` and ``_episode``."""
 
-    def _log_paths(self, rec, indexes, states: Sequence[WorldState], xy: np.ndarray) -> None:
+    def _log_paths(self, rec, indexes, cols: StateColumns, xy: np.ndarray) -> None:
         """Each agent's whole path so far in the episode, at every tick, as two strips: the
         path up to its last multiple of PATH_CHUNK steps (``world/paths/<i>``, logged only when
         that changes) and the rest (``.../recent``, at most PATH_CHUNK points, every tick).
         Logging the whole path every tick would cost O(steps^2) per episode; this is exact at
-        every tick for O(steps * (PATH_CHUNK + steps / PATH_CHUNK))."""
-        b = len(states)
-        starts = []  # rows where an episode starts (or the first this viewer sees of one)
-        for r, s in enumerate(states):
-            if s.episode != self._episode or s.step == 0:
-                starts.append(r)
-                self._episode = s.episode
-        bounds = [*starts, b] if starts and starts[0] == 0 else [0, *starts, b]
-        ticks = np.array([s.tick for s in states], dtype=np.int64)
-        episodes = np.array([s.episode for s in states], dtype=np.int64)
+        every tick for O(steps * (PATH_CHUNK + steps / PATH_CHUNK)).  Every row at once (no
+        loop over episodes): a row's path is the points from its episode's first row (or
+        the part of it drawn before this batch) to its own."""
+        b = len(cols)
+        episode, step = cols.episode, cols.step
+        rows = np.arange(b)
+        # rows where an episode starts (or the first this viewer sees of one)
+        start = step == 0
+        start[1:] |= episode[1:] != episode[:-1]
+        start[0] |= self._episode is None or int(episode[0]) != self._episode
+        self._episode = int(episode[-1])
+        began = np.maximum.accumulate(np.where(start, rows, -1))  # -1: before this batch
         c = PATH_CHUNK
         for k, i in enumerate(self.agents):
             pts = xy[:, k, :].copy()
             pts[:, 0] += self._offsets[k]
-            recent, recent_lens, head, head_lens, head_rows = [], [], [], [], []
-            for lo, hi in itertools.pairwise(bounds):
-                if lo in starts:
-                    self._paths[k] = np.empty((0, 2), dtype=np.float32)
-                    self._heads[k] = 0
-                path = self._paths[k] = np.concatenate([self._paths[k], pts[lo:hi]])
-                n = np.arange(len(path) - (hi - lo) + 1, len(path) + 1)  # points so far, per row
-                h = (n - 1) // c * c + 1  # points in the head
-                recent.append(path[_ranges(h - 1, n)])
-                recent_lens.append(n - h + 1)
-                changed = np.flatnonzero(np.diff(np.concatenate([[self._heads[k]], h])) != 0)
-                if len(changed):
-                    head.append(path[_ranges(np.zeros(len(changed), np.int64), h[changed])])
-                    head_lens.append(h[changed])
-                    head_rows.append(lo + changed)
-                    self._heads[k] = int(h[-1])
-            _send_strips(rec, f"world/paths/{i}/recent", indexes, recent, recent_lens)
-            if head:
-                rows = np.concatenate(head_rows)
+            carried = self._paths[k] if not start[0] else pts[:0]
+            path = np.concatenate([carried, pts])
+            own = rows + len(carried)  # each row's point in path
+            first = np.where(began >= 0, began + len(carried), 0)  # its episode's first
+            n = own - first + 1  # points so far, per row
+            h = (n - 1) // c * c + 1  # points in the head
+            before = np.empty(b, dtype=np.int64)  # the head of the row before
+            before[1:] = h[:-1]
+            before[0] = 0 if start[0] else self._heads[k]
+            before[start] = 0
+            _send_strips(rec, f"world/paths/{i}/recent", indexes,
+                         [path[_ranges(first + h - 1, own + 1)]], [n - h + 1])  # fmt: skip
+            changed = np.flatnonzero(h != before)
+            if len(changed):
                 head_index = [
-                    rr.TimeColumn("tick", sequence=ticks[rows]),
-                    rr.TimeColumn("episode", sequence=episodes[rows]),
+                    rr.TimeColumn("tick", sequence=cols.tick[changed]),
+                    rr.TimeColumn("episode", sequence=episode[changed]),
                 ]
-                _send_strips(rec, f"world/paths/{i}", head_index, head, head_lens)
+                heads = path[_ranges(first[changed], first[changed] + h[changed])]
+                _send_strips(rec, f"world/paths/{i}", head_index, [heads], [h[changed]])
+            self._heads[k] = int(h[-1])
+            self._paths[k] = path[first[-1] :].copy()

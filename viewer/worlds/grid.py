@@ -21,12 +21,13 @@ Q-table or the teammates or the target have moved since it was last drawn.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from operator import itemgetter
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from bus.messages import WorldState
+from bus.run import StateColumns, WorldState
 from viewer.qtable import QValues
 from viewer.worlds.common import (
     CARRIED_COLOR,
@@ -35,6 +36,8 @@ from viewer.worlds.common import (
     UNVISITED_CELL,
     Drawing,
     agent_color,
+    int_array,
+    lists_of,
 )
 from world.spaces import MultiDiscrete
 
@@ -42,6 +45,7 @@ FREE_CELL = (250, 250, 250)
 HOME_CELL = (200, 232, 200)
 OBSTACLE_CELL = (60, 60, 66)
 GRASP = ("free", "holds left", "holds right", "holds below", "holds above")
+FRAME_KEYS = ("cells", "grasps", "target")
 
 
 class GridDrawing(Drawing):
@@ -94,6 +98,30 @@ class GridDrawing(Drawing):
                 raise ValueError(f"cell {c!r} is not on the {self.width} x {self.height} grid")
         if not all(g.__class__ is int and 0 <= g < len(GRASP) for g in grasps):
             raise ValueError(f"grasps {grasps!r} outside 0..{len(GRASP) - 1}")
+
+    def frame_arrays(self, cols: StateColumns) -> dict[str, np.ndarray]:
+        """The frames of ``cols`` as arrays, ``cells`` (rows, agents, 2), ``grasps`` (rows,
+        agents) and ``target`` (rows, 2); ValueError unless every row passes :meth:`check`
+        (the same checks, once per column; the message does not say which row)."""
+        if cols.world != self.kind:
+            raise ValueError(f"a {cols.world!r} state in a {self.kind} run")
+        n, b, frames = len(self.agents), len(cols), cols.frames
+        try:
+            cells, grasps, target = (list(map(itemgetter(k), frames)) for k in FRAME_KEYS)
+        except KeyError:
+            msg = "a grid frame holds cells and grasps of every agent and a target"
+            raise ValueError(msg) from None
+        where = int_array(lists_of(lists_of(cells, n, "cells"), 2, "a cell"), "cells")
+        where = where.reshape(b, n, 2)
+        target = int_array(lists_of(target, 2, "target"), "target").reshape(b, 2)
+        for xy in (where.reshape(-1, 2), target):
+            if not ((xy >= 1).all() and (xy[:, 0] <= self.width).all()
+                    and (xy[:, 1] <= self.height).all()):  # fmt: skip
+                raise ValueError(f"a cell is not on the {self.width} x {self.height} grid")
+        grasp = int_array(lists_of(grasps, n, "grasps"), "grasps").reshape(b, n)
+        if not ((grasp >= 0).all() and (grasp < len(GRASP)).all()):
+            raise ValueError(f"grasps outside 0..{len(GRASP) - 1}")
+        return {"cells": where, "grasps": grasp, "target": target}
 
     @staticmethod
     def _agents_of(state: WorldState) -> list[tuple[int, int, int]]:
@@ -150,27 +178,30 @@ class GridDrawing(Drawing):
             rec.reset_time()
 
     # -- per tick -------------------------------------------------------------------------------
-    def log_ticks(self, rec: rr.RecordingStream, states: Sequence[WorldState]) -> None:
-        """Agents, target, paths and rewards of consecutive ``state`` messages, as columns."""
-        if not states:
+    def log_ticks(
+        self, rec: rr.RecordingStream, cols: StateColumns, arrays: dict | None = None
+    ) -> None:
+        """Agents, target, paths and rewards of consecutive states, as columns (``arrays``:
+        their :meth:`frame_arrays`, if already read)."""
+        if not len(cols):
             return
+        arrays = arrays if arrays is not None else self.frame_arrays(cols)
         n = len(self.agents)
-        b = len(states)
-        obs = np.array([self._agents_of(s) for s in states], dtype=np.int64).reshape(b, n, 3)
+        b = len(cols)
+        cells, grasp = arrays["cells"], arrays["grasps"]
         xy = np.empty((b, n, 2), dtype=np.float32)
-        xy[..., 0] = obs[..., 0] - 0.5
-        xy[..., 1] = self.height - obs[..., 1] + 0.5
-        grasp = obs[..., 2]
+        xy[..., 0] = cells[..., 0] - 0.5
+        xy[..., 1] = self.height - cells[..., 1] + 0.5
         indexes = [
-            rr.TimeColumn("tick", sequence=[s.tick for s in states]),
-            rr.TimeColumn("episode", sequence=[s.episode for s in states]),
+            rr.TimeColumn("tick", sequence=cols.tick),
+            rr.TimeColumn("episode", sequence=cols.episode),
         ]
         rec.send_columns(
             "world/agents",
             indexes=indexes,
             columns=rr.Points2D.columns(positions=xy.reshape(-1, 2)).partition([n] * b),
         )
-        target = np.array([s.frame["target"] for s in states], dtype=np.float32).reshape(b, 2)
+        target = arrays["target"].astype(np.float32)
         rec.send_columns(
             "world/target",
             indexes=indexes,
@@ -180,16 +211,16 @@ class GridDrawing(Drawing):
         )
         # grasps change a few times an episode: their labels and the target's colour are
         # logged only on the ticks where they change (latest-at carries them in between)
-        changed = []
-        for r, row in enumerate(grasp.tolist()):
-            if tuple(row) != self._grasps:
-                self._grasps = tuple(row)
-                changed.append(r)
-        if changed:
+        moved = np.empty(b, dtype=bool)
+        moved[1:] = (grasp[1:] != grasp[:-1]).any(axis=1)
+        moved[0] = tuple(grasp[0].tolist()) != self._grasps
+        self._grasps = tuple(grasp[-1].tolist())
+        changed = np.flatnonzero(moved)
+        if len(changed):
             rows = grasp[changed].tolist()
             at = [
-                rr.TimeColumn("tick", sequence=[states[r].tick for r in changed]),
-                rr.TimeColumn("episode", sequence=[states[r].episode for r in changed]),
+                rr.TimeColumn("tick", sequence=cols.tick[changed]),
+                rr.TimeColumn("episode", sequence=cols.episode[changed]),
             ]
             names = [
                 [f"{i} {GRASP[g]}" for i, g in zip(self.agents, row, strict=True)] for row in rows
@@ -203,8 +234,8 @@ class GridDrawing(Drawing):
                 labels=["carried" if c else "" for c in carried],
             )
             rec.send_columns("world/target", indexes=at, columns=target)
-        self._log_paths(rec, indexes, states, xy)
-        rewards = np.array([s.rewards for s in states], dtype=np.float64).reshape(b, -1)
+        self._log_paths(rec, indexes, cols, xy)
+        rewards = cols.rewards
         for k, i in enumerate(self.agents):
             if k < rewards.shape[1]:
                 rec.send_columns(
