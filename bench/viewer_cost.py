@@ -23,7 +23,7 @@ episodes.  Timed per phase (thread CPU of the draw loop), and the process's CPU 
     values         value maps redrawn (after a snapshot, or teammates moved)
     snapshots      snapshots decoded (Q-tables read)
     episodes       episode summaries drawn
-    rerun threads  the rest of the process's CPU (Rerun's encoder and file sink)
+    rerun threads  the CPU of the process's other threads (Rerun's batcher, encoder, file sink)
 
 With ``--baseline CHECKOUT`` the same bench runs with that checkout's modules (PYTHONPATH) in
 a child process, alternating with this checkout's over ``--rounds``; the table shows both
@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import gc
 import json
 import os
 import pstats
@@ -124,7 +125,8 @@ def make_run(episodes: int, seed: int, rate: float) -> dict:
 
 
 def thread_cpu() -> dict[str, float]:
-    """CPU seconds of each thread of this process so far, by thread name (Linux)."""
+    """CPU seconds of each thread of this process so far, by thread name ("main" for the
+    main thread; Linux, in clock ticks of 10 ms)."""
     out: dict[str, float] = {}
     tick = os.sysconf("SC_CLK_TCK")
     for task in Path("/proc/self/task").iterdir():
@@ -133,8 +135,23 @@ def thread_cpu() -> dict[str, float]:
             fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
+        name = "main" if task.name == str(os.getpid()) else name
         out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
     return out
+
+
+class GcTime:
+    """Thread-CPU seconds in the cyclic garbage collector, per generation."""
+
+    def __init__(self) -> None:
+        self.seconds, self.t0 = [0.0, 0.0, 0.0], 0.0
+        gc.callbacks.append(self)
+
+    def __call__(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self.t0 = time.thread_time()
+        else:
+            self.seconds[info["generation"]] += time.thread_time() - self.t0
 
 
 class Timed:
@@ -181,13 +198,14 @@ def view(run: dict, rate: float, paced: bool, profile: int, save: Path | None = 
         rec = rr.RecordingStream("wolfpack", recording_id="viewer-cost")
         path = save or Path(tmp) / "bench.rrd"
         rec.set_sinks(rr.FileSink(str(path), write_footer=save is not None))
-        cpu0 = time.process_time()
         bridge = ViewerBridge(None, Keys("viewer-cost"), rec)  # no session: fed directly
         bridge.agents = [0, 1]
         bridge.state_space = MultiDiscrete.from_dict(sc["space"])
         bridge.drawing = drawing_for(sc["world"], sc["scene"], bridge.agents,
                                      MultiDiscrete.from_dict(sc["observation_space"]))  # fmt: skip
         bridge._episodes_total = run["episodes"]
+        if hasattr(bridge, "prepare"):  # this branch's: what the bridge does before it joins
+            bridge.prepare()
         bridge.drawing.log_static(rec)
         draw.log_series_styles(rec, bridge.agents)
         methods = (("decode", "_decode_states"), ("decode", "_check_states"),
@@ -198,6 +216,8 @@ def view(run: dict, rate: float, paced: bool, profile: int, save: Path | None = 
         events, k = run["events"], 0
         tick0, sim = (events[0][0] if events else 0), 0.0
         t_start = time.monotonic()
+        before = thread_cpu()
+        collector = GcTime()
         main0 = time.thread_time()
         if prof:
             prof.enable()
@@ -210,8 +230,12 @@ def view(run: dict, rate: float, paced: bool, profile: int, save: Path | None = 
                 {"states": states, "history": histories, "snapshot": snaps}[kind].append(payload)
                 k += 1
             drain(bridge, states)
-            for p in histories:
-                bridge._episodes(History.decode(p))
+            pages = [History.decode(p) for p in histories]
+            if hasattr(bridge, "_take_states"):  # this branch's bridge: one call a draw
+                bridge._episodes(*pages)
+            else:
+                for page in pages:
+                    bridge._episodes(page)
             for p in snaps:
                 bridge._snapshot(p)
             if paced and k < len(events):
@@ -219,22 +243,23 @@ def view(run: dict, rate: float, paced: bool, profile: int, save: Path | None = 
         if prof:
             prof.disable()
         main = time.thread_time() - main0
-        rec.flush()
-        threads = thread_cpu()
+        rec.flush()  # what Rerun still has to encode and write
+        after = thread_cpu()
         rec.disconnect()
-        cpu = time.process_time() - cpu0
+        threads = {k: v - before.get(k, 0.0) for k, v in after.items()}
         size = path.stat().st_size
     st = bridge.stats
     assert st.ticks == run["ticks"] and st.missed == 0, (st.ticks, run["ticks"], st.missed)
     assert bridge.drops.total == 0, bridge.drops.as_dict()
     out = {n: sum(t.seconds for m, t in timers if m == n) for n, _ in methods}
     out["world encode"] = run["encode_s"]
-    out["rerun threads"] = max(0.0, cpu - main)
+    out["rerun threads"] = sum(v for k, v in threads.items() if k != "main")
     out["draw loop"] = main
-    out["process"] = cpu
+    out["process"] = sum(threads.values())
     out["rrd_bytes"] = size
     out["threads"] = {k: round(v, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1])}
     out["ticks"] = run["ticks"]
+    out["gc_seconds"] = [round(x, 4) for x in collector.seconds]
     if prof:
         stats = pstats.Stats(prof)
         stats.sort_stats("tottime").print_stats(profile)

@@ -409,7 +409,9 @@ def _columns_of(records: list) -> StateColumns | None:
         )
     except KeyError:
         return None  # a field missing
-    if _types(v) != {int} or set(v) != {WorldState.schema_version} or set(kind) != {"state"}:
+    if _types(v) != {int} or set(v) != {WorldState.schema_version}:
+        return None
+    if _types(kind) != {str} or set(kind) != {"state"}:
         return None
     ints = []
     for col in (tick, episode, step):

@@ -11,7 +11,7 @@ from bus.codec import SCHEMA_VERSION, MessageError
 from bus.drops import DropCounter
 from bus.keys import Keys
 from bus.messages import ALL_MESSAGES
-from bus.run import EpisodeEnd, Scene, SnapshotMsg, WorldInfo, WorldState
+from bus.run import EpisodeEnd, Scene, SnapshotMsg, StateBatch, StateColumns, WorldInfo, WorldState
 from bus.session import make_config
 from bus.ticks import Act, Obs
 
@@ -304,3 +304,96 @@ def test_hot_path_packers_give_the_bytes_of_encode(tick, lanes, method, saved, a
     )
     assert Act.pack(tick, a, saved, answered, failed) == Act(tick, a, saved, answered,
                                                              failed).encode()  # fmt: skip
+
+
+grid_state = st.tuples(
+    st.integers(0, 2**63 - 1),
+    st.integers(0, 2**40),
+    st.integers(0, 500),
+    st.sampled_from(["grid", "arena"]),
+    st.lists(st.integers(-(2**31), 2**31 - 1), min_size=6, max_size=6).map(tuple),
+    st.lists(st.floats(allow_nan=False, allow_infinity=False), min_size=2, max_size=2).map(tuple),
+    st.booleans(),
+    st.booleans(),
+    st.just(GRID_FRAME),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(grid_state)
+def test_the_worlds_state_packer_gives_the_bytes_of_encode(state):
+    assert WorldState.pack(*state) == WorldState(*state).encode()
+
+
+STATE_KEYS = ["v", "kind", "tick", "episode", "step", "world", "observation", "rewards",
+              "terminated", "truncated", "frame"]  # fmt: skip
+
+
+def _outcome(decode, payload):
+    """("ok", the states) or ("refused", reason) of a decode of ``payload``."""
+    try:
+        got = decode(payload)
+    except MessageError as exc:
+        return "refused", exc.reason
+    return "ok", got.states() if isinstance(got, StateColumns) else list(got)
+
+
+@settings(max_examples=500, deadline=None)
+@given(
+    st.lists(grid_state, min_size=1, max_size=6),
+    st.lists(
+        st.tuples(
+            st.integers(0, 5),
+            st.sampled_from(STATE_KEYS),
+            st.none()
+            | json_like
+            | st.just("<deleted>")
+            | st.integers(2**63, 2**64 - 1)
+            | st.lists(st.integers(-(2**33), 2**33) | st.floats() | st.booleans(), max_size=7),
+        ),
+        max_size=3,
+    ),
+)
+def test_state_batches_as_columns_accept_and_refuse_what_decode_does(states, changes):
+    """StateBatch.columns against the per-state reference (StateBatch.decode), on valid
+    batches with a few fields of a few states replaced by anything (or taken out): the same
+    verdict and reason, the same states."""
+    records = [msgpack.unpackb(WorldState(*s).encode()) for s in states]
+    for row, name, value in changes:
+        rec = records[row % len(records)]
+        if value == "<deleted>":
+            rec.pop(name, None)
+        else:
+            rec[name] = value
+    payload = StateBatch.pack([msgpack.packb(r) for r in records])
+    reference = _outcome(lambda p: StateBatch.decode(p).records, payload)
+    assert _outcome(StateBatch.columns, payload) == reference
+
+
+def test_state_batches_as_columns_refuse_garbage_saying_why():
+    good = WorldState(1, 0, 0, "grid", (2, 1, 0, 7, 1, 0), (0.0, 0.0), False, False, GRID_FRAME)
+    rec = msgpack.unpackb(good.encode())
+    cases = {
+        b"\xc1": "malformed",
+        b"x" * (StateBatch.max_bytes + 1): "oversized",
+        msgpack.packb({"v": 9, "kind": "states", "records": [rec]}): "version",
+        msgpack.packb({"v": 1, "kind": "state", "records": [rec]}): "kind",
+        msgpack.packb({"v": 1, "kind": "states", "records": []}): "field",
+        msgpack.packb({"v": 1, "kind": "states", "records": [rec] * 257}): "field",
+        StateBatch.pack([msgpack.packb({**rec, "v": 1})]): "version",
+        StateBatch.pack([msgpack.packb({**rec, "tick": -1})]): "range",
+        StateBatch.pack([msgpack.packb({**rec, "rewards": [float("nan"), 0.0]})]): "range",
+        StateBatch.pack([good.encode(), msgpack.packb({**rec, "terminated": 1})]): "field",
+        StateBatch.pack([msgpack.packb({**rec, "observation": [2**31]})]): "range",
+    }
+    for payload, why in cases.items():
+        with pytest.raises(MessageError) as exc:
+            StateBatch.columns(payload)
+        assert exc.value.reason == why, (payload[:40], exc.value)
+    cols = StateBatch.columns(StateBatch.pack([good.encode()] * 3))
+    assert isinstance(cols, StateColumns) and cols.states() == [good] * 3
+    assert cols.observation.shape == (3, 6) and cols.rewards.shape == (3, 2)
+    # valid states that do not make columns (two widths) come back as messages
+    short = WorldState(2, 0, 1, "grid", (2, 1, 0), (0.0, 0.0), False, False, GRID_FRAME)
+    both = StateBatch.columns(StateBatch.pack([good.encode(), short.encode()]))
+    assert both == (good, short)

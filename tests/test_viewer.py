@@ -18,6 +18,7 @@ import rerun.chunk
 import zenoh
 
 from bus.approximation import Answer
+from bus.keys import Keys
 from bus.net import free_port
 from bus.run import EpisodeEnd, SnapshotMsg, StateBatch, WorldState
 from deploy.local import train_local
@@ -25,6 +26,7 @@ from deploy.spec import load_spec
 from storage.rundir import RunDir
 from viewer import draw
 from viewer.blueprint import blueprint
+from viewer.bridge import ViewerBridge
 from viewer.qtable import QTable
 from viewer.worlds import drawing_for
 from viewer.worlds.common import PATH_CHUNK, UNVISITED_CELL
@@ -136,6 +138,62 @@ def test_messages_become_the_entities_and_timelines_the_viewer_shows(tmp_path):
         assert got[f"/q/{i}/policy"].column("Arrows2D:labels")[0] == value_labels
     assert got["/approximator/latency_ms/kernel"].column("Scalars:scalars") == [[0.812]]
     assert "answer" in got["/approximator/answers"].timelines
+
+
+def test_a_draws_states_are_checked_at_once_and_bad_ones_dropped_one_by_one(tmp_path):
+    """The viewer's draw of world/states batches (no bus: the batches are given): a clean
+    draw's states checked once per column, a draw holding bad states checked state by state,
+    each dropped with its reason, the others drawn; every drawn tick in the recording."""
+    spec = load_spec(PAPER).with_overrides(episodes=2)
+    env = spec.world.build(spec.world_seed())
+    states = rollout(env, 2)
+    out = tmp_path / "checks.rrd"
+    rec = rr.RecordingStream("wolfpack", recording_id="checks")
+    rec.set_sinks(rr.FileSink(str(out)))
+    bridge = ViewerBridge(None, Keys("checks"), rec)  # its draw loop only: no session
+    bridge.agents, bridge.state_space = [0, 1], env.state_space
+    bridge.drawing = drawing_for("grid", env.layout.to_dict(), [0, 1], env.observation_space)
+
+    def raw(st: WorldState, **change) -> bytes:
+        m = msgpack.unpackb(st.encode())
+        for k, v in change.items():
+            m[k] = v
+        return msgpack.packb(m)
+
+    good = [s.encode() for s in states]
+    bridge._take_states([StateBatch.pack(good[:50]), StateBatch.pack(good[50:90])])  # clean
+    assert bridge.stats.ticks == 90 and bridge.drops.total == 0
+    s = states
+    bridge._take_states([
+        StateBatch.pack([good[90], raw(s[91], observation=[99, 1, 0, 7, 1, 0]), good[92]]),
+        StateBatch.pack([raw(s[93], frame={**s[93].frame, "cells": [[2, 1], [9, 1]]}),
+                         raw(s[94], rewards=[0.0, 0.0, 0.0]), good[95], good[80], good[95]]),
+        b"\xc1",  # not msgpack: the whole batch
+        StateBatch.pack([raw(s[96], world="arena"), good[97]]),
+        StateBatch.pack([good[98], raw(s[99], observation=[2, 1, 0])]),  # two widths
+    ])  # fmt: skip
+    assert bridge.drops.as_dict() == {
+        "state/range": 3,  # outside the state space, three rewards, a short observation
+        "state/frame": 2,  # a cell off the grid, an arena state in a grid run
+        "state/stale-tick": 2,  # tick 80 after 95 (drawn already), 95 twice
+        "state/malformed": 1,
+    }
+    drawn = [90, 92, 95, 97, 98]
+    assert bridge.stats.ticks == 90 + len(drawn) and bridge.stats.last_tick == 98
+    assert bridge.stats.missed == 98 - 89 - len(drawn)  # 91, 93, 94, 96 never drawn
+    bridge._take_states([StateBatch.pack(good[100:])])  # clean again
+    assert bridge.stats.ticks == len(states) - 5 and bridge.stats.last_tick == states[-1].tick
+    assert bridge.stats.missed == 5  # and 99
+    rec.flush()
+    rec.disconnect()
+    got = rrd.read(out)
+    ticks = [*range(90), *drawn, *range(100, len(states))]
+    o = {st.tick: st.observation for st in states}
+    assert got["/world/agents"].column("Points2D:positions") == [
+        [[o[t][0] - 0.5, 7 - o[t][1] + 0.5], [o[t][3] - 0.5, 7 - o[t][4] + 0.5]] for t in ticks
+    ]  # (rows sorted by tick)
+    assert got["/reward/0"].column("tick") == ticks
+    assert got["/viewer/missed_ticks"].column("Scalars:scalars") == [[4.0], [5.0]]
 
 
 @pytest.mark.multiprocess

@@ -23,6 +23,7 @@ that calls :meth:`ViewerBridge.run`, through the plain functions of :mod:`viewer
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import threading
@@ -43,6 +44,7 @@ from viewer import draw
 from viewer.blueprint import blueprint
 from viewer.qtable import QTable
 from viewer.worlds import drawing_for
+from viewer.worlds.common import value_colormap
 from world.spaces import MultiDiscrete
 
 log = logging.getLogger("wolfpack.viewer")
@@ -129,10 +131,22 @@ class ViewerBridge:
             self._world_gone.set()
 
     # -- main ---------------------------------------------------------------------------------
+    @staticmethod
+    def prepare() -> None:
+        """What a viewer does before it announces itself (``wolfpack up`` starts the world
+        once it has): load the colour map of the value maps, which imports matplotlib, and
+        move everything loaded so far out of the garbage collector's sight (``gc.freeze``:
+        the modules of Rerun, numpy and Zenoh are never garbage, and the full collections
+        that a draw's decoded messages trigger would otherwise walk them all each time)."""
+        value_colormap()
+        gc.collect()
+        gc.freeze()
+
     def run(self, stop: threading.Event | None = None) -> ViewerStats:
         stop = stop or threading.Event()
         s, k = self.session, self.keys
         t0 = time.monotonic()
+        self.prepare()
         ring = zenoh.handlers.RingChannel
         subs = {
             "state": s.declare_subscriber(k.world_states, ring(STATE_RING)),

@@ -11,7 +11,14 @@ import rerun.blueprint as rrb
 
 from bus.run import StateColumns, WorldState
 from viewer.qtable import QValues
-from viewer.worlds.common import CARRIED_COLOR, TARGET_COLOR, UNVISITED_CELL, Drawing, agent_color
+from viewer.worlds.common import (
+    CARRIED_COLOR,
+    TARGET_COLOR,
+    UNVISITED_CELL,
+    Drawing,
+    agent_color,
+    value_colors,
+)
 from world.spaces import MultiDiscrete
 
 READING_COLORS = ((225, 45, 45), (240, 160, 20), (60, 170, 80))  # l = 0 near, 1 medium, 2 far
@@ -254,13 +261,8 @@ class ArenaDrawing(Drawing):
                     values.append(float(np.max(learner.q_values(s))))
                     actions.append(learner.greedy_action(s))
         if values:
-            import matplotlib
-
-            lo, hi = min(values), max(values)
-            span = hi - lo if hi > lo else 1.0
-            cmap = matplotlib.colormaps["viridis"]
-            for (p, d), v in zip(cells, values, strict=True):
-                img[d, p] = [round(255 * c) for c in cmap(((v - lo) / span) ** 0.5)[:3]]
+            where = np.array(cells, dtype=np.int64)
+            img[where[:, 1], where[:, 0]] = value_colors(values)
         return img, [(p + 0.5, d + 0.5) for p, d in cells], actions, values
 
     def value_context(self, agent: int, state: WorldState | None) -> tuple:

@@ -3,6 +3,7 @@ current episode (two line strips, sent as Arrow columns), reading frames into ar
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
@@ -44,6 +45,24 @@ def _send_strips(rec, entity: str, indexes, parts: list, lengths: list) -> None:
         pa.array(offsets), inner, type=LineStrip2DBatch._ARROW_DATATYPE
     )
     rec.send_columns(entity, indexes=indexes, columns=rr.LineStrips2D.columns(strips=strips))
+
+
+@functools.cache
+def value_colormap():
+    """Matplotlib's viridis, which value maps are coloured with (importing matplotlib costs
+    about half a second of CPU: a viewer does it before it announces itself, not mid-run)."""
+    import matplotlib
+
+    return matplotlib.colormaps["viridis"]
+
+
+def value_colors(values: list[float]) -> np.ndarray:
+    """(len(values), 3) uint8: each value's viridis colour, the values scaled to their range
+    and square-rooted (most values are small); one colour-map call for all of them."""
+    lo, hi = min(values), max(values)
+    span = hi - lo if hi > lo else 1.0
+    rgba = value_colormap()([((v - lo) / span) ** 0.5 for v in values])
+    return np.rint(255 * rgba[:, :3]).astype(np.uint8)
 
 
 def lists_of(values: list, width: int, what: str) -> list:

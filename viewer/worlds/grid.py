@@ -38,6 +38,7 @@ from viewer.worlds.common import (
     agent_color,
     int_array,
     lists_of,
+    value_colors,
 )
 from world.spaces import MultiDiscrete
 
@@ -282,15 +283,10 @@ class GridDrawing(Drawing):
                 actions.append(learner.greedy_action(s))
         origins, vectors, labels = [], [], []
         if values:
-            import matplotlib
-
-            lo, hi = min(values), max(values)
-            span = hi - lo if hi > lo else 1.0
-            cmap = matplotlib.colormaps["viridis"]
+            where = np.array(cells, dtype=np.int64)
+            img[self.height - where[:, 1], where[:, 0] - 1] = value_colors(values)
             step = ((-0.35, 0.0), (0.35, 0.0), (0.0, 0.35), (0.0, -0.35), (0.0, 0.0))
             for (x, y), v, a in zip(cells, values, actions, strict=True):
-                rgb = cmap(((v - lo) / span) ** 0.5)[:3]  # most values are small
-                img[self.height - y, x - 1] = [round(255 * c) for c in rgb]
                 origins.append(self.center(x, y))
                 vectors.append(step[a] if 0 <= a < len(step) else (0.0, 0.0))
                 labels.append(f"{v:.2f}")

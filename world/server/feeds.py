@@ -112,7 +112,7 @@ class Feeds:
         v = views[0]
         if v.episode[0] is None:
             return
-        state = WorldState(
+        state = WorldState.pack(
             v.tick,
             v.episode[0],
             v.step[0],
@@ -122,7 +122,7 @@ class Feeds:
             v.terminated[0],
             v.truncated[0],
             self.env.frame(),
-        ).encode()
+        )
         if self._state_watched:
             self._state.put(state)
         if self._states_watched:
