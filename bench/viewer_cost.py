@@ -217,6 +217,7 @@ def view(run: dict, rate: float, paced: bool, profile: int, save: Path | None = 
         tick0, sim = (events[0][0] if events else 0), 0.0
         t_start = time.monotonic()
         before = thread_cpu()
+        loaded = set(sys.modules)
         collector = GcTime()
         main0 = time.thread_time()
         if prof:
@@ -260,6 +261,7 @@ def view(run: dict, rate: float, paced: bool, profile: int, save: Path | None = 
     out["threads"] = {k: round(v, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1])}
     out["ticks"] = run["ticks"]
     out["gc_seconds"] = [round(x, 4) for x in collector.seconds]
+    out["imported_mid_run"] = len(set(sys.modules) - loaded)
     if prof:
         stats = pstats.Stats(prof)
         stats.sort_stats("tottime").print_stats(profile)
@@ -377,7 +379,7 @@ def main() -> int:
         return compare(args)
     if args.profile:
         res = one(args)
-        print(json.dumps({k: round(v, 4) for k, v in res.items()}))
+        print(json.dumps(res, default=str))
         return 0
     from _machine import machine_info, machine_line
 

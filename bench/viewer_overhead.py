@@ -4,6 +4,16 @@ Run from the project root, in the project's virtualenv::
 
     python bench/viewer_overhead.py              # 3 rounds of 2,000-episode runs, ~12 min
     python bench/viewer_overhead.py --quick      # 1 round of 300 episodes
+    python bench/viewer_overhead.py --up --episodes 400 --baseline /tmp/viewer-base
+
+``--up``: each round runs ``wolfpack up`` and ``wolfpack up --viewer`` (the whole run as a
+user starts it: router, world, agents, approximator, and the viewer recording
+``runs/<name>/run.rrd``), the ratio of their ticks/s per round; with ``--baseline
+CHECKOUT`` the same two runs of another checkout's code (its own ``.venv``, e.g. a ``git
+worktree`` of main, run with that checkout as PYTHONPATH and working directory) in the same
+rounds, the four runs of a round in an order shuffled per round.  The load average at the
+start of every run is kept and shown (other work on the machine moves ticks/s far more
+than a viewer does).
 
 Every round runs the same 2-agent run (``deploy/specs/grid-paper.toml``, 2,000 episodes,
 seed 0; router, world and two agents as separate processes on this machine, as ``wolfpack
@@ -34,6 +44,7 @@ import argparse
 import hashlib
 import json
 import os
+import random
 import signal
 import statistics
 import subprocess
@@ -189,6 +200,113 @@ def one_run(condition: str, episodes: int, work: Path, index: int) -> dict:
     return row
 
 
+def up_run(viewer: bool, episodes: int, work: Path, index: int, checkout: Path | None) -> dict:
+    """One ``wolfpack up`` (``--viewer``) of grid-paper, seed 0: the world's ticks/s, and the
+    viewer's stats (every tick drawn?)."""
+    run = f"up-{index}"
+    code = checkout or ROOT
+    python = code / ".venv" / "bin" / "python"
+    argv = [str(python if python.exists() else sys.executable), "-m", "deploy.cli",
+            "--log-level", "WARNING", "up", "--spec", str(SPEC), "--episodes", str(episodes),
+            "--seed", "0", "--run", run, "--runs-dir", str(work), "--listen",
+            f"tcp/127.0.0.1:{free_port()}", "--no-progress"]  # fmt: skip
+    argv += ["--viewer"] if viewer else []
+    env = dict(os.environ, PYTHONPATH=str(code), PYTHONUNBUFFERED="1")
+    load = [round(x, 2) for x in os.getloadavg()]
+    t0 = time.monotonic()
+    r = subprocess.run(argv, cwd=code, env=env, stdin=subprocess.DEVNULL,
+                       capture_output=True, text=True, timeout=1800)  # fmt: skip
+    wall = time.monotonic() - t0
+    if r.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv)} exited {r.returncode}:\n{r.stderr[-2000:]}")
+    run_dir = work / run
+    stats = json.loads((run_dir / "world-0.stats.json").read_text())
+    row = {
+        "checkout": "baseline" if checkout else "this",
+        "condition": "up --viewer" if viewer else "up",
+        "load_at_start": load,
+        "ticks": stats["ticks"],
+        "ticks_per_second": stats["ticks_per_second"],
+        "tick_max_us": stats["tick_latency_us"]["max"],
+        "resends": stats["resends"],
+        "wall_s": round(wall, 1),
+        "snapshots": [
+            hashlib.sha256((run_dir / f"agent-{i}" / "snapshot.msgpack").read_bytes()).hexdigest()
+            for i in (0, 1)
+        ],
+    }
+    if viewer:
+        v = json.loads((run_dir / "viewer-0.stats.json").read_text())
+        row["viewer"] = {k: v[k] for k in ("cpu_seconds", "peak_rss_kib", "ticks", "missed")}
+    return row
+
+
+def up_rounds(args) -> int:
+    """``--up``: ``wolfpack up`` with and without ``--viewer``, this checkout's code and
+    (``--baseline``) another's, in interleaved rounds."""
+    machine = machine_info()
+    plan = [(c, v) for c in ([None, args.baseline] if args.baseline else [None])
+            for v in (False, True)]  # fmt: skip
+    rng = random.Random(0)
+    rows, index = [], 0
+    with tempfile.TemporaryDirectory(prefix="wolfpack-viewer-up-") as tmp:
+        for r in range(args.rounds):
+            order = plan[:]
+            rng.shuffle(order)
+            for checkout, viewer in order:
+                index += 1
+                row = up_run(viewer, args.episodes, Path(tmp), index, checkout)
+                row["round"] = r
+                rows.append(row)
+                v = row.get("viewer")
+                print(
+                    f"round {r} {row['checkout']:>8} {row['condition']:>11}: "
+                    f"{row['ticks_per_second']:,.0f} ticks/s, load {row['load_at_start'][0]:.1f}"
+                    + (f", viewer {v['ticks']:,} ticks, {v['missed']} missed, "
+                       f"{v['cpu_seconds']:.1f} s CPU" if v else ""),
+                    flush=True,
+                )  # fmt: skip
+    machine["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
+    print(f"\nwolfpack up --viewer / wolfpack up, {args.rounds} rounds of {args.episodes} "
+          f"grid-paper episodes (seed 0), interleaved")  # fmt: skip
+    print(f"machine: {machine_line(machine)}; load at the end "
+          f"{' '.join(str(x) for x in machine['loadavg_end'])}")  # fmt: skip
+    print(up_table(rows))
+    same = len({tuple(r["snapshots"]) for r in rows}) == 1
+    missed = sum(r["viewer"]["missed"] for r in rows if "viewer" in r)
+    print(f"final snapshots equal in every run: {same}; ticks missed by the viewers: {missed}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"machine": machine, "rows": rows}, indent=2) + "\n")
+    return 0
+
+
+def up_table(rows: list[dict]) -> str:
+    lines = [
+        "| code | up ticks/s (median) | up --viewer ticks/s (median) | up --viewer / up, per "
+        "round | **median** | load at the starts | viewer CPU s (median) |",
+        "|---|---:|---:|---|---:|---|---:|",
+    ]
+    for name in ("this", "baseline"):
+        mine = [r for r in rows if r["checkout"] == name]
+        if not mine:
+            continue
+        by = {(r["round"], r["condition"]): r for r in mine}
+        rounds = sorted({r["round"] for r in mine})
+        ratios = [by[k, "up --viewer"]["ticks_per_second"] / by[k, "up"]["ticks_per_second"]
+                  for k in rounds]  # fmt: skip
+        plain = [r["ticks_per_second"] for r in mine if r["condition"] == "up"]
+        seen = [r["ticks_per_second"] for r in mine if r["condition"] == "up --viewer"]
+        loads = [r["load_at_start"][0] for r in mine]
+        cpu = [r["viewer"]["cpu_seconds"] for r in mine if "viewer" in r]
+        label = "this branch" if name == "this" else "baseline (main)"
+        lines.append(
+            f"| {label} | {statistics.median(plain):,.0f} | {statistics.median(seen):,.0f} | "
+            f"{', '.join(f'{x:.2f}' for x in ratios)} | **{statistics.median(ratios):.2f}** | "
+            f"{min(loads):.1f}-{max(loads):.1f} | {statistics.median(cpu):.1f} |"
+        )
+    return "\n".join(lines)
+
+
 def wait_token(endpoint: str, key: str, timeout: float = 60) -> None:
     import zenoh
 
@@ -216,7 +334,15 @@ def main() -> int:
         help=f"comma-separated subset of {', '.join(CONDITIONS)} (alone is always run)",
     )
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--up", action="store_true",
+                    help="wolfpack up and up --viewer in each round (module doc)")  # fmt: skip
+    ap.add_argument("--baseline", type=Path, metavar="CHECKOUT",
+                    help="with --up: also another checkout's code in every round")  # fmt: skip
     args = ap.parse_args()
+    if args.up:
+        if args.quick:
+            args.rounds, args.episodes = 1, 300
+        return up_rounds(args)
     if args.quick:
         args.rounds, args.episodes = 1, 300
     chosen = tuple(c for c in CONDITIONS if c == "alone" or c in args.conditions.split(","))

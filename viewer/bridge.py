@@ -30,6 +30,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import rerun as rr
 import zenoh
 
@@ -134,11 +135,14 @@ class ViewerBridge:
     @staticmethod
     def prepare() -> None:
         """What a viewer does before it announces itself (``wolfpack up`` starts the world
-        once it has): load the colour map of the value maps, which imports matplotlib, and
-        move everything loaded so far out of the garbage collector's sight (``gc.freeze``:
-        the modules of Rerun, numpy and Zenoh are never garbage, and the full collections
-        that a draw's decoded messages trigger would otherwise walk them all each time)."""
+        once it has), not in the middle of the run: what its first value map would import
+        (matplotlib's colour map; pyarrow imports pandas, when installed, on Rerun's first
+        image: over a second of CPU here, without bytecode caches), then everything loaded
+        so far moved out of the garbage collector's sight (``gc.freeze``: the modules of
+        Rerun, numpy and Zenoh are never garbage, and the full collections that a draw's
+        decoded messages trigger would otherwise walk them all each time)."""
         value_colormap()
+        rr.Image(np.zeros((1, 1, 3), dtype=np.uint8))
         gc.collect()
         gc.freeze()
 
