@@ -309,13 +309,13 @@ def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs,
         os.kill(stopped.pid, signal.SIGSTOP)  # hung: its socket is never read again
         wait_episode(5)
         os.kill(killed.pid, signal.SIGKILL)
-        wait_episode(8)
+        wait_episode(6)  # (a viewer loads what it draws with before it is alive: start it early)
         _viewer(procs, "late", run, router, tmp_path, "--exit-at-end")
         wait_token(z, f"wolfpack/{run}/alive/viewer/late")
         # a client of any language can ask for the history (the README's contract)
         replies = list(z.get(f"wolfpack/{run}/world/history?since=2", timeout=5.0))
         page = msgpack.unpackb(replies[0].ok.payload.to_bytes())
-        assert page["kind"] == "history" and page["first"] == 2 and page["finished"] >= 9
+        assert page["kind"] == "history" and page["first"] == 2 and page["finished"] >= 7
         assert [e["episode"] for e in page["records"]][:3] == [2, 3, 4]
         assert page["agents"] == [0, 1] and page["episodes"] == episodes
         time.sleep(1.0)  # the late viewer has the world's info and draws
@@ -344,7 +344,7 @@ def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs,
                 "answer/malformed", "answer/version"):  # fmt: skip
         assert stats["drops"].get(key, 0) >= 1, (key, stats["drops"])
     got = rrd.read(tmp_path / "late.rrd")
-    # the whole episode history, although it attached after episode 15 ...
+    # the whole episode history, although it attached after episode 6 ...
     assert got["/episode/steps"].rows == episodes + 1
     assert got["/episode/steps"].column("episode") == list(range(episodes))
     # ... and the world from its first tick on
