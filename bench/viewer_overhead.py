@@ -273,8 +273,7 @@ def up_rounds(args) -> int:
           f"{' '.join(str(x) for x in machine['loadavg_end'])}")  # fmt: skip
     print(up_table(rows))
     same = len({tuple(r["snapshots"]) for r in rows}) == 1
-    missed = sum(r["viewer"]["missed"] for r in rows if "viewer" in r)
-    print(f"final snapshots equal in every run: {same}; ticks missed by the viewers: {missed}")
+    print(f"final snapshots equal in every run: {same}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"machine": machine, "rows": rows}, indent=2) + "\n")
     return 0
@@ -283,8 +282,8 @@ def up_rounds(args) -> int:
 def up_table(rows: list[dict]) -> str:
     lines = [
         "| code | up ticks/s (median) | up --viewer ticks/s (median) | up --viewer / up, per "
-        "round | **median** | load at the starts | viewer CPU s (median) |",
-        "|---|---:|---:|---|---:|---|---:|",
+        "round | **median** | load at the starts | viewer CPU s (median) | ticks missed |",
+        "|---|---:|---:|---|---:|---|---:|---:|",
     ]
     for name in ("this", "baseline"):
         mine = [r for r in rows if r["checkout"] == name]
@@ -302,7 +301,8 @@ def up_table(rows: list[dict]) -> str:
         lines.append(
             f"| {label} | {statistics.median(plain):,.0f} | {statistics.median(seen):,.0f} | "
             f"{', '.join(f'{x:.2f}' for x in ratios)} | **{statistics.median(ratios):.2f}** | "
-            f"{min(loads):.1f}-{max(loads):.1f} | {statistics.median(cpu):.1f} |"
+            f"{min(loads):.1f}-{max(loads):.1f} | {statistics.median(cpu):.1f} | "
+            f"{sum(r['viewer']['missed'] for r in mine if 'viewer' in r)} |"
         )
     return "\n".join(lines)
 
