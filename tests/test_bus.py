@@ -329,7 +329,7 @@ STATE_KEYS = ["v", "kind", "tick", "episode", "step", "world", "observation", "r
               "terminated", "truncated", "frame"]  # fmt: skip
 
 
-def _outcome(decode, payload):
+def _batch_outcome(decode, payload):
     """("ok", the states) or ("refused", reason) of a decode of ``payload``."""
     try:
         got = decode(payload)
@@ -366,8 +366,8 @@ def test_state_batches_as_columns_accept_and_refuse_what_decode_does(states, cha
         else:
             rec[name] = value
     payload = StateBatch.pack([msgpack.packb(r) for r in records])
-    reference = _outcome(lambda p: StateBatch.decode(p).records, payload)
-    assert _outcome(StateBatch.columns, payload) == reference
+    reference = _batch_outcome(lambda p: StateBatch.decode(p).records, payload)
+    assert _batch_outcome(StateBatch.columns, payload) == reference
 
 
 def test_state_batches_as_columns_refuse_garbage_saying_why():
