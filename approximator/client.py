@@ -17,6 +17,7 @@ from bus.keys import Keys
 from bus.session import payload_bytes
 
 log = logging.getLogger("wolfpack.approximator")
+_NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
 
 
 class ServiceError(ReasonError, RuntimeError):
@@ -29,8 +30,12 @@ class ApproximatorClient:
         self.keys = keys
 
     def _get(self, key: str, payload: bytes, decode, timeout: float):
+        """The first reply that decodes: consolidation off, so it is handed over as soon
+        as it arrives (not held until the query's final message)."""
         last = ServiceError("timeout", f"no reply on {key} within {timeout:g}s")
-        for reply in self.session.get(key, payload=payload, timeout=timeout):
+        for reply in self.session.get(
+            key, payload=payload, consolidation=_NO_CONSOLIDATION, timeout=timeout
+        ):
             if reply.ok is not None:
                 try:
                     return decode(payload_bytes(reply.ok))
@@ -50,8 +55,13 @@ class ApproximatorClient:
         req = FitRequest(tuple(methods), dict(options or {})).encode()
         return self._get(self.keys.approximator_fit, req, FitResult.decode, timeout)
 
-    def act(self, states, method: str, *, timeout: float = 1.0) -> ActResult:
-        req = ActRequest(tuple(tuple(int(x) for x in s) for s in states), method).encode()
+    def act(
+        self, states, method: str, *, timeout: float = 1.0, agent: int | None = None
+    ) -> ActResult:
+        """Actions for ``states``: every agent's, or with ``agent`` that agent's alone (a
+        service that predates the field answers every agent's: look the column up in
+        ``agents`` either way)."""
+        req = ActRequest(tuple(tuple(int(x) for x in s) for s in states), method, agent).encode()
         return self._get(self.keys.approximator_act, req, ActResult.decode, timeout)
 
 
@@ -72,7 +82,9 @@ class BusFallback:
 
     def __call__(self, observation: Sequence[int]) -> int | None:
         try:
-            res = self.client.act([observation], self.method, timeout=self.timeout)
+            res = self.client.act(
+                [observation], self.method, timeout=self.timeout, agent=self.agent_id
+            )
             action = res.actions[0][res.agents.index(self.agent_id)]
         except ServiceError as exc:
             self.failures[exc.reason] += 1
@@ -95,7 +107,7 @@ def bus_ask(client: ApproximatorClient, agent_id: int, method: str, *, timeout: 
 
     def ask(observations: Sequence[Sequence[int]]) -> list[int]:
         try:
-            res = client.act(observations, method, timeout=timeout)
+            res = client.act(observations, method, timeout=timeout, agent=agent_id)
         except ServiceError as exc:
             raise AskFailed(exc.reason, str(exc)) from None
         try:

@@ -12,10 +12,12 @@ Given a session (I/O injected; this module never opens one) it:
   Fits are serialised (one at a time, on the fit queryable's own thread); act queries go on
   being answered by the previous model until the new one is ready, then it is swapped in
   and saved;
-* ``approximator/act`` (queryable): one action per agent per state, the model version, and
-  the distance to the nearest training state; each answer is also published on
-  ``approximator/answers`` (congestion control DROP, for viewers; encoded only while
-  something subscribes);
+* ``approximator/act`` (queryable): one action per agent per state (only the asking agent's
+  when the query names it), the model version, and the distance to the nearest training
+  state; each answer is also published on ``approximator/answers`` (congestion control
+  DROP, for viewers; encoded only while something subscribes).  Replied from zenoh's own
+  thread (no hand-off to a Python thread); a state is computed once per model version
+  (:class:`approximator.cache.AnswerCache`), however many agents ask for it;
 * declares ``alive/approximator/0``.
 
 A bad request gets an ``error`` reply (reason and message), is logged and counted like
@@ -28,11 +30,14 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from operator import itemgetter
 
 import numpy as np
 import zenoh
+from zenoh.handlers import Callback
 
 from approximator.base import ModelError
+from approximator.cache import DEFAULT_STATES, AnswerCache
 from approximator.data import from_snapshots
 from approximator.models import build_model
 from approximator.store import ModelStore
@@ -47,6 +52,7 @@ from learner.snapshot import SnapshotError, unpack_snapshot
 from world.spaces import MultiDiscrete
 
 log = logging.getLogger("wolfpack.approximator")
+_first, _second = itemgetter(0), itemgetter(1)
 
 
 class RequestError(ReasonError):
@@ -64,6 +70,7 @@ class ApproximatorService:
         *,
         query_timeout: float = 2.0,
         on_fit: Callable[[dict], None] | None = None,
+        cache_states: int = DEFAULT_STATES,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -72,6 +79,8 @@ class ApproximatorService:
         self.on_fit = on_fit
         self.drops = DropCounter(log)
         self.counts = {"fits": 0, "act_queries": 0, "states_answered": 0, "snapshots": 0}
+        self.cache = AnswerCache(cache_states)
+        self._bounds: tuple[object, int, np.ndarray, np.ndarray] | None = None  # (space of)
         self._lock = threading.Lock()  # guards snapshots, info, models
         self._fit_lock = threading.Lock()  # one fit at a time
         self._snapshots: dict[int, SnapshotMsg] = store.load_snapshots()
@@ -80,6 +89,7 @@ class ApproximatorService:
         for model, _ in self._models.values():  # warm up before the first query
             model.act(model._train_obs[:1])
         self._answers = None
+        self._act_key: zenoh.KeyExpr | None = None
         self._answers_watched = False
         if self._models:
             log.info(
@@ -137,6 +147,8 @@ class ApproximatorService:
                                 self.keys.root, info.spec_digest)  # fmt: skip
                     self._snapshots.clear()
                     self.store.clear_snapshots()
+                if old is not None and old.observation_space != info.observation_space:
+                    self.cache.clear()  # its states were checked against the old space
                 self._info = info
             self.store.save_info(raw)
             return
@@ -232,53 +244,97 @@ class ApproximatorService:
 
     # -- act --------------------------------------------------------------------------------
     def _on_act(self, query: zenoh.Query) -> None:
+        """On zenoh's receiving thread (``Callback(indirect=False)``): decode, answer, reply,
+        and drop the query at once so the final reply goes out with the answer."""
         t0 = time.perf_counter()
         try:
-            req = ActRequest.decode(payload_bytes(query))
-            result = self.act(req.states, req.method)
-        except MessageError as exc:
+            p = query.payload
+            req = ActRequest.decode(b"" if p is None else p.to_bytes())
+            result, full = self.answer(req.states, req.method, req.agent)
+        except (MessageError, RequestError) as exc:
             self._refuse(query, "act", exc.reason, str(exc))
+            query.drop()
             return
-        except RequestError as exc:
-            self._refuse(query, "act", exc.reason, str(exc))
-            return
-        query.reply(self.keys.approximator_act, result.encode())
+        query.reply(self._act_key, result.encode())
+        query.drop()
         self.counts["act_queries"] += 1
         self.counts["states_answered"] += len(req.states)
         if self._answers is not None and self._answers_watched:
             latency = (time.perf_counter() - t0) * 1e6
             self._answers.put(
-                Answer(result.method, result.version, req.states, result.actions, latency).encode()
+                Answer(full.method, full.version, req.states, full.actions, latency).encode()
             )
 
-    def act(self, states, method: str) -> ActResult:
+    def act(self, states, method: str, agent: int | None = None) -> ActResult:
+        """Actions for ``states`` (every agent's, or ``agent``'s alone); RequestError says
+        why not."""
+        return self.answer(tuple(map(tuple, states)), method, agent)[0]
+
+    def _space_bounds(self, info: WorldInfo | None, model) -> tuple[int, np.ndarray, np.ndarray]:
+        """(width, low, high) of the states a query may ask for, computed once per space."""
+        space = info.observation_space if info is not None else model.space
+        b = self._bounds
+        if b is None or b[0] is not space:
+            sp = MultiDiscrete.from_dict(space) if info is not None else space
+            b = self._bounds = (space, len(sp.low), np.array(sp.low), np.array(sp.high))
+        return b[1], b[2], b[3]
+
+    def answer(
+        self, states: tuple[tuple[int, ...], ...], method: str, agent: int | None = None
+    ) -> tuple[ActResult, ActResult]:
+        """The reply to an act query (``agent``'s column alone if given) and the answer with
+        every agent's actions (for ``approximator/answers``).  States the cache holds for the
+        model's version are not computed again; the others are checked against the space
+        and computed in one batch (each distinct state once)."""
         with self._lock:
             entry = self._models.get(method)
             info = self._info
         if entry is None:
             raise RequestError("no-model", f"no {method} model yet: ask approximator/fit first")
         model, record = entry
-        space = MultiDiscrete.from_dict(info.observation_space) if info else model.space
-        width = len(space.low)
+        version = record["version"]
+        width, lo, hi = self._space_bounds(info, model)
         if len(states[0]) != width:
             raise RequestError("width", f"states have {len(states[0])} elements, the space {width}")
-        obs = np.array(states, dtype=np.int64)
-        lo, hi = np.array(space.low), np.array(space.high)
-        bad = np.nonzero(np.any((obs < lo) | (obs > hi), axis=1))[0]
-        if len(bad):
-            raise RequestError(
-                "range",
-                f"state {obs[bad[0]].tolist()} lies outside {list(space.low)}..{list(space.high)}",
-            )
-        acts, dist = model.act(obs)
-        agents = info.agents if info else tuple(range(acts.shape[1]))
-        return ActResult(
-            method,
-            record["version"],
-            tuple(agents),
-            tuple(tuple(r) for r in acts.tolist()),
-            tuple(float(d) for d in dist),
+        agents = info.agents if info is not None else tuple(range(model._n_agents))
+        col = None
+        if agent is not None:
+            try:
+                col = agents.index(agent)
+            except ValueError:
+                raise RequestError(
+                    "unknown-agent", f"agent {agent} is not one of the run's agents {list(agents)}"
+                ) from None
+        cache = self.cache
+        got = cache.lookup(method, version, states)
+        missing = (
+            list(dict.fromkeys(s for s, e in zip(states, got, strict=True) if e is None))
+            if None in got
+            else ()
         )
+        if missing:
+            obs = np.array(missing, dtype=np.int64)
+            bad = np.nonzero(np.any((obs < lo) | (obs > hi), axis=1))[0]
+            if len(bad):
+                raise RequestError(
+                    "range",
+                    f"state {obs[bad[0]].tolist()} lies outside {lo.tolist()}..{hi.tolist()}",
+                )
+            acts, dist = model.act(obs)
+            new = dict(
+                zip(missing, zip(map(tuple, acts.tolist()), map(float, dist), strict=True),
+                    strict=True)
+            )  # fmt: skip
+            cache.store(method, version, missing, list(new.values()))
+            got = [new[s] if e is None else e for s, e in zip(states, got, strict=True)]
+        cache.count(len(states) - len(missing), len(missing))
+        rows = tuple(map(_first, got))
+        distance = tuple(map(_second, got))
+        full = ActResult(method, version, tuple(agents), rows, distance)
+        if col is None:
+            return full, full
+        mine = ActResult(method, version, (agent,), tuple((r[col],) for r in rows), distance)
+        return mine, full
 
     def _on_answers_matching(self, status: zenoh.MatchingStatus) -> None:
         self._answers_watched = status.matching
@@ -298,7 +354,9 @@ class ApproximatorService:
         self._answers.declare_matching_listener(self._on_answers_matching)
         s.declare_subscriber(k.all_snapshots, self._on_snapshot)
         s.declare_queryable(k.approximator_fit, self._on_fit)
-        s.declare_queryable(k.approximator_act, self._on_act)
+        self._act_key = zenoh.KeyExpr(k.approximator_act)
+        # replied on zenoh's thread: no hand-off to a Python thread and its queue
+        s.declare_queryable(k.approximator_act, Callback(self._on_act, indirect=False))
         s.liveliness().declare_subscriber(k.alive_role("world"), self._on_world_alive, history=True)
         token = s.liveliness().declare_token(k.alive("approximator", 0))
         log.info("approximator of %s is up (%d cached snapshots)", k.root, len(self._snapshots))
@@ -315,6 +373,11 @@ class ApproximatorService:
             snaps = {str(a): s.episode for a, s in self._snapshots.items()}
         return {
             **self.counts,
+            "cache": {
+                "hits": self.cache.hits,
+                "misses": self.cache.misses,
+                "max_states": self.cache.max_states,
+            },
             "models": models,
             "snapshots_cached": snaps,
             "drops": self.drops.as_dict(),

@@ -4,10 +4,15 @@ queryable of a run sends when it refuses a request."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from itertools import chain
 from typing import Any, ClassVar
 
 from bus.codec import (
+    I31,
+    I63,
+    MAX_VECTOR,
     Message,
     MessageError,
     field_of,
@@ -17,6 +22,8 @@ from bus.codec import (
     number,
     numbers,
     one_of,
+    optional_field,
+    optional_uint,
     some_of,
     string,
     uint,
@@ -82,14 +89,56 @@ class FitResult(Message):
     snapshots: dict = field_of(mapping, "agent id (as a string) -> episodes of the snapshot used")
 
 
+def _rows_ok(rows: list) -> bool:
+    """Non-empty rows of 32-bit ints (bools excluded), all of one width: the validators'
+    checks of a list of rows inline, in a few passes over all elements (the act path)."""
+    if not rows:
+        return True
+    first = rows[0]
+    if first.__class__ is not list or not 0 < (width := len(first)) <= MAX_VECTOR:
+        return False
+    for r in rows:
+        if r.__class__ is not list or len(r) != width:
+            return False
+    flat = list(chain.from_iterable(rows))
+    return set(map(type, flat)) == _INT and min(flat) >= -I31 and max(flat) < I31
+
+
+_INT = {int}
+
+
 @dataclass(frozen=True)
 class ActRequest(Message):
-    """client -> ``approximator/act``: a batch of states (observation vectors) and a method."""
+    """client -> ``approximator/act``: a batch of states (observation vectors) and a method;
+    optionally the asking agent, whose column alone the reply then carries."""
 
     kind: ClassVar[str] = "act_query"
     max_bytes: ClassVar[int] = 512 * 1024
     states: tuple[tuple[int, ...], ...] = field_of(_states, f"1-{MAX_BATCH} observation vectors")
     method: str = field_of(_method, "kernel or mlp")
+    agent: int | None = optional_field(
+        optional_uint, "optional: the asking agent's id; the reply then holds only its actions"
+    )
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> ActRequest:
+        body = cls._body(payload)
+        get = body.get
+        states, method, agent = get("states"), get("method"), get("agent")
+        # the validators' checks inline, for the maps they accept; anything else takes the
+        # reference path, which raises with the precise reason
+        if (
+            states.__class__ is list
+            and 0 < len(states) <= MAX_BATCH
+            and method.__class__ is str
+            and method in APPROX_METHODS
+            and (agent is None or (agent.__class__ is int and 0 <= agent < I63))
+            and _rows_ok(states)
+        ):
+            return cls._fill(
+                {"states": tuple(map(tuple, states)), "method": method, "agent": agent}
+            )
+        return cls._from_body(body)
 
 
 @dataclass(frozen=True)
@@ -105,6 +154,44 @@ class ActResult(Message):
     distance: tuple[float, ...] = field_of(
         numbers, "per state, distance to the nearest training state"
     )
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> ActResult:
+        body = cls._body(payload)
+        get = body.get
+        method, version, agents = get("method"), get("version"), get("agents")
+        actions, distance = get("actions"), get("distance")
+        if (
+            method.__class__ is str
+            and method in APPROX_METHODS
+            and version.__class__ is int
+            and 0 <= version < I63
+            and agents.__class__ is list
+            and agents
+            and len(agents) <= MAX_VECTOR
+            and set(map(type, agents)) == _INT
+            and min(agents) >= 0
+            and max(agents) < I31
+            and len(set(agents)) == len(agents)
+            and actions.__class__ is list
+            and len(actions) <= MAX_BATCH
+            and _rows_ok(actions)
+            and distance.__class__ is list
+            and len(distance) <= MAX_VECTOR
+            and all(
+                (d.__class__ is float or d.__class__ is int) and math.isfinite(d) for d in distance
+            )
+        ):
+            return cls._fill(
+                {
+                    "method": method,
+                    "version": version,
+                    "agents": tuple(agents),
+                    "actions": tuple(map(tuple, actions)),
+                    "distance": tuple(map(float, distance)),
+                }
+            )
+        return cls._from_body(body)
 
 
 @dataclass(frozen=True)

@@ -320,17 +320,29 @@ def _bus_asks(session, keys: Keys, agent_id: int):
 
 
 def run_approximator(
-    run: str, conf: zenoh.Config, runs_dir: Path, stop: threading.Event | None = None
+    run: str,
+    conf: zenoh.Config,
+    runs_dir: Path,
+    stop: threading.Event | None = None,
+    *,
+    cache_states: int | None = None,
 ) -> dict:
     """The approximator service of ``run`` until ``stop`` is set or the process is signalled;
-    its models, cached snapshots and stats live in ``runs_dir/run/approximator/``."""
+    its models, cached snapshots and stats live in ``runs_dir/run/approximator/``;
+    ``cache_states``: answers kept per method (None: the default, 0: none)."""
+    from approximator.cache import DEFAULT_STATES
     from approximator.service import ApproximatorService
     from approximator.store import ModelStore
 
     stop = stop or threading.Event()
     run_dir = RunDir(runs_dir / run)
     with open_session(conf) as session:
-        service = ApproximatorService(session, Keys(run), ModelStore(run_dir.path / "approximator"))
+        service = ApproximatorService(
+            session,
+            Keys(run),
+            ModelStore(run_dir.path / "approximator"),
+            cache_states=DEFAULT_STATES if cache_states is None else cache_states,
+        )
         try:
             stats = service.run(stop)
         finally:

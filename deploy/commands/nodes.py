@@ -97,6 +97,14 @@ def add_approximator(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--run", metavar="NAME", required=True, help="the run to serve")
     p.add_argument("--runs-dir", default="runs", type=Path, help="run directories (default ./runs)")
+    p.add_argument(
+        "--answer-cache",
+        type=int,
+        default=None,
+        metavar="STATES",
+        help="states whose answers are kept per method and model version (default 32768; "
+        "0: compute every query)",
+    )
     add_session_args(p)
     p.set_defaults(func=cmd_approximator)
 
@@ -157,5 +165,9 @@ def cmd_approximator(args: argparse.Namespace) -> int:
     from deploy.nodes import run_approximator
 
     check_run_name(args.run)
-    run_approximator(args.run, config_from_args(args), args.runs_dir)
+    if args.answer_cache is not None and args.answer_cache < 0:
+        raise SpecError(f"--answer-cache must be >= 0, not {args.answer_cache}")
+    run_approximator(
+        args.run, config_from_args(args), args.runs_dir, cache_states=args.answer_cache
+    )
     return 0
