@@ -1,10 +1,13 @@
 """``approximator/act`` round trip against a bare zenoh-python get/reply, in the same run.
 
-A short real run (``wolfpack up``, approximator included) leaves a fitted service behind;
-then a client measures act queries of one state and of a batch of 64, interleaved with a
-bare queryable in another process (``--echo``) that answers every query with a fixed
-payload of the same size as the service's reply, through the same router.  Ratios are
-service / bare, per round.
+A short real run (``wolfpack up``, approximator included) leaves a fitted service behind
+(kept in bench/out/runs and reused by the next invocation); then a client measures act
+queries of one state and of a batch of 64, interleaved with a bare queryable in another
+process (``--echo``) that answers every query with a fixed payload of the same size as the
+service's reply, through the same router.  Two services answer: the run's own, whose answer
+cache holds the states after the first query (``warm``: what a state asked again costs), and
+a second one on a copy of the run started with ``--answer-cache 0`` (``cold``: every query
+computed by the model).  Ratios are service / bare, per round.
 
     python bench/approximator_act.py [--queries 300] [--rounds 3]
 """
@@ -13,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import subprocess
 import sys
@@ -25,12 +29,18 @@ sys.path.insert(0, str(ROOT))
 import zenoh  # noqa: E402
 from _machine import machine_info, machine_line  # noqa: E402
 
-from bus.net import free_port  # noqa: E402
+from bus.net import free_port, wait_for_port  # noqa: E402
 
 RUN = "bench-act"
+COLD = "bench-act-cold"
+RUNS = ROOT / "bench" / "out" / "runs"
+CLI = [sys.executable, "-m", "deploy.cli", "--log-level", "WARNING"]
+ONE = [[2, 1, 0, 7, 1, 0]]
+BATCH = [[1 + i % 8, 1 + (i // 8) % 7, 0, 1 + (i * 3) % 8, 1 + i % 7, 0] for i in range(64)]
+QUERIES = {"1 state": ONE, "64 states": BATCH}
 
 
-def _session(endpoint: str) -> zenoh.Session:
+def session(endpoint: str) -> zenoh.Session:
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
@@ -39,22 +49,128 @@ def _session(endpoint: str) -> zenoh.Session:
 
 
 def echo(endpoint: str, sizes: str) -> None:
-    """A bare queryable per size: replies with that many bytes."""
-    with _session(endpoint) as z:
+    """Bare queryables per size, replying with that many bytes: ``bench/echo/<size>`` with a
+    default callback (a Python thread of its own), ``bench/echo/direct/<size>`` replying on
+    zenoh's thread (``Callback(indirect=False)``) and dropping the query at once."""
+    from zenoh.handlers import Callback
+
+    with session(endpoint) as z:
         for size in map(int, sizes.split(",")):
             body = b"x" * size
+
+            def direct(q, b=body):
+                q.reply(q.key_expr, b)
+                q.drop()
+
             z.declare_queryable(f"bench/echo/{size}", lambda q, b=body: q.reply(q.key_expr, b))
+            z.declare_queryable(f"bench/echo/direct/{size}", Callback(direct, indirect=False))
         print("ready", flush=True)
         sys.stdin.read()
 
 
+class Bench:
+    """Router, the run's service (trained and fitted on first use) and a cold copy."""
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, *args: str, stdin=None, stdout=None) -> subprocess.Popen:
+        p = subprocess.Popen(args, cwd=ROOT, stdin=stdin, stdout=stdout, text=True)
+        self.procs.append(p)
+        return p
+
+    def service(self, run: str, *extra: str) -> None:
+        common = ["--run", run, "--runs-dir", str(RUNS), "--connect", self.endpoint]
+        self.start(*CLI, "approximator", *common, *extra)
+
+    def __enter__(self) -> Bench:
+        self.start(*CLI, "router", "--listen", self.endpoint)
+        wait_for_port(self.port)
+        self.service(RUN)
+        fitted = RUNS / RUN / "approximator" / "models.json"
+        if not fitted.exists():
+            common = ["--run", RUN, "--runs-dir", str(RUNS), "--connect", self.endpoint]
+            spec = ["--spec", "grid-paper-trace", "--episodes", "30"]
+            kids = [subprocess.Popen([*CLI, "world", *spec, *common], cwd=ROOT)]
+            kids += [
+                subprocess.Popen([*CLI, "agent", "--id", str(i), *spec, *common], cwd=ROOT)
+                for i in (0, 1)
+            ]
+            for k in kids:
+                k.wait(300)
+        return self
+
+    def fit(self, z) -> None:
+        """Fit the kernel (once per run directory), then copy the run for the cold service."""
+        from approximator.client import ApproximatorClient
+        from bus.keys import Keys
+
+        api = ApproximatorClient(z, Keys(RUN))
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                records = json.loads((RUNS / RUN / "approximator" / "models.json").read_text())
+            except (OSError, ValueError):
+                records = {}
+            if "kernel" in records:
+                break
+            try:
+                api.fit(["kernel"], {"kernel": {"mode": "q", "bandwidth": 0.5}}, timeout=60)
+            except Exception:  # the service may not be up yet
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
+        shutil.rmtree(RUNS / COLD, ignore_errors=True)
+        shutil.copytree(RUNS / RUN / "approximator", RUNS / COLD / "approximator")
+        self.service(COLD, "--answer-cache", "0")
+        for run in (RUN, COLD):
+            api = ApproximatorClient(z, Keys(run))
+            for _ in range(100):
+                try:
+                    api.act(ONE, "kernel", timeout=1.0)
+                    break
+                except Exception:
+                    time.sleep(0.2)
+
+    def __exit__(self, *exc) -> None:
+        for p in self.procs:
+            if p.stdin:
+                p.stdin.close()
+            p.terminate()
+        for p in self.procs:
+            p.wait(15)
+
+
+def start_echo(bench: Bench, sizes) -> None:
+    bare = bench.start(
+        sys.executable, str(Path(__file__).resolve()), "--echo", bench.endpoint,
+        ",".join(str(s) for s in sizes), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+    )  # fmt: skip
+    assert bare.stdout.readline().strip() == "ready"
+    time.sleep(0.5)
+
+
 def timed(z, key: str, payload: bytes, n: int) -> list[float]:
+    """``n`` plain gets (the defaults: consolidation auto, every reply collected)."""
     out = []
     for _ in range(n):
         t0 = time.perf_counter()
         replies = list(z.get(key, payload=payload, timeout=5.0))
         out.append(time.perf_counter() - t0)
         assert replies and replies[0].ok is not None, "no reply"
+    return out
+
+
+def timed_client(api, states, n: int, agent: int | None = None) -> list[float]:
+    """``n`` asks through :class:`approximator.client.ApproximatorClient` (encode, get,
+    decode)."""
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        api.act(states, "kernel", timeout=5.0, agent=agent)
+        out.append(time.perf_counter() - t0)
     return out
 
 
@@ -73,92 +189,57 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "approximator_act.json")
     args = p.parse_args(argv)
     m0 = machine_info()
-    runs = ROOT / "bench" / "out" / "runs"
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    cli = [sys.executable, "-m", "deploy.cli", "--log-level", "WARNING"]
-    router = subprocess.Popen([*cli, "router", "--listen", endpoint], cwd=ROOT)
-    time.sleep(1.5)
-    service = subprocess.Popen(
-        [*cli, "approximator", "--run", RUN, "--runs-dir", str(runs), "--connect", endpoint],
-        cwd=ROOT,
-    )
-    procs = [router, service]
-    try:
-        common = ["--run", RUN, "--runs-dir", str(runs), "--connect", endpoint]
-        spec = ["--spec", "grid-paper-trace", "--episodes", "30"]
-        kids = [subprocess.Popen([*cli, "world", *spec, *common], cwd=ROOT)]
-        kids += [
-            subprocess.Popen([*cli, "agent", "--id", str(i), *spec, *common], cwd=ROOT)
-            for i in (0, 1)
-        ]
-        for k in kids:
-            k.wait(300)
-        with _session(endpoint) as z:
-            from approximator.client import ApproximatorClient
-            from bus.approximation import ActRequest
-            from bus.keys import Keys
+    from approximator.client import ApproximatorClient
+    from bus.approximation import ActRequest
+    from bus.keys import Keys
 
-            api = ApproximatorClient(z, Keys(RUN))
-            api.fit(["kernel"], {"kernel": {"mode": "q", "bandwidth": 0.5}})
-            one = [[2, 1, 0, 7, 1, 0]]
-            batch = [
-                [1 + i % 8, 1 + (i // 8) % 7, 0, 1 + (i * 3) % 8, 1 + i % 7, 0] for i in range(64)
-            ]
-            sizes = {}
-            for name, states in (("1 state", one), ("64 states", batch)):
-                req = ActRequest(tuple(map(tuple, states)), "kernel").encode()
-                reply = next(iter(z.get(Keys(RUN).approximator_act, payload=req, timeout=5)))
-                sizes[name] = (req, len(reply.ok.payload.to_bytes()))
-            bare = subprocess.Popen(
-                [sys.executable, __file__, "--echo", endpoint,
-                 ",".join(str(s) for _, s in sizes.values())],
-                cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-            )  # fmt: skip
-            procs.append(bare)
-            assert bare.stdout.readline().strip() == "ready"
-            time.sleep(0.5)
-            res = {}
-            for name, (req, size) in sizes.items():
-                real, base, ratios = [], [], []
-                for _ in range(args.rounds):
-                    r = timed(z, Keys(RUN).approximator_act, req, args.queries)
-                    b = timed(z, f"bench/echo/{size}", req, args.queries)
-                    real += r
-                    base += b
-                    ratios.append(statistics.median(r) / statistics.median(b))
-                res[name] = {
-                    "reply_bytes": size,
-                    "request_bytes": len(req),
-                    "service_p50_us": pct(real, 0.5),
-                    "service_p99_us": pct(real, 0.99),
-                    "bare_p50_us": pct(base, 0.5),
-                    "bare_p99_us": pct(base, 0.99),
-                    "p50_ratio_per_round": [round(x, 2) for x in ratios],
-                    "p50_ratio": statistics.median(ratios),
-                }
-    finally:
-        for p_ in procs:
-            if p_.stdin:
-                p_.stdin.close()
-            p_.terminate()
-        for p_ in procs:
-            p_.wait(15)
-    print(f"{machine_line(m0)}; end load {machine_info()['loadavg']}")
+    res = {}
+    with Bench() as bench, session(bench.endpoint) as z:
+        bench.fit(z)
+        sizes = {}
+        for name, states in QUERIES.items():
+            req = ActRequest(tuple(map(tuple, states)), "kernel").encode()
+            reply = next(iter(z.get(Keys(RUN).approximator_act, payload=req, timeout=5)))
+            sizes[name] = (req, len(reply.ok.payload.to_bytes()))
+        start_echo(bench, [s for _, s in sizes.values()])
+        warm, cold = ApproximatorClient(z, Keys(RUN)), ApproximatorClient(z, Keys(COLD))
+        for name, (req, size) in sizes.items():
+            states = QUERIES[name]
+            t = {k: [] for k in ("warm", "cold", "bare")}
+            ratios = {"warm": [], "cold": []}
+            for _ in range(args.rounds):
+                w = timed_client(warm, states, args.queries)
+                c = timed_client(cold, states, args.queries)
+                b = timed(z, f"bench/echo/{size}", req, args.queries)
+                for k, v in (("warm", w), ("cold", c), ("bare", b)):
+                    t[k] += v
+                ratios["warm"].append(statistics.median(w) / statistics.median(b))
+                ratios["cold"].append(statistics.median(c) / statistics.median(b))
+            res[name] = {
+                "reply_bytes": size,
+                "request_bytes": len(req),
+                **{f"{k}_p50_us": pct(v, 0.5) for k, v in t.items()},
+                **{f"{k}_p99_us": pct(v, 0.99) for k, v in t.items()},
+                **{f"{k}_ratio_per_round": [round(x, 2) for x in r] for k, r in ratios.items()},
+                **{f"{k}_ratio": statistics.median(r) for k, r in ratios.items()},
+            }
+    m1 = machine_info()
+    print(f"{machine_line(m0)}; end load {' '.join(f'{x:.2f}' for x in m1['loadavg'])}")
     print(
-        "| query | request / reply bytes | service p50 | p99 | bare get/reply p50 | p99 "
+        "| query | request / reply bytes | service p50 (p99) | bare get/reply p50 (p99) "
         "| p50 ratio (per round) |"
     )
-    print("|---|---:|---:|---:|---:|---:|---|")
+    print("|---|---:|---:|---:|---|")
     for name, r in res.items():
-        print(
-            f"| {name} | {r['request_bytes']} / {r['reply_bytes']} | "
-            f"{r['service_p50_us']:.0f} us | {r['service_p99_us']:.0f} us | "
-            f"{r['bare_p50_us']:.0f} us | {r['bare_p99_us']:.0f} us | "
-            f"**{r['p50_ratio']:.2f}** ({', '.join(map(str, r['p50_ratio_per_round']))}) |"
-        )
+        for k, what in (("warm", "answer cache warm"), ("cold", "cold: the model computes")):
+            print(
+                f"| {name}, {what} | {r['request_bytes']} / {r['reply_bytes']} | "
+                f"{r[f'{k}_p50_us']:,.0f} us ({r[f'{k}_p99_us']:,.0f}) | "
+                f"{r['bare_p50_us']:,.0f} us ({r['bare_p99_us']:,.0f}) | "
+                f"**{r[f'{k}_ratio']:.2f}** ({', '.join(map(str, r[f'{k}_ratio_per_round']))}) |"
+            )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1) + "\n")
+    args.out.write_text(json.dumps({"machine": m0, "end_load": m1["loadavg"], **res}, indent=1))
     return 0
 
 

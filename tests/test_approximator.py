@@ -20,6 +20,7 @@ from agents.evaluate import greedy_rollout
 from agents.robot import Robot
 from approximator import actions
 from approximator.base import ModelError
+from approximator.cache import AnswerCache
 from approximator.data import TrainingData, from_snapshots, informed
 from approximator.kernel import CV_FACTORS, NadarayaWatson, nearest_distance, paper_bandwidth
 from approximator.mlp import MLPApproximator
@@ -449,3 +450,56 @@ def test_wolfpack_eval_on_a_local_run(tmp_path):
     assert report["methods"][0]["delivered"] == delivered
     r = run_wolfpack("eval", "--run", "nothing-here", "--runs-dir", str(tmp_path), cwd=tmp_path)
     assert r.returncode == 2 and "spec" in r.stderr
+
+
+# -- the service's answer cache ---------------------------------------------------------------
+def test_answer_cache_holds_one_model_version_per_method_and_is_bounded():
+    states = [(1, 2), (3, 4), (5, 6), (7, 8)]
+    entries = [((i, 4 - i), float(i)) for i in range(4)]
+    cache = AnswerCache(max_states=3)
+    assert cache.lookup("kernel", 1, states[:2]) == [None, None]
+    cache.store("kernel", 1, states[:2], entries[:2])
+    assert cache.lookup("kernel", 1, states[:3]) == [entries[0], entries[1], None]
+    assert cache.lookup("kernel", 2, states[:1]) == [None]  # another version's answers
+    assert cache.lookup("mlp", 1, states[:1]) == [None]  # another method's
+    cache.store("kernel", 1, states[2:], entries[2:])  # 4 states, at most 3: the oldest goes
+    assert cache.size("kernel") == 3
+    assert cache.lookup("kernel", 1, states) == [None, *entries[1:]]
+    cache.store("mlp", 1, states[:1], [((0, 0), 0.0)])  # methods are apart
+    assert cache.size("kernel") == 3 and cache.size("mlp") == 1
+    # a new fit of the kernel (version 2): the version 1 answers are dropped, not mixed in
+    cache.store("kernel", 2, states[:1], [((4, 4), 0.5)])
+    assert cache.size("kernel") == 1
+    assert cache.lookup("kernel", 2, states[:2]) == [((4, 4), 0.5), None]
+    assert cache.lookup("kernel", 1, states[1:2]) == [None]
+    cache.clear()
+    assert cache.size("kernel") == cache.size("mlp") == 0
+    off = AnswerCache(max_states=0)  # keeps nothing: every query computed
+    off.store("kernel", 1, states[:1], entries[:1])
+    assert off.lookup("kernel", 1, states[:1]) == [None] and off.size("kernel") == 0
+    with pytest.raises(ValueError, match="max_states"):
+        AnswerCache(-1)
+
+
+def test_a_state_has_the_same_actions_alone_and_in_any_batch(trained):
+    """What the service's per-state cache leans on: a state's actions do not depend on the
+    other states of the batch it was computed in (the raw outputs may differ in the last
+    bits between batch sizes, BLAS' sums are ordered differently; the actions do not), for
+    both default models on every state of the grid's observation space."""
+    _, env, data = trained
+    sp = env.observation_space
+    grid = np.stack(np.meshgrid(*[np.arange(lo, hi + 1) for lo, hi in zip(sp.low, sp.high,
+                                                                           strict=True)],
+                                indexing="ij"), -1).reshape(-1, len(sp.low))  # fmt: skip
+    rng = np.random.default_rng(0)
+    states = grid[rng.permutation(len(grid))]
+    for method in ("kernel", "mlp"):
+        model = build_model(method)
+        model.fit(data, sp)
+        whole = model.act(states)[0]
+        for size in (1, 3, 64, 1000):
+            picked = states[: 3000 if size == 1 else len(states)]
+            parts = np.concatenate(
+                [model.act(picked[i : i + size])[0] for i in range(0, len(picked), size)]
+            )
+            assert (parts == whole[: len(picked)]).all(), (method, size)

@@ -111,8 +111,22 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
         local.fit(data, env.observation_space)
         assert local.act(np.array(states))[0].tolist() == act["actions"]
 
-        # bad requests: an error reply each, with the reason, and the service keeps serving
+        # an agent asking for itself gets its own column alone (from the cached answers)
         act_key = f"{root}/approximator/act"
+        for agent in (0, 1):
+            ok, mine = ask(z, act_key, {**good, "agent": agent})
+            assert ok and mine["agents"] == [agent] and mine["version"] == 1, mine
+            assert mine["actions"] == [[row[agent]] for row in act["actions"]]
+            assert mine["distance"] == act["distance"]
+        # a foreign client's query without the field is still answered in full, as before
+        ok, again = ask(z, act_key, good)
+        assert ok and again == act
+        # bad values of the field are refused, saying why
+        for bad, reason in ((7, "unknown-agent"), (-1, "range"), ("0", "field"), (True, "field")):
+            ok, err = ask(z, act_key, {**good, "agent": bad})
+            assert ok is False and err["reason"] == reason and "agent" in err["message"], err
+
+        # bad requests: an error reply each, with the reason, and the service keeps serving
         cases = {
             "malformed": b"\xc1garbage",
             "version": {**good, "v": 2},
@@ -137,6 +151,17 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
             time.sleep(0.05)
         assert answers and answers[0]["kind"] == "answer" and answers[0]["states"] == states
         assert answers[0]["actions"] == act["actions"] and answers[0]["latency_us"] > 0
+
+        # 300 states answered by MLP version 1 (and cached), asked again after the refit below
+        rng = np.random.default_rng(5)
+        wide = np.column_stack([rng.integers(lo, hi + 1, 300) for lo, hi in
+                                zip(env.observation_space.low, env.observation_space.high,
+                                    strict=True)]).tolist()  # fmt: skip
+        wide_q = {**good, "states": wide, "method": "mlp"}
+        ok, wide1 = ask(z, act_key, wide_q)
+        assert ok and wide1["version"] == 1
+        v1 = ModelStore(rd.path / "approximator").load_models()["mlp"][0]
+        assert wide1["actions"] == v1.act(np.array(wide))[0].tolist()
 
         # act queries are answered while a fit runs, by the previous model: an act sent after
         # the fit had started (its reply's seconds tell when it did) gets version 1
@@ -166,11 +191,19 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
         assert versions == sorted(versions) and set(versions) <= {1, 2}
         ok, after = ask(z, act_key, {**good, "method": "mlp"})
         assert ok and after["version"] == 2
+        # the new version's answers, computed by it: nothing of version 1 is served from the cache
+        ok, wide2 = ask(z, act_key, wide_q)
+        v2 = ModelStore(rd.path / "approximator").load_models()["mlp"][0]
+        assert ok and wide2["version"] == 2
+        assert wide2["actions"] == v2.act(np.array(wide))[0].tolist()
+        assert wide2["actions"] != wide1["actions"]  # the refit changed some answers
 
     # restart: the models come back from runs/<run>/approximator/
     procs.stop_all()
     stats = json.loads((tmp_path / run / "approximator-0.stats.json").read_text())
     assert stats["fits"] == 3 and stats["act_queries"] >= 3
+    assert stats["cache"]["hits"] > 0 and stats["cache"]["misses"] > 0
+    assert stats["drops"]["act/unknown-agent"] == 1
     assert stats["drops"]["act/width"] == 1 and stats["drops"]["act/oversized"] == 1
     assert stats["drops"]["fit/options"] == 1
     procs.procs.clear()

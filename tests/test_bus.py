@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from bus.approximation import ActRequest, ActResult
 from bus.codec import SCHEMA_VERSION, MessageError
 from bus.drops import DropCounter
 from bus.keys import Keys
@@ -304,3 +305,53 @@ def test_hot_path_packers_give_the_bytes_of_encode(tick, lanes, method, saved, a
     )
     assert Act.pack(tick, a, saved, answered, failed) == Act(tick, a, saved, answered,
                                                              failed).encode()  # fmt: skip
+
+
+def _outcome(f):
+    try:
+        return f()
+    except MessageError as exc:
+        return exc.reason
+
+
+row = st.lists(st.integers(-(2**31) - 1, 2**31) | st.booleans() | st.floats(), max_size=4)
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    st.lists(row, max_size=4) | json_like,
+    st.sampled_from(["kernel", "mlp", "svm", 3, None]),
+    st.none() | st.integers(-2, 2**63) | st.booleans() | st.text(max_size=2) | st.floats(),
+    st.lists(st.integers(-1, 3) | st.booleans(), max_size=3) | json_like,
+    st.lists(st.floats() | st.integers(-5, 5), max_size=4) | json_like,
+)
+def test_act_path_decoders_accept_exactly_what_the_validators_accept(
+    states, method, agent, agents, distance
+):
+    """act_query and act_result decode inline; they must agree with the field validators
+    (same message, or the same reason) on any map."""
+    query = {"v": 1, "kind": "act_query", "states": states, "method": method}
+    if agent is not None:
+        query["agent"] = agent
+    result = {"v": 1, "kind": "act_result", "method": method, "version": 3, "agents": agents,
+              "actions": states, "distance": distance}  # fmt: skip
+    for cls, body in ((ActRequest, query), (ActResult, result)):
+        payload = msgpack.packb(body)
+        fast = _outcome(lambda cls=cls, p=payload: cls.decode(p))
+        ref = _outcome(lambda cls=cls, p=payload: cls._from_body(msgpack.unpackb(p)))
+        assert fast == ref, (cls.kind, body, fast, ref)
+
+
+def test_an_act_query_names_its_agent_optionally():
+    old = msgpack.packb({"v": 1, "kind": "act_query", "states": [[1, 2]], "method": "kernel"})
+    assert ActRequest.decode(old) == ActRequest(((1, 2),), "kernel") and (
+        ActRequest.decode(old).agent is None
+    )
+    mine = ActRequest(((1, 2),), "kernel", 1)
+    assert ActRequest.decode(mine.encode()) == mine
+    assert "agent" not in msgpack.unpackb(ActRequest(((1, 2),), "kernel").encode())
+    for bad, reason in ((-1, "range"), ("1", "field"), (True, "field"), (1.0, "field")):
+        body = {"v": 1, "kind": "act_query", "states": [[1, 2]], "method": "kernel", "agent": bad}
+        with pytest.raises(MessageError) as exc:
+            ActRequest.decode(msgpack.packb(body))
+        assert exc.value.reason == reason and "agent" in str(exc.value)

@@ -138,6 +138,9 @@ def test_up_evaluates_with_the_agent_processes_as_in_process_and_drops_bad_input
         ev = a["evaluation"]
         assert ev["fallbacks"] == {} and ev["answered"] > 0 and ev["ticks"] > 0
     assert world["evaluation"]["methods"] == METHODS and world["evaluation"]["error"] is None
+    svc = json.loads((rd.path / "approximator-0.stats.json").read_text())
+    # both agents ask for the same unknown states: each is computed once per model version
+    assert svc["cache"]["hits"] >= svc["cache"]["misses"] > 0, svc["cache"]
     d0 = agents[0]["drops"]
     assert d0["obs/malformed"] == 1 and d0["obs/version"] == 2, d0
     assert d0["obs/stale-tick"] == 1 and d0["obs/field"] == 1 and d0["obs/phase"] == 1, d0
