@@ -128,11 +128,11 @@ def main(argv: list[str] | None = None) -> int:
                     return z.get(key, payload=req, consolidation=NONE, timeout=5.0).recv()
 
                 row.setdefault("bare, consolidation off, first reply", []).extend(
-                    p50(lambda: none_first(bare), n)
+                    p50(lambda k=bare: none_first(k), n)
                 )
                 row.setdefault(
                     "bare replying on zenoh's thread + drop, consolidation off", []
-                ).extend(p50(lambda: none_first(direct), n))
+                ).extend(p50(lambda k=direct: none_first(k), n))
                 row.setdefault("service (cold) asked as before: get to the final", []).extend(
                     split_get(z, Keys(COLD).approximator_act, req, n)[1]
                 )
