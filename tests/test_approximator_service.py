@@ -152,17 +152,6 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
         assert answers and answers[0]["kind"] == "answer" and answers[0]["states"] == states
         assert answers[0]["actions"] == act["actions"] and answers[0]["latency_us"] > 0
 
-        # 300 states answered by MLP version 1 (and cached), asked again after the refit below
-        rng = np.random.default_rng(5)
-        wide = np.column_stack([rng.integers(lo, hi + 1, 300) for lo, hi in
-                                zip(env.observation_space.low, env.observation_space.high,
-                                    strict=True)]).tolist()  # fmt: skip
-        wide_q = {**good, "states": wide, "method": "mlp"}
-        ok, wide1 = ask(z, act_key, wide_q)
-        assert ok and wide1["version"] == 1
-        v1 = ModelStore(rd.path / "approximator").load_models()["mlp"][0]
-        assert wide1["actions"] == v1.act(np.array(wide))[0].tolist()
-
         # act queries are answered while a fit runs, by the previous model: an act sent after
         # the fit had started (its reply's seconds tell when it did) gets version 1
         during, fit_sent, fit_done = [], threading.Event(), []
@@ -191,13 +180,6 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
         assert versions == sorted(versions) and set(versions) <= {1, 2}
         ok, after = ask(z, act_key, {**good, "method": "mlp"})
         assert ok and after["version"] == 2
-        # the new version's answers, computed by it: nothing of version 1 is served from the cache
-        ok, wide2 = ask(z, act_key, wide_q)
-        v2 = ModelStore(rd.path / "approximator").load_models()["mlp"][0]
-        assert ok and wide2["version"] == 2
-        assert wide2["actions"] == v2.act(np.array(wide))[0].tolist()
-        assert wide2["actions"] != wide1["actions"]  # the refit changed some answers
-
     # restart: the models come back from runs/<run>/approximator/
     procs.stop_all()
     stats = json.loads((tmp_path / run / "approximator-0.stats.json").read_text())
@@ -214,8 +196,23 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
         wait_alive(z, f"{root}/alive/approximator/0")
         ok, again = ask(z, f"{root}/approximator/act", good)
         assert ok and again["actions"] == act["actions"] and again["version"] == 1
-        ok, res = ask(z, f"{root}/approximator/fit", {**fit, "methods": ["kernel"]}, timeout=60)
+        # 300 states answered by kernel version 1 (and cached), asked again after a refit
+        rng = np.random.default_rng(5)
+        wide = np.column_stack([rng.integers(lo, hi + 1, 300) for lo, hi in
+                                zip(env.observation_space.low, env.observation_space.high,
+                                    strict=True)]).tolist()  # fmt: skip
+        wide_q = {**good, "states": wide}
+        ok, wide1 = ask(z, f"{root}/approximator/act", wide_q)
+        assert ok and wide1["version"] == 1
+        refit = {**fit, "methods": ["kernel"], "options": {"kernel": {"bandwidth": 2.0}}}
+        ok, res = ask(z, f"{root}/approximator/fit", refit, timeout=60)
         assert ok and res["models"][0]["version"] == 2
+        # the new version's answers, computed by it: nothing of version 1 comes from the cache
+        ok, wide2 = ask(z, f"{root}/approximator/act", wide_q)
+        v2 = ModelStore(rd.path / "approximator").load_models()["kernel"][0]
+        assert ok and wide2["version"] == 2
+        assert wide2["actions"] == v2.act(np.array(wide))[0].tolist()
+        assert wide2["actions"] != wide1["actions"]  # the refit changed some answers
 
         # robots asking the service over the bus act exactly as with the saved model here
         keys = Keys(run)
