@@ -1,15 +1,16 @@
 """The approximator service's CPU per evaluation tick, this checkout against another.
 
 Each round runs ``wolfpack up --spec grid-paper-trace --episodes 30 --seed 3 --evaluate
-bottom-row`` once with this checkout and once with ``--baseline CHECKOUT`` (interleaved,
-the same command, the same venv; the checkout's modules first on the path).  A monitor
-session on the run's router watches ``agent/0/obs`` for the first evaluation tick and the
-first tick of the kernel pass, and ``world/evaluation`` for the end; the service process's
-CPU time (user + system, from /proc via psutil) is read at the first evaluation tick (its
-fits are done by then) and at the end.  The qtable pass asks nothing, so the CPU is divided
-by the ticks of the kernel and MLP passes, in which every agent asks for its unknown states
-once a tick.  The evaluation's figures (``eval-bottom-row.json``) of both checkouts are
-compared too.
+bottom-row`` (the approximator's timeout raised to 5 s, as the evaluation test does, so a
+loaded machine does not turn answers into fallbacks) once with this checkout and once with
+``--baseline CHECKOUT`` (interleaved, the same command, the same venv; the checkout's
+modules first on the path).  A monitor session on the run's router watches
+``agent/0/obs`` for the first evaluation tick and the first tick of the kernel pass, and
+``world/evaluation`` for the end; the service process's CPU time (user + system, from
+/proc via psutil) is read at the first evaluation tick (its fits are done by then) and at
+the end.  The qtable pass asks nothing, so the CPU is divided by the ticks of the kernel
+and MLP passes, in which every agent asks for its unknown states once a tick.  The
+evaluation's figures (``eval-bottom-row.json``) of both checkouts are compared too.
 
     python bench/approximator_eval_cpu.py --baseline /tmp/approx-base [--rounds 2]
 """
@@ -88,12 +89,22 @@ class Monitor:
         self.done.set()
 
 
-def one_run(checkout: Path, runs: Path, name: str) -> dict:
+def spec_file(runs: Path, timeout: float) -> Path:
+    """grid-paper-trace with the approximator's timeout raised: on a loaded machine a query
+    of 0.1 s times out now and then, and a fallback to the table changes the figures."""
+    text = (ROOT / "deploy" / "specs" / "grid-paper-trace.toml").read_text()
+    assert "timeout = 0.1 " in text
+    p = runs / "spec.toml"
+    p.write_text(text.replace("timeout = 0.1 ", f"timeout = {timeout} ", 1))
+    return p
+
+
+def one_run(checkout: Path, runs: Path, name: str, spec: Path) -> dict:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     argv = [sys.executable, "-m", "deploy.cli", "--log-level", "WARNING", "up", "--run", name,
             "--runs-dir", str(runs), "--listen", endpoint, "--no-progress",
-            "--spec", "grid-paper-trace", "--episodes", "30", "--seed", "3",
+            "--spec", str(spec), "--episodes", "30", "--seed", "3",
             "--evaluate", "bottom-row"]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(checkout)}
     log = open(runs / f"{name}.log", "w")  # noqa: SIM115
@@ -129,7 +140,9 @@ def one_run(checkout: Path, runs: Path, name: str) -> dict:
     stats = json.loads((run_dir / "approximator-0.stats.json").read_text())
     asking = mon.first_tick + mon.ticks - mon.kernel_tick
     cpu = mon.cpu_end - mon.cpu_first
+    fallbacks = {m["method"]: m["fallback_failures"] for m in ev["methods"]}
     return {
+        "fallbacks": fallbacks,
         "cpu_s": cpu,
         "ticks": mon.ticks,
         "asking_ticks": asking,
@@ -145,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--baseline", type=Path, required=True, help="a checkout to compare with")
     p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--timeout", type=float, default=5.0, help="[approximator] timeout (s)")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "approximator_eval.json")
     args = p.parse_args(argv)
     m0 = machine_info()
@@ -152,14 +166,16 @@ def main(argv: list[str] | None = None) -> int:
     loads = []
     with tempfile.TemporaryDirectory(prefix="evalcpu-") as tmp:
         runs = Path(tmp)
+        spec = spec_file(runs, args.timeout)
         for r in range(args.rounds):
             for which, checkout in (("baseline", args.baseline.resolve()), ("this", ROOT)):
                 loads.append(os.getloadavg()[0])
-                res[which].append(one_run(checkout, runs, f"cpu-{which}-{r}"))
+                res[which].append(one_run(checkout, runs, f"cpu-{which}-{r}", spec))
                 x = res[which][-1]
-                print(f"round {r} {which}: {x['cpu_s']:.2f} s CPU over {x['asking_ticks']} asking "
-                      f"ticks = {x['cpu_per_tick_us']:.0f} us a tick; {x['act_queries']} "
-                      f"queries, cache {x['cache']}", flush=True)  # fmt: skip
+                print(f"round {r} {which}: {x['cpu_s']:.2f} s CPU over {x['asking_ticks']} "
+                      f"asking ticks = {x['cpu_per_tick_us']:.0f} us a tick; "
+                      f"{x['act_queries']} queries, cache {x['cache']}, "
+                      f"fallbacks {x['fallbacks']}", flush=True)  # fmt: skip
     m1 = machine_info()
     same = all(x["methods"] == res["baseline"][0]["methods"] for v in res.values() for x in v)
     base = [x["cpu_per_tick_us"] for x in res["baseline"]]
