@@ -34,6 +34,7 @@ from operator import itemgetter
 
 import numpy as np
 import zenoh
+from msgpack import packb
 from zenoh.handlers import Callback
 
 from approximator.base import ModelError
@@ -57,6 +58,34 @@ _first, _second = itemgetter(0), itemgetter(1)
 
 class RequestError(ReasonError):
     """A request the service refuses; ``reason`` goes into its error reply."""
+
+
+def act_result_bytes(
+    method: str,
+    version: int,
+    agents: tuple[int, ...],
+    rows: tuple[tuple[int, ...], ...],
+    distance: tuple[float, ...],
+    agent: int | None = None,
+) -> bytes:
+    """``ActResult(...).encode()`` without building the message (the act path): every
+    agent's actions, or ``agent``'s column alone (RequestError if it is not one of
+    ``agents``)."""
+    if agent is not None:
+        try:
+            col = agents.index(agent)
+        except ValueError:
+            raise RequestError(
+                "unknown-agent", f"agent {agent} is not one of the run's agents {list(agents)}"
+            ) from None
+        agents = (agent,)
+        rows = tuple([(r[col],) for r in rows])
+    body = {"v": 1, "kind": "act_result", "method": method, "version": version,
+            "agents": agents, "actions": rows, "distance": distance}  # fmt: skip
+    data = packb(body)
+    if len(data) > ActResult.max_bytes:
+        raise RequestError("oversized", f"a reply of {len(data)} bytes > {ActResult.max_bytes}")
+    return data
 
 
 class ApproximatorService:
@@ -250,25 +279,26 @@ class ApproximatorService:
         try:
             p = query.payload
             req = ActRequest.decode(b"" if p is None else p.to_bytes())
-            result, full = self.answer(req.states, req.method, req.agent)
+            version, agents, rows, distance = self.answer(req.states, req.method)
+            reply = act_result_bytes(req.method, version, agents, rows, distance, req.agent)
         except (MessageError, RequestError) as exc:
             self._refuse(query, "act", exc.reason, str(exc))
             query.drop()
             return
-        query.reply(self._act_key, result.encode())
+        query.reply(self._act_key, reply)
         query.drop()
-        self.counts["act_queries"] += 1
-        self.counts["states_answered"] += len(req.states)
+        counts = self.counts
+        counts["act_queries"] += 1
+        counts["states_answered"] += len(req.states)
         if self._answers is not None and self._answers_watched:
             latency = (time.perf_counter() - t0) * 1e6
-            self._answers.put(
-                Answer(full.method, full.version, req.states, full.actions, latency).encode()
-            )
+            self._answers.put(Answer(req.method, version, req.states, rows, latency).encode())
 
     def act(self, states, method: str, agent: int | None = None) -> ActResult:
         """Actions for ``states`` (every agent's, or ``agent``'s alone); RequestError says
         why not."""
-        return self.answer(tuple(map(tuple, states)), method, agent)[0]
+        version, agents, rows, distance = self.answer(tuple(map(tuple, states)), method)
+        return ActResult.decode(act_result_bytes(method, version, agents, rows, distance, agent))
 
     def _space_bounds(self, info: WorldInfo | None, model) -> tuple[int, np.ndarray, np.ndarray]:
         """(width, low, high) of the states a query may ask for, computed once per space."""
@@ -280,12 +310,12 @@ class ApproximatorService:
         return b[1], b[2], b[3]
 
     def answer(
-        self, states: tuple[tuple[int, ...], ...], method: str, agent: int | None = None
-    ) -> tuple[ActResult, ActResult]:
-        """The reply to an act query (``agent``'s column alone if given) and the answer with
-        every agent's actions (for ``approximator/answers``).  States the cache holds for the
-        model's version are not computed again; the others are checked against the space
-        and computed in one batch (each distinct state once)."""
+        self, states: tuple[tuple[int, ...], ...], method: str
+    ) -> tuple[int, tuple[int, ...], tuple[tuple[int, ...], ...], tuple[float, ...]]:
+        """(model version, agents, every agent's action per state, distance per state) for an
+        act query.  States the cache holds for the model's version are not computed again;
+        the others are checked against the space and computed in one batch (each distinct
+        state once).  RequestError says why not."""
         with self._lock:
             entry = self._models.get(method)
             info = self._info
@@ -297,14 +327,6 @@ class ApproximatorService:
         if len(states[0]) != width:
             raise RequestError("width", f"states have {len(states[0])} elements, the space {width}")
         agents = info.agents if info is not None else tuple(range(model._n_agents))
-        col = None
-        if agent is not None:
-            try:
-                col = agents.index(agent)
-            except ValueError:
-                raise RequestError(
-                    "unknown-agent", f"agent {agent} is not one of the run's agents {list(agents)}"
-                ) from None
         cache = self.cache
         got = cache.lookup(method, version, states)
         missing = (
@@ -328,13 +350,7 @@ class ApproximatorService:
             cache.store(method, version, missing, list(new.values()))
             got = [new[s] if e is None else e for s, e in zip(states, got, strict=True)]
         cache.count(len(states) - len(missing), len(missing))
-        rows = tuple(map(_first, got))
-        distance = tuple(map(_second, got))
-        full = ActResult(method, version, tuple(agents), rows, distance)
-        if col is None:
-            return full, full
-        mine = ActResult(method, version, (agent,), tuple((r[col],) for r in rows), distance)
-        return mine, full
+        return version, agents, tuple(map(_first, got)), tuple(map(_second, got))
 
     def _on_answers_matching(self, status: zenoh.MatchingStatus) -> None:
         self._answers_watched = status.matching

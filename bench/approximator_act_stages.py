@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     m0 = machine_info()
     from approximator.client import ApproximatorClient
-    from approximator.service import ApproximatorService
+    from approximator.service import ApproximatorService, act_result_bytes
     from approximator.store import ModelStore
     from bus.approximation import ActRequest, ActResult
     from bus.keys import Keys
@@ -101,17 +101,17 @@ def main(argv: list[str] | None = None) -> int:
                 st = tuple(map(tuple, states))
                 obs = __import__("numpy").array(states, dtype="int64")
                 msg = ActRequest.decode(req)
-                res = svc.answer(st, "kernel")[0]
+                ans = svc.answer(st, "kernel")
                 stages = {
                     "client: encode the request": lambda st=st: ActRequest(st, "kernel").encode(),
                     "client: decode the reply": lambda rep=rep: ActResult.decode(rep),
                     "service: decode the query": lambda req=req: ActRequest.decode(req),
                     "service: the model (model.act)": lambda obs=obs: model.act(obs),
-                    "service: answer, cache cold (checks, model, reply built)": (
+                    "service: answer, cache cold (checks, model, rows built)": (
                         lambda m=msg: cold.answer(m.states, m.method)
                     ),
                     "service: answer, cache warm": lambda m=msg: svc.answer(m.states, m.method),
-                    "service: encode the reply": lambda res=res: res.encode(),
+                    "service: encode the reply": lambda a=ans: act_result_bytes("kernel", *a),
                 }
                 row = out.setdefault(name, {})
                 for stage, f in stages.items():

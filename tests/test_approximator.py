@@ -503,3 +503,19 @@ def test_a_state_has_the_same_actions_alone_and_in_any_batch(trained):
                 [model.act(picked[i : i + size])[0] for i in range(0, len(picked), size)]
             )
             assert (parts == whole[: len(picked)]).all(), (method, size)
+
+
+def test_the_act_reply_packer_gives_the_bytes_of_encode():
+    from approximator.service import RequestError, act_result_bytes
+    from bus.approximation import ActResult
+
+    rows, dist = ((1, 2), (3, 4)), (0.0, 1.5)
+    assert act_result_bytes("kernel", 2, (0, 1), rows, dist) == (
+        ActResult("kernel", 2, (0, 1), rows, dist).encode()
+    )
+    assert act_result_bytes("mlp", 2, (0, 1), rows, dist, 1) == (
+        ActResult("mlp", 2, (1,), ((2,), (4,)), dist).encode()
+    )
+    with pytest.raises(RequestError) as exc:
+        act_result_bytes("kernel", 2, (0, 1), rows, dist, 5)
+    assert exc.value.reason == "unknown-agent" and "agent 5" in str(exc.value)
