@@ -26,6 +26,7 @@ every other drop, and the service carries on.
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -269,6 +270,10 @@ class ApproximatorService:
             records.append(record)
             if self.on_fit is not None:
                 self.on_fit(record)
+        # what the fit left (models, torch's modules after a first MLP fit) out of the cyclic
+        # GC's reach: a full collection would otherwise walk it during act queries
+        gc.collect()
+        gc.freeze()
         return FitResult(tuple(records), {str(a): s.episode for a, s in snaps.items()})
 
     # -- act --------------------------------------------------------------------------------

@@ -343,6 +343,7 @@ def run_approximator(
             ModelStore(run_dir.path / "approximator"),
             cache_states=DEFAULT_STATES if cache_states is None else cache_states,
         )
+        settle_heap()  # the reloaded models and their modules: not walked by every collection
         try:
             stats = service.run(stop)
         finally:
