@@ -7,15 +7,18 @@ process (``--echo``) that answers every query with a fixed payload of the same s
 service's reply, through the same router.  Two services answer: the run's own, whose answer
 cache holds the states after the first query (``warm``: what a state asked again costs), and
 a second one on a copy of the run started with ``--answer-cache 0`` (``cold``: every query
-computed by the model).  Ratios are service / bare, per round.
+computed by the model), both asked through ``ApproximatorClient`` (encode, get, decode);
+with ``--baseline CHECKOUT`` also that checkout's service on another copy, asked with a
+plain get as before.  Ratios are service / bare, per round.
 
-    python bench/approximator_act.py [--queries 300] [--rounds 3]
+    python bench/approximator_act.py [--queries 300] [--rounds 3] [--baseline CHECKOUT]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import subprocess
@@ -33,6 +36,7 @@ from bus.net import free_port, wait_for_port  # noqa: E402
 
 RUN = "bench-act"
 COLD = "bench-act-cold"
+BASE = "bench-act-base"
 RUNS = ROOT / "bench" / "out" / "runs"
 CLI = [sys.executable, "-m", "deploy.cli", "--log-level", "WARNING"]
 ONE = [[2, 1, 0, 7, 1, 0]]
@@ -76,14 +80,15 @@ class Bench:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.procs: list[subprocess.Popen] = []
 
-    def start(self, *args: str, stdin=None, stdout=None) -> subprocess.Popen:
-        p = subprocess.Popen(args, cwd=ROOT, stdin=stdin, stdout=stdout, text=True)
+    def start(self, *args: str, stdin=None, stdout=None, cwd=ROOT, env=None) -> subprocess.Popen:
+        p = subprocess.Popen(args, cwd=cwd, stdin=stdin, stdout=stdout, text=True, env=env)
         self.procs.append(p)
         return p
 
-    def service(self, run: str, *extra: str) -> None:
+    def service(self, run: str, *extra: str, checkout: Path = ROOT) -> None:
         common = ["--run", run, "--runs-dir", str(RUNS), "--connect", self.endpoint]
-        self.start(*CLI, "approximator", *common, *extra)
+        env = {**os.environ, "PYTHONPATH": str(checkout)}
+        self.start(*CLI, "approximator", *common, *extra, cwd=checkout, env=env)
 
     def __enter__(self) -> Bench:
         self.start(*CLI, "router", "--listen", self.endpoint)
@@ -102,8 +107,9 @@ class Bench:
                 k.wait(300)
         return self
 
-    def fit(self, z) -> None:
-        """Fit the kernel (once per run directory), then copy the run for the cold service."""
+    def fit(self, z, baseline: Path | None = None) -> None:
+        """Fit the kernel (once per run directory), then copy the run for the cold service
+        (and for ``baseline``'s service)."""
         from approximator.client import ApproximatorClient
         from bus.keys import Keys
 
@@ -122,10 +128,16 @@ class Bench:
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.5)
+        runs = [RUN, COLD]
         shutil.rmtree(RUNS / COLD, ignore_errors=True)
         shutil.copytree(RUNS / RUN / "approximator", RUNS / COLD / "approximator")
         self.service(COLD, "--answer-cache", "0")
-        for run in (RUN, COLD):
+        if baseline is not None:
+            shutil.rmtree(RUNS / BASE, ignore_errors=True)
+            shutil.copytree(RUNS / RUN / "approximator", RUNS / BASE / "approximator")
+            self.service(BASE, checkout=baseline.resolve())
+            runs.append(BASE)
+        for run in runs:
             api = ApproximatorClient(z, Keys(run))
             for _ in range(100):
                 try:
@@ -186,6 +198,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--queries", type=int, default=300)
     p.add_argument("--rounds", type=int, default=3)
+    p.add_argument(
+        "--baseline", type=Path, help="also a service of this checkout (asked with a plain get)"
+    )
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "approximator_act.json")
     args = p.parse_args(argv)
     m0 = machine_info()
@@ -195,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
 
     res = {}
     with Bench() as bench, session(bench.endpoint) as z:
-        bench.fit(z)
+        bench.fit(z, args.baseline)
         sizes = {}
         for name, states in QUERIES.items():
             req = ActRequest(tuple(map(tuple, states)), "kernel").encode()
@@ -205,16 +220,21 @@ def main(argv: list[str] | None = None) -> int:
         warm, cold = ApproximatorClient(z, Keys(RUN)), ApproximatorClient(z, Keys(COLD))
         for name, (req, size) in sizes.items():
             states = QUERIES[name]
-            t = {k: [] for k in ("warm", "cold", "bare")}
-            ratios = {"warm": [], "cold": []}
+            kinds = ("warm", "cold", "base") if args.baseline else ("warm", "cold")
+            t = {k: [] for k in (*kinds, "bare")}
+            ratios = {k: [] for k in kinds}
             for _ in range(args.rounds):
-                w = timed_client(warm, states, args.queries)
-                c = timed_client(cold, states, args.queries)
-                b = timed(z, f"bench/echo/{size}", req, args.queries)
-                for k, v in (("warm", w), ("cold", c), ("bare", b)):
+                got = {
+                    "warm": timed_client(warm, states, args.queries),
+                    "cold": timed_client(cold, states, args.queries),
+                }
+                if args.baseline:
+                    got["base"] = timed(z, Keys(BASE).approximator_act, req, args.queries)
+                got["bare"] = b = timed(z, f"bench/echo/{size}", req, args.queries)
+                for k, v in got.items():
                     t[k] += v
-                ratios["warm"].append(statistics.median(w) / statistics.median(b))
-                ratios["cold"].append(statistics.median(c) / statistics.median(b))
+                for k in kinds:
+                    ratios[k].append(statistics.median(got[k]) / statistics.median(b))
             res[name] = {
                 "reply_bytes": size,
                 "request_bytes": len(req),
@@ -231,7 +251,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("|---|---:|---:|---:|---|")
     for name, r in res.items():
-        for k, what in (("warm", "answer cache warm"), ("cold", "cold: the model computes")):
+        whats = {"warm": "answer cache warm", "cold": "cold: the model computes",
+                 "base": "before: the baseline's service, plain get"}  # fmt: skip
+        for k, what in whats.items():
+            if f"{k}_ratio" not in r:
+                continue
             print(
                 f"| {name}, {what} | {r['request_bytes']} / {r['reply_bytes']} | "
                 f"{r[f'{k}_p50_us']:,.0f} us ({r[f'{k}_p99_us']:,.0f}) | "
