@@ -111,7 +111,9 @@ def evaluate(
 
 def model_ask(model, col: int):
     """``agents.policy.Greedy``'s ask answered by a fitted model in this process: one batch,
-    exactly as the service answers an ``approximator/act`` query (the same array and call)."""
+    the same array and call as the service's for the states it has not answered before (it
+    answers the others from its cache, computed in another batch: a state's actions do not
+    depend on the batch, ``tests/test_approximator.py`` holds it)."""
 
     def ask(observations):
         acts, _ = model.act(np.array([list(o) for o in observations], dtype=np.int64))
