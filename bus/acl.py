@@ -5,6 +5,13 @@ An identity is a process role with its id where it has one: ``world``, ``agent-<
 each may do is what the key table grants its role; on a key that names an agent
 (``agent/{id}/...``) an agent is granted its own id only, every other role every agent
 (``agent/*/...``).  Everyone may declare its own liveliness token and watch everyone's.
+
+The same rules serve both topologies of a secure run.  Zenoh checks them on every node that has
+them, per link, against the certificate common name of the node at the other end: ingress is
+what that node sends here, egress what is sent to it.  The router checks every identity
+(:func:`access_rules`); in the peer topology each process checks the identities it links to
+directly as well (:func:`peer_access_rules`), and grants the router, which relays for clients
+and for peers not yet linked, :func:`relay_grants`: what some identity of the run may do.
 """
 
 from __future__ import annotations
@@ -67,6 +74,24 @@ def grants(identity: str) -> Grants:
     )
 
 
+def relay_grants() -> Grants:
+    """The union of every role's grants, every agent's keys included (``agent/*/...``): what a
+    router may carry to or from a peer on behalf of the run's identities (each of which it
+    checks with its own grants before it relays)."""
+    rights: dict[str, list[str]] = {"put": [], "sub": [], "serve": [], "query": []}
+    for route in ROUTES.values():
+        for right, keys in rights.items():
+            if getattr(route, right):
+                keys.append(route.key.replace("{id}", "*"))
+    return Grants(
+        put=tuple(rights["put"]),
+        subscribe=tuple(rights["sub"]),
+        query=tuple(rights["query"]),
+        serve=tuple(rights["serve"]),
+        token=("alive/**",),
+    )
+
+
 def _rule_table(g: Grants) -> list[tuple[str, str, list[str], tuple[str, ...]]]:
     """(rule name, flow, message types, keys) of one identity's grants."""
     return [
@@ -96,20 +121,23 @@ def _rule_table(g: Grants) -> list[tuple[str, str, list[str], tuple[str, ...]]]:
     ]
 
 
-def access_rules(run: str, identities: Sequence[str]) -> dict:
+def access_rules(run: str, identities: Sequence[str], *, relays: Sequence[str] = ()) -> dict:
     """Zenoh's ``access_control`` section for ``identities`` of ``run``: deny by default,
-    then each identity's grants (subjects by certificate common name)."""
+    then each identity's grants (subjects by certificate common name, on TLS links only);
+    ``relays`` (common names, e.g. ``router``) get :func:`relay_grants`."""
     root = f"{PREFIX}/{check_run(run)}"
 
     def keys(rel: Iterable[str]) -> list[str]:
         return [f"{root}/{k}" for k in rel]
 
     rules, subjects, policies = [], [], []
-    for ident in identities:
-        if ident == "router":
+    for ident in [*identities, *relays]:
+        if ident == "router" and ident not in relays:
             continue
         mine = []
-        for name, flow, messages, rel in _rule_table(grants(ident)):
+        for name, flow, messages, rel in _rule_table(
+            relay_grants() if ident in relays else grants(ident)
+        ):
             if rel:
                 rules.append(
                     {
@@ -121,7 +149,7 @@ def access_rules(run: str, identities: Sequence[str]) -> dict:
                     }
                 )
                 mine.append(rules[-1]["id"])
-        subjects.append({"id": ident, "cert_common_names": [ident]})
+        subjects.append({"id": ident, "cert_common_names": [ident], "link_protocols": ["tls"]})
         policies.append({"id": ident, "rules": mine, "subjects": [ident]})
     return {
         "enabled": True,
@@ -130,3 +158,11 @@ def access_rules(run: str, identities: Sequence[str]) -> dict:
         "subjects": subjects,
         "policies": policies,
     }
+
+
+def peer_access_rules(run: str, own: str, identities: Sequence[str]) -> dict:
+    """The ``access_control`` section of identity ``own`` as a peer: the grants of every other
+    identity of the run, and the router's as a relay.  A second process holding ``own``'s
+    certificate is granted nothing here (only the router would let it in)."""
+    others = [i for i in identities if i not in (own, "router")]
+    return access_rules(run, others, relays=("router",))

@@ -1,16 +1,24 @@
 """``wolfpack certs``: a private CA, one certificate per identity of a run, and the matching
 Zenoh configs (mutual TLS, access control by certificate common name).
 
-Identities (the certificate's common name is the identity): ``router`` (the site's router:
-the only listener, and where access control is enforced), ``world``, ``agent-<id>``,
-``approximator`` and ``viewer``; what each may do is derived from the key table
-(:mod:`bus.acl`, from :data:`bus.keys.ROUTES`).
+Identities (the certificate's common name is the identity): ``router`` (the site's router),
+``world``, ``agent-<id>``, ``approximator`` and ``viewer``; what each may do is derived from
+the key table (:mod:`bus.acl`, from :data:`bus.keys.ROUTES`).  Two topologies:
 
-Every process but the router is a Zenoh *client* of the router: the router applies the
-rules of :func:`access_rules` to every message crossing each link, so no process can reach
-another except through them.  The configs carry their certificate, key and the CA inline
-(base64), so one file is all a host needs; they are written mode 0600.  ``ca.key`` signs new
-certificates and belongs on no robot.
+* ``client`` (the default of ``wolfpack certs``): every process but the router is a Zenoh
+  *client* of the router, which is the only listener and applies the rules of
+  :func:`access_rules` to every message crossing each link, so no process reaches another
+  except through it (two TLS hops and the router's checks per message).
+* ``peer`` (``wolfpack certs --peer``, and ``wolfpack up --secure``): every process is a Zenoh
+  *peer* listening with mutual TLS on its own endpoint; it connects to the router (discovery,
+  and the relay for clients such as a late viewer) and, once the router has told it where the
+  others listen, links to them directly.  Each peer's config carries the rules of
+  :func:`bus.acl.peer_access_rules`: deny by default, every other identity's grants on the
+  links to it, the router's as a relay.  The router keeps the rules of every identity.
+
+The configs carry their certificate, key and the CA inline (base64), so one file is all a
+host needs; they are written mode 0600.  ``ca.key`` signs new certificates and belongs on no
+robot.
 """
 
 from __future__ import annotations
@@ -24,7 +32,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from bus import acl
-from bus.acl import access_rules
+from bus.acl import access_rules, peer_access_rules
 from bus.keys import check_run
 
 
@@ -160,9 +168,11 @@ def zenoh_config(
     run: str,
     identities: Sequence[str],
     router_endpoint: str,
+    peer_endpoint: str | None = None,
 ) -> dict:
     """The Zenoh config of one identity: the router listens with mutual TLS and enforces the
-    access rules; everyone else is its client."""
+    access rules; everyone else is its client, or with ``peer_endpoint`` a peer listening
+    there (mutual TLS too) that enforces the rules of the identities it links to."""
     tls = {
         "root_ca_certificate_base64": _b64(ca_pem),
         "enable_mtls": True,
@@ -180,6 +190,17 @@ def zenoh_config(
         }
     tls |= {"connect_certificate_base64": _b64(cert_pem),
             "connect_private_key_base64": _b64(key_pem)}  # fmt: skip
+    if peer_endpoint is not None:
+        tls |= {"listen_certificate_base64": _b64(cert_pem),
+                "listen_private_key_base64": _b64(key_pem)}  # fmt: skip
+        return {
+            "mode": "peer",
+            "listen": {"endpoints": [peer_endpoint]},
+            "connect": {"endpoints": [router_endpoint]},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"link": {"tls": tls}, "shared_memory": {"enabled": False}},
+            "access_control": peer_access_rules(run, identity, identities),
+        }
     return {
         "mode": "client",
         "connect": {"endpoints": [router_endpoint]},
@@ -203,12 +224,16 @@ def make_certs(
     hosts: Sequence[str] = ("localhost", "127.0.0.1"),
     router_endpoint: str | None = None,
     days: int = 365,
+    peers: dict[str, str] | None = None,
 ) -> dict[str, Path]:
     """Write ``ca.pem``/``ca.key``, ``<identity>.pem``/``.key`` and ``<identity>.json5`` for
     every identity of run ``run`` into ``out``; returns the config path of each identity.
 
     ``hosts`` are the names and addresses clients use to reach the router (its certificate
-    must name them); ``router_endpoint`` defaults to ``tls/<first host>:7447``."""
+    must name them); ``router_endpoint`` defaults to ``tls/<first host>:7447``.  ``peers``
+    (the peer topology): each identity's own ``tls/HOST:PORT`` listen endpoint, where the
+    others dial it (its certificate names HOST); identities not in it listen on
+    ``tls/<first host>:<7448 + their index>``.  Without it every process is a client."""
     check_run(run)
     if not hosts:
         raise ValueError("give at least one router host name or address")
@@ -216,6 +241,7 @@ def make_certs(
     endpoint = router_endpoint or f"tls/{hosts[0]}:7447"
     if not endpoint.startswith("tls/"):
         raise ValueError(f"the router endpoint must be a tls/ endpoint, got {endpoint!r}")
+    peer_endpoints = None if peers is None else peer_endpoints_of(idents, peers, hosts[0])
     out.mkdir(parents=True, exist_ok=True)
     ca_key, ca_cert = make_ca(run, days)
     ca_pem = _pem_cert(ca_cert)
@@ -223,13 +249,15 @@ def make_certs(
     _write(out / "ca.key", _pem_key(ca_key), 0o600)
     configs = {}
     for ident in idents:
-        key, cert = issue(ca_key, ca_cert, ident, run, hosts if ident == "router" else (), days)
+        mine = peer_endpoints.get(ident) if peer_endpoints else None
+        names = hosts if ident == "router" else (() if mine is None else (_host(mine),))
+        key, cert = issue(ca_key, ca_cert, ident, run, names, days)
         cert_pem, key_pem = _pem_cert(cert), _pem_key(key)
         _write(out / f"{ident}.pem", cert_pem, 0o644)
         _write(out / f"{ident}.key", key_pem, 0o600)
         conf = zenoh_config(
             ident, ca_pem=ca_pem, cert_pem=cert_pem, key_pem=key_pem, run=run,
-            identities=idents, router_endpoint=endpoint,
+            identities=idents, router_endpoint=endpoint, peer_endpoint=mine,
         )  # fmt: skip
         head = (
             f"// wolfpack run {run}: Zenoh config of identity {ident!r} "
@@ -239,12 +267,41 @@ def make_certs(
         _write(p, (head + json.dumps(conf, indent=2) + "\n").encode(), 0o600)
         configs[ident] = p
     manifest = {"run": run, "identities": idents, "router_endpoint": endpoint,
-                "router_hosts": list(hosts)}  # fmt: skip
+                "router_hosts": list(hosts), "topology": "client" if peers is None else "peer",
+                "peer_endpoints": peer_endpoints}  # fmt: skip
     _write(out / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode(), 0o644)
     return configs
 
 
 MANIFEST = "certs.json"
+
+
+def _host(endpoint: str) -> str:
+    host = endpoint.partition("/")[2].rpartition(":")[0]
+    return host.strip("[]")
+
+
+_UNSPECIFIED = ("0.0.0.0", "::", "")
+
+
+def peer_endpoints_of(idents: Sequence[str], given: dict[str, str], host: str) -> dict[str, str]:
+    """Every identity's (but the router's) peer endpoint: the given one, or
+    ``tls/<host>:<7448 + index>``; an error for an identity the run lacks, a non-TLS endpoint,
+    or an address nobody can dial (the certificate must name what the others dial)."""
+    unknown = set(given) - set(idents) | ({"router"} & set(given))
+    if unknown:
+        raise ValueError(f"no peer identity {sorted(unknown)} in this run; identities: "
+                         f"{', '.join(i for i in idents if i != 'router')}")  # fmt: skip
+    out = {}
+    for k, ident in enumerate(i for i in idents if i != "router"):
+        ep = given.get(ident) or f"tls/{host}:{7448 + k}"
+        if not ep.startswith("tls/") or ":" not in ep.partition("/")[2]:
+            raise ValueError(f"{ident}: a peer endpoint is tls/HOST:PORT, got {ep!r}")
+        if _host(ep) in _UNSPECIFIED:
+            raise ValueError(f"{ident}: {ep!r} listens everywhere; give the address or name the "
+                             "other hosts dial (its certificate must name it)")  # fmt: skip
+        out[ident] = ep
+    return out
 
 
 def check_certs(out: Path, run: str, identities: Sequence[str]) -> dict[str, Path]:
