@@ -58,6 +58,10 @@ def make_config(
         conf.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
+    elif mode == "client":
+        # a client listens on nothing, even from a peer's config (Zenoh would bind its
+        # endpoint, in use by that peer: a secure run's watchers use the viewer's config)
+        conf.insert_json5("listen/endpoints", "[]")
     return conf
 
 

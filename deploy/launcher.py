@@ -23,7 +23,7 @@ from pathlib import Path
 from agents.robot import Robot
 from bus.codec import MessageError
 from bus.keys import Keys
-from bus.net import wait_for_port
+from bus.net import free_port, wait_for_port
 from bus.run import EpisodeEnd
 from bus.session import make_config, open_session, payload_bytes
 from deploy.eval_report import evaluation_failure
@@ -177,8 +177,10 @@ def up(
     robot network that only reaches the router).
 
     ``secure``: every process gets its own certificate and Zenoh config (mutual TLS, access
-    control on the router, see :mod:`deploy.certs`), from ``certs`` (made by ``wolfpack
-    certs``) or made afresh in ``runs/<run>/certs``.
+    control by certificate, see :mod:`deploy.certs`), from ``certs`` (made by ``wolfpack
+    certs``; its topology is the directory's) or made afresh in ``runs/<run>/certs``: with
+    ``mode`` peer each process listens on its own ``tls/127.0.0.1`` port and enforces the
+    rules of the identities it links to, with ``mode`` client all go through the router.
 
     ``approximator``: also start the approximator service (it caches the snapshots as the
     agents publish them).  ``evaluate`` (a start set, e.g. ``bottom-row``): after training,
@@ -206,12 +208,12 @@ def up(
         certs = run_dir.path / "certs"  # a secure run resumes with its own certificates
     if secure or certs is not None:
         listen = _tls_endpoint(listen)
-        configs = _secure_configs(spec, run_dir, listen, certs)
+        configs = _secure_configs(spec, run_dir, listen, certs, mode)
     connect = _connect_endpoint(listen)
     if mode not in ("peer", "client"):
         raise ValueError(f"up runs its processes as Zenoh peers or clients, not {mode!r}")
     common = ["--run", run, "--runs-dir", str(runs_dir), "--connect", connect]
-    if mode == "client" and not configs:  # a secure run's configs are clients already
+    if mode == "client" and not configs:  # a secure run's configs give their own mode
         common += ["--mode", "client"]
 
     def conf(identity: str) -> list[str]:
@@ -331,7 +333,8 @@ def _wait_for_viewer(child: Child, connect: str, keys: Keys, configs, write, tim
     """Until the viewer announces ``alive/viewer/0`` (it then listens to the run), or
     ``timeout``; a viewer that dies or is slow is reported and the run goes on."""
     conf_file = configs.get("viewer", [None, None])[1]
-    conf = make_config(conf_file) if conf_file else make_config(mode="client", connect=[connect])
+    # a client of the router even with a peer config (which would listen on the viewer's port)
+    conf = make_config(conf_file, mode="client", connect=[connect])
     deadline = time.monotonic() + timeout
     with open_session(conf) as session:
         while time.monotonic() < deadline:
@@ -476,17 +479,23 @@ def _tls_endpoint(listen: str) -> str:
 
 
 def _secure_configs(
-    spec: RunSpec, run_dir: RunDir, listen: str, certs: Path | None
+    spec: RunSpec, run_dir: RunDir, listen: str, certs: Path | None, mode: str = "peer"
 ) -> dict[str, list[str]]:
-    """``--zenoh-config FILE`` flags of every identity of a secure run."""
+    """``--zenoh-config FILE`` flags of every identity of a secure run: with ``mode`` peer,
+    each identity a peer on its own free ``tls/127.0.0.1`` port."""
     from deploy.certs import check_certs, identity_names, make_certs
 
     agents = range(spec.world.agents)
     if certs is None:
+        peers = None
+        if mode == "peer":
+            peers = {i: f"tls/127.0.0.1:{free_port()}" for i in identity_names(agents)[1:]}
         paths = make_certs(
-            spec.run.name, run_dir.path / "certs", agents=agents, router_endpoint=listen
-        )
-        log.info("secure run: certificates and Zenoh configs in %s", run_dir.path / "certs")
+            spec.run.name, run_dir.path / "certs", agents=agents, router_endpoint=listen,
+            peers=peers,
+        )  # fmt: skip
+        log.info("secure run (%s topology): certificates and Zenoh configs in %s", mode,
+                 run_dir.path / "certs")  # fmt: skip
     else:
         paths = check_certs(certs, spec.run.name, identity_names(agents))
     return {ident: ["--zenoh-config", str(p)] for ident, p in paths.items()}
@@ -503,8 +512,7 @@ class _Progress:
         self.final_seen = False  # the world announced the run's last episode
 
     def __enter__(self) -> _Progress:
-        mode = None if self.config else "client"
-        conf = make_config(self.config, mode=mode, connect=[self.connect])
+        conf = make_config(self.config, mode="client", connect=[self.connect])
         self._session = open_session(conf)
         self._session.declare_subscriber(self.keys.world_episode, self._on_episode)
         return self

@@ -3,19 +3,23 @@ holding real certificates of the run, and clients that hold none or the wrong CA
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import stat
 import subprocess
 import threading
 import time
+from pathlib import Path
 
 import msgpack
 import pytest
 import zenoh
 
 from bus.net import free_port, wait_for_port
+from bus.run import WorldState
 from bus.session import make_config
+from bus.ticks import Act
 from deploy.certs import access_rules, identity_names, make_certs
 from storage.rundir import RunDir
 
@@ -31,21 +35,27 @@ RUN = "secure"
 MARKED = 10**8  # forged acts for tick MARKED + t: a world that got one drops it as future-tick
 
 
-def open_as(config, endpoint):
-    return zenoh.open(make_config(config, connect=[endpoint]))
+def open_as(config, endpoint, mode=None, listen=()):
+    return zenoh.open(make_config(config, mode=mode, connect=[endpoint], listen=listen))
 
 
 class Rogues:
-    """Clients with real certificates of the run that try what their identity may not:
-    agent 1 acts for agent 0 and listens to agent 0's observations; the viewer publishes."""
+    """Sessions with real certificates of the run that try what their identity may not: agent
+    1 acts for agent 0 and listens to agent 0's observations; the viewer publishes.
 
-    def __init__(self, certs, endpoint: str) -> None:
-        self.certs, self.endpoint = certs, endpoint
+    ``at``: (identity, endpoint, mode) of each rogue session.  Clients of the router (the
+    client topology), or in the peer topology clients attached straight to the world's or
+    agent 0's own endpoint (only that process's rules stand between them and it) and a peer
+    through the router that links to every process directly."""
+
+    def __init__(self, certs, at: list[tuple[str, str, str | None]]) -> None:
+        self.certs, self.at = certs, at
         self.stop = threading.Event()
         self.seen: dict[str, int] = {}
         self.forged = 0
         self.ticks: list[int] = []
         self.errors: list[str] = []
+        self.peer_links = 0  # the most peers a rogue peer session was linked to at once
 
     def count(self, what):
         def cb(sample):
@@ -69,43 +79,61 @@ class Rogues:
 
     def _run(self) -> None:
         root = f"wolfpack/{RUN}"
-        with (
-            open_as(self.certs / "agent-1.json5", self.endpoint) as a1,
-            open_as(self.certs / "viewer.json5", self.endpoint) as viewer,
-        ):
-            a1.declare_subscriber(f"{root}/world/state", self.count("state"))
-            for key in (f"{root}/agent/0/obs", f"{root}/agent/*/obs", f"{root}/**"):
-                a1.declare_subscriber(key, self.count(f"agent-1 reads {key}"))
-            viewer.declare_subscriber(f"{root}/agent/0/obs", self.count("viewer reads obs 0"))
+        with contextlib.ExitStack() as stack:
+            a1s, viewers, peers = [], [], []
+            for ident, endpoint, mode in self.at:
+                listen = [f"tls/127.0.0.1:{free_port()}"] if mode == "peer" else []
+                s = stack.enter_context(
+                    open_as(self.certs / f"{ident}.json5", endpoint, mode, listen)
+                )
+                (a1s if ident == "agent-1" else viewers).append(s)
+                if mode == "peer":
+                    peers.append(s)
+            for a1 in a1s:
+                a1.declare_subscriber(f"{root}/world/state", self.count("state"))
+                for key in (f"{root}/agent/0/obs", f"{root}/agent/*/obs", f"{root}/**"):
+                    a1.declare_subscriber(key, self.count(f"agent-1 reads {key}"))
+            for viewer in viewers:
+                viewer.declare_subscriber(f"{root}/agent/0/obs", self.count("viewer reads obs 0"))
             while not self.stop.is_set():
+                for s in peers:
+                    self.peer_links = max(self.peer_links, len(list(s.info.peers_zid())))
                 tick = self.ticks[-1] if self.ticks else 0
                 for t in (tick, tick + 1, MARKED + tick):
                     for action in range(5):
                         # valid acts for the current tick (accepted if they got through) and
                         # marked ones far in the future, which the world would count apart
-                        forged = msgpack.packb({"v": 1, "kind": "act", "tick": t, "action": action})
-                        a1.put(f"{root}/agent/0/act", forged)
-                        viewer.put(f"{root}/agent/0/act", forged)
-                        self.forged += 2
-                fake = {"v": 1, "kind": "state", "tick": 10**9, "episode": 0, "step": 0,
-                        "observation": [1] * 6, "target": [1, 1], "rewards": [0.0, 0.0],
-                        "terminated": False, "truncated": False}  # fmt: skip
-                viewer.put(f"{root}/world/state", msgpack.packb(fake))
-                viewer.put(f"{root}/world/episode", msgpack.packb({"v": 1}))
+                        forged = Act.pack(t, (action,), None)  # a valid act of today
+                        for s in (*a1s, *viewers):
+                            s.put(f"{root}/agent/0/act", forged)
+                            self.forged += 1
+                fake = WorldState(tick=10**9, episode=0, step=0, world="grid",
+                                  observation=(1,) * 6, rewards=(0.0, 0.0), terminated=False,
+                                  truncated=False, frame={}).encode()  # fmt: skip
+                for viewer in viewers:
+                    viewer.put(f"{root}/world/state", fake)
+                    viewer.put(f"{root}/world/episode", msgpack.packb({"v": 1}))
                 time.sleep(0.002)
 
 
-@pytest.mark.multiprocess
-def test_a_secure_run_under_attack_gives_the_same_snapshots_as_plain(tmp_path):
+def _certs(tmp_path, topology: str) -> tuple[Path, str, dict[str, str]]:
+    """``wolfpack certs`` for RUN on free ports: the directory, the router's endpoint and (peer
+    topology) where each identity listens."""
     certs = tmp_path / "certs"
-    port = free_port()
-    endpoint = f"tls/127.0.0.1:{port}"
-    r = run_wolfpack("certs", "--run", RUN, "--out", str(certs), "--endpoint", endpoint,
-                     cwd=tmp_path)  # fmt: skip
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    peers = {}
+    args = ["certs", "--run", RUN, "--out", str(certs), "--endpoint", endpoint]
+    if topology == "peer":
+        peers = {i: f"tls/127.0.0.1:{free_port()}" for i in identity_names([0, 1])[1:]}
+        args += ["--peer", *(a for i, e in peers.items() for a in ("--peer-endpoint", f"{i}={e}"))]
+    r = run_wolfpack(*args, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert stat.S_IMODE(os.stat(certs / "agent-0.json5").st_mode) == 0o600
-    assert stat.S_IMODE(os.stat(certs / "ca.key").st_mode) == 0o600
+    return certs, endpoint, peers
 
+
+def _attacked_run(tmp_path, topology: str, at, certs, endpoint) -> tuple[Rogues, str, int]:
+    """``up --secure --certs`` of RUN (20 episodes, seed 3) with the rogue sessions ``at``
+    flooding it; (the rogues, up's output, up's exit code)."""
     up = subprocess.Popen(
         wolfpack_argv("up", "--secure", "--certs", str(certs), "--spec", str(PAPER),
                       "--episodes", "20", "--seed", "3", "--run", RUN, "--runs-dir",
@@ -113,24 +141,54 @@ def test_a_secure_run_under_attack_gives_the_same_snapshots_as_plain(tmp_path):
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])},
     )  # fmt: skip
-    wait_for_port(port)
-    rogues = Rogues(certs, endpoint)
+    try:
+        wait_for_port(int(endpoint.rpartition(":")[2]))
+        for _, ep, _mode in at:  # a peer's own listener is up before it joins
+            if ep != endpoint:
+                wait_for_port(int(ep.rpartition(":")[2]), timeout=60)
+    except BaseException:
+        up.kill()
+        raise
+    rogues = Rogues(certs, at)
     thread = threading.Thread(target=rogues.run)
     thread.start()
     try:
-        out, _ = up.communicate(timeout=180)
+        out, _ = up.communicate(timeout=240)
     finally:
         rogues.stop.set()
         thread.join(30)
         if up.poll() is None:
             up.kill()
-    assert up.returncode == 0, out
+    return rogues, out, up.returncode
+
+
+@pytest.mark.multiprocess
+@pytest.mark.parametrize("topology", ["client", "peer"])
+def test_a_secure_run_under_attack_gives_the_same_snapshots_as_plain(tmp_path, topology):
+    """Client topology: the rogues are clients of the router.  Peer topology: clients attached
+    straight to the world's and agent 0's own endpoints (only that process's rules stand
+    between them and it), and peers through the router that link to every process."""
+    certs, endpoint, peers = _certs(tmp_path, topology)
+    assert stat.S_IMODE(os.stat(certs / "agent-0.json5").st_mode) == 0o600
+    assert stat.S_IMODE(os.stat(certs / "ca.key").st_mode) == 0o600
+    conf = json.loads((certs / "world.json5").read_text().split("\n", 1)[1])
+    assert conf["mode"] == topology
+    if topology == "client":
+        at = [("agent-1", endpoint, None), ("viewer", endpoint, None)]
+    else:
+        at = [("agent-1", peers["world"], "client"), ("agent-1", peers["agent-0"], "client"),
+              ("agent-1", endpoint, "peer"), ("viewer", peers["world"], "client"),
+              ("viewer", endpoint, "peer")]  # fmt: skip
+    rogues, out, code = _attacked_run(tmp_path, topology, at, certs, endpoint)
+    assert code == 0, out
     assert not rogues.errors, rogues.errors
 
     # the rogue sessions were connected and allowed what their identity may do ...
     assert len(rogues.ticks) > 100, rogues.seen
     assert rogues.seen.get("viewer reads obs 0", 0) > 100, rogues.seen
     assert rogues.forged > 1000
+    if topology == "peer":  # the rogue peers linked to the run's processes directly
+        assert rogues.peer_links >= 4, rogues.peer_links
     # ... and nothing else: agent 1 never saw agent 0's observations, the viewer's fake
     # states reached no one, and the world never saw a forged act (no duplicates, no drops)
     assert "fake-state" not in rogues.seen, rogues.seen
@@ -146,14 +204,47 @@ def test_a_secure_run_under_attack_gives_the_same_snapshots_as_plain(tmp_path):
     assert_same_snapshots(run, local)
     assert strip_greedy(run.read_episodes()) == strip_greedy(local.read_episodes())
 
-    # a client without a certificate, or with one of another CA, cannot connect at all
-    with pytest.raises(zenoh.ZError):
-        zenoh.open(make_config(mode="client", connect=[endpoint]))
+    # a client without a certificate, or with one of another CA, cannot connect at all, to
+    # the router or (peer topology) to a process's own endpoint: the router and the world
+    # listen again with their configs, where a client of the run gets in
     other = make_certs(RUN, tmp_path / "other-ca", agents=[0, 1], router_endpoint=endpoint)
-    with pytest.raises(zenoh.ZError):
-        open_as(other["agent-0"], endpoint)
-    with pytest.raises(zenoh.ZError):  # plain TCP to the TLS port
-        zenoh.open(make_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"]))
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(zenoh.open(make_config(certs / "router.json5")))
+        if peers:
+            world_conf = make_config(certs / "world.json5")
+            world_conf.insert_json5("connect/endpoints", "[]")
+            stack.enter_context(zenoh.open(world_conf))
+        for ep in [endpoint, *([peers["world"]] if peers else [])]:
+            open_as(certs / "viewer.json5", ep, "client").close()
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(make_config(mode="client", connect=[ep]))
+            with pytest.raises(zenoh.ZError):
+                open_as(other["agent-0"], ep, "client")
+            with pytest.raises(zenoh.ZError):  # plain TCP to the TLS port
+                zenoh.open(make_config(mode="client", connect=["tcp/" + ep.partition("/")[2]]))
+
+
+@pytest.mark.multiprocess
+def test_in_the_peer_topology_each_process_enforces_its_own_rules(tmp_path):
+    """The control of the test above: the world's config without its rules (the router keeps
+    all of its own).  The same rogue client attached to the world's own endpoint now gets
+    agent 0's forged acts in, marked ones included: the refusals of the peer topology are
+    the world's own, not the router's."""
+    certs, endpoint, peers = _certs(tmp_path, "peer")
+    path = certs / "world.json5"
+    head, body = path.read_text().split("\n", 1)
+    conf = json.loads(body)
+    conf["access_control"]["enabled"] = False
+    path.write_text(head + "\n" + json.dumps(conf))
+    rogues, out, code = _attacked_run(
+        tmp_path, "peer", [("agent-1", peers["world"], "client")], certs, endpoint
+    )
+    assert not rogues.errors, rogues.errors
+    assert rogues.forged > 1000 and len(rogues.ticks) > 100, rogues.seen
+    world = json.loads((tmp_path / RUN / "world-0.stats.json").read_text())
+    # forged acts reached the world: the marked ones dropped as future ticks, and the run
+    # itself no longer the plain run's (the world took agent 0's action from the rogue)
+    assert world["drops"].get("act/future-tick", 0) > 0, (code, world["drops"], out[-2000:])
 
 
 def test_access_rules_deny_by_default_and_name_each_identity():

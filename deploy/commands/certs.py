@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from deploy.spec import check_run_name
@@ -15,7 +16,9 @@ def add_certs(sub: argparse._SubParsersAction) -> None:
         description="Make a private CA and one certificate per identity of run NAME "
         "(router, world, agent-<id>, approximator, viewer), and for each a Zenoh config: "
         "the router listens with mutual TLS and allows each identity only its own keys; "
-        "everyone else connects to it as a client. Each .json5 holds its private key.",
+        "everyone else connects to it as a client, or with --peer as a peer that also "
+        "listens with mutual TLS on its own endpoint, links directly to the others and "
+        "enforces the same rules on its own links. Each .json5 holds its private key.",
     )
     p.add_argument("--run", required=True, metavar="NAME", help="the run the certificates are for")
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory")
@@ -33,6 +36,20 @@ def add_certs(sub: argparse._SubParsersAction) -> None:
         help="the router's endpoint in the configs (default tls/<first host>:7447)",
     )
     p.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    p.add_argument(
+        "--peer",
+        action="store_true",
+        help="peer configs: each process listens on its own TLS endpoint and links directly "
+        "to the others, each enforcing the access rules on its own links",
+    )
+    p.add_argument(
+        "--peer-endpoint",
+        action="append",
+        default=[],
+        metavar="IDENTITY=tls/HOST:PORT",
+        help="with --peer: where IDENTITY listens and the others dial it (its certificate "
+        "names HOST; repeatable); default tls/<first host>:<7448 + the identity's index>",
+    )
     p.set_defaults(func=cmd_certs)
 
 
@@ -42,12 +59,23 @@ def cmd_certs(args: argparse.Namespace) -> int:
     check_run_name(args.run)
     agents = range(args.agents)
     hosts = args.host or ["localhost", "127.0.0.1"]
+    peers = None
+    if args.peer or args.peer_endpoint:
+        peers = {}
+        for item in args.peer_endpoint:
+            ident, sep, endpoint = item.partition("=")
+            if not sep:
+                raise ValueError(f"--peer-endpoint {item!r}: expected IDENTITY=tls/HOST:PORT")
+            peers[ident] = endpoint
     paths = make_certs(
         args.run, args.out, agents=agents, hosts=hosts, router_endpoint=args.endpoint,
-        days=args.days,
+        days=args.days, peers=peers,
     )  # fmt: skip
-    print(f"CA and {len(paths)} identities of run {args.run} in {args.out}:")
+    print(f"CA and {len(paths)} identities of run {args.run} in {args.out} "
+          f"({'peers' if peers is not None else 'clients of the router'}):")  # fmt: skip
+    listens = json.loads((args.out / "certs.json").read_text())["peer_endpoints"] or {}
     for ident, p in paths.items():
-        print(f"  {ident:<14} {p}")
+        where = f"  listens on {listens[ident]}" if ident in listens else ""
+        print(f"  {ident:<14} {p}{where}")
     print(f"keep {args.out / 'ca.key'} off the robots; copy each host only its own .json5")
     return 0

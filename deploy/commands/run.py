@@ -58,13 +58,16 @@ def add_up(sub: argparse._SubParsersAction) -> None:
         "--secure",
         action="store_true",
         help="mutual TLS and access control: a certificate per process (made in "
-        "runs/<NAME>/certs unless --certs is given), everything through the router",
+        "runs/<NAME>/certs unless --certs is given); with --mode peer (default) each process "
+        "listens on its own TLS port and enforces the rules of the processes it links to, "
+        "with --mode client everything goes through the router",
     )
     p.add_argument(
         "--certs",
         type=Path,
         metavar="DIR",
-        help="with --secure: the directory `wolfpack certs` made for this run",
+        help="with --secure: the directory `wolfpack certs` made for this run (its configs "
+        "give each process's mode: clients, or peers with --peer)",
     )
     p.add_argument(
         "--resume",
