@@ -267,6 +267,63 @@ def test_access_rules_deny_by_default_and_name_each_identity():
     assert "viewer" not in puts
 
 
+def test_a_peers_rules_name_every_other_identity_and_the_router_as_a_relay(tmp_path):
+    """The peer topology's configs: each identity listens on its own endpoint, connects to the
+    router, and carries the rules of every identity but itself (deny by default, the same
+    grants as the router's), the router's being the union of every identity's."""
+    ends = {i: f"tls/127.0.0.1:{7500 + k}" for k, i in enumerate(identity_names([0, 1])[1:])}
+    paths = make_certs("r1", tmp_path, agents=[0, 1], router_endpoint="tls/127.0.0.1:7447",
+                       peers={"agent-1": ends["agent-1"]})  # fmt: skip
+    manifest = json.loads((tmp_path / "certs.json").read_text())
+    assert manifest["topology"] == "peer"
+    assert manifest["peer_endpoints"]["agent-1"] == ends["agent-1"]
+    assert manifest["peer_endpoints"]["world"] == "tls/localhost:7448"  # the default
+    conf = json.loads(paths["world"].read_text().split("\n", 1)[1])
+    assert conf["mode"] == "peer" and conf["listen"]["endpoints"] == ["tls/localhost:7448"]
+    assert conf["connect"]["endpoints"] == ["tls/127.0.0.1:7447"]
+    assert conf["scouting"]["multicast"]["enabled"] is False
+    acl = conf["access_control"]
+    assert acl["default_permission"] == "deny"
+    assert [s["id"] for s in acl["subjects"]] == ["agent-0", "agent-1", "approximator",
+                                                 "viewer", "router"]  # fmt: skip
+    assert all(s["link_protocols"] == ["tls"] for s in acl["subjects"])
+    router_acl = access_rules("r1", identity_names([0, 1]))
+    mine = {r["id"]: r for r in acl["rules"]}
+    for rule in router_acl["rules"]:  # another identity's grants: the router's very rules
+        if not rule["id"].startswith("world:"):
+            assert mine[rule["id"]] == rule
+    assert not any(r.startswith("world:") for r in mine)
+    relay_puts = mine["router:put"]["key_exprs"]
+    assert "wolfpack/r1/agent/*/act" in relay_puts and "wolfpack/r1/agent/*/obs" in relay_puts
+    # an agent's peer config: the world may send it observations, agent 0 only its own keys
+    a1 = json.loads(paths["agent-1"].read_text().split("\n", 1)[1])["access_control"]
+    rules = {r["id"]: r["key_exprs"] for r in a1["rules"]}
+    assert rules["agent-0:put"] == ["wolfpack/r1/agent/0/act", "wolfpack/r1/agent/0/snapshot"]
+    assert "wolfpack/r1/agent/*/obs" in rules["world:put"]
+    assert "viewer:put" not in rules
+    from cryptography import x509
+
+    cert = x509.load_pem_x509_certificate((tmp_path / "agent-1.pem").read_bytes())
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
+
+    for bad, why in (({"world": "tls/0.0.0.0:7448"}, "listens everywhere"),
+                     ({"world": "tcp/10.0.0.1:7448"}, "tls/HOST:PORT"),
+                     ({"agent-7": "tls/10.0.0.7:7448"}, "no peer identity")):  # fmt: skip
+        with pytest.raises(ValueError, match=why):
+            make_certs("r1", tmp_path / "bad", agents=[0, 1], peers=bad)
+
+
+def test_certs_peer_says_where_each_identity_listens(tmp_path):
+    r = run_wolfpack("certs", "--run", "r2", "--out", str(tmp_path / "c"), "--peer",
+                     "--peer-endpoint", "agent-0=tls/10.0.0.20:7448", cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "(peers)" in r.stdout and "listens on tls/10.0.0.20:7448" in r.stdout, r.stdout
+    r = run_wolfpack("certs", "--run", "r2", "--out", str(tmp_path / "d"),
+                     "--peer-endpoint", "agent-0", cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 2 and "IDENTITY=tls/HOST:PORT" in r.stderr, r.stderr
+
+
 def _evaluation_run(tmp_path, run: str, *args: str):
     from test_evaluation_bus import spec_with_timeout
     from test_faults import Up
