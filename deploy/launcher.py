@@ -204,8 +204,14 @@ def up(
         if _nothing_left(spec, run_dir, evaluate):
             log.info("%s is complete: nothing to resume", run_dir.path)
             return _finish(spec, run_dir, 0.0, evaluate, restarted=True)
-    if resume and certs is None and (run_dir.path / "certs" / "certs.json").is_file():
-        certs = run_dir.path / "certs"  # a secure run resumes with its own certificates
+    own = run_dir.path / "certs" / "certs.json"
+    if resume and certs is None and own.is_file():
+        if json.loads(own.read_text()).get("topology") == "peer":
+            # peers of up's own making listen on ports that were free then: new certificates
+            # (and ports) for the same identities and topology
+            secure, mode = True, "peer"
+        else:
+            certs = run_dir.path / "certs"  # a secure run resumes with its own certificates
     if secure or certs is not None:
         listen = _tls_endpoint(listen)
         configs = _secure_configs(spec, run_dir, listen, certs, mode)
