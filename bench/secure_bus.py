@@ -5,6 +5,7 @@ Run from the project root, in the project's virtualenv::
 
     python bench/secure_bus.py                 # 3 rounds; 2 agents 100 episodes, 4 agents 30
     python bench/secure_bus.py --rounds 1 --quick
+    python bench/secure_bus.py --rounds 5 --agents 2
 
 Rows, each a real ``wolfpack up`` of ``grid-paper`` (seed 0, so the same ticks; the 4-agent
 spec is a temporary copy with ``agents = 4``):
@@ -91,9 +92,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="fewer episodes (a smoke run)")
+    ap.add_argument(
+        "--agents", type=int, action="append", choices=sorted(EPISODES),
+        help="only these agent counts (repeatable; default 2 and 4)",
+    )  # fmt: skip
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args()
     episodes = QUICK_EPISODES if args.quick else EPISODES
+    episodes = {n: e for n, e in episodes.items() if not args.agents or n in args.agents}
     machine = machine_info()
     rows = list(ROWS)
     rounds = []
