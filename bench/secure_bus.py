@@ -88,6 +88,59 @@ def run_up(tmp: Path, name: str, spec: Path, episodes: int, flags: list[str]) ->
     }
 
 
+def table(machine: dict, episodes: dict, rounds: list[dict]) -> dict:
+    """Print the Markdown table of ``rounds`` (and the targets); returns the summary."""
+    rows = list(ROWS)
+    loads = [x for r in rounds for s in r.values() for x in s["load"]]
+
+    print(f"\n{machine_line(machine)}; load at the end {machine['loadavg_end']}")
+    print(f"grid-paper, seed 0, {len(rounds)} rounds, episodes {episodes}; load average "
+          f"(1 min) during the runs {min(loads):.1f}-{max(loads):.1f}\n")  # fmt: skip
+    print("| agents | run | ticks/s (median) | / plain (median; per round) | tick p50 | tick p99 "
+          "| p99 / plain (median; per round) | CPU per tick | load (1 min) |")  # fmt: skip
+    print("|---:|---|---:|---|---:|---:|---:|---:|---|")
+    summary = {}
+    for n in episodes:
+        for label in rows:
+            runs = [r[f"{label}/{n}"] for r in rounds]
+
+            def med(f, runs=runs):
+                vals = [f(s) for s in runs]
+                vals = [v for v in vals if v is not None]
+                return statistics.median(vals) if vals else None
+
+            row = {
+                "ticks_per_second": med(lambda s: s["ticks_per_second"]),
+                "p50_us": med(lambda s: s["tick_latency_us"]["p50"]),
+                "p99_us": med(lambda s: s["tick_latency_us"]["p99"]),
+                "cpu_us_per_tick": med(lambda s: s["cpu_us_per_tick"]),
+                "load": [
+                    min(x for s in runs for x in s["load"]),
+                    max(x for s in runs for x in s["load"]),
+                ],
+            }
+            ratio = p99 = "-"
+            if label != "plain":
+                row["ticks_ratio"] = med(lambda s: s["ticks_ratio"])
+                row["p99_ratio"] = med(lambda s: s["p99_ratio"])
+                each = ", ".join(f"{s['ticks_ratio']:.2f}" for s in runs)
+                ratio = f"**{row['ticks_ratio']:.2f}** ({each})"
+                each = ", ".join(f"{s['p99_ratio']:.2f}" for s in runs)
+                p99 = f"{row['p99_ratio']:.2f} ({each})"
+            summary[f"{label}/{n}"] = row
+            cpu = f"{row['cpu_us_per_tick']:,.0f} us" if row["cpu_us_per_tick"] else "-"
+            print(f"| {n} | {label} | {row['ticks_per_second']:,.0f} | {ratio} | "
+                  f"{row['p50_us']:,.0f} us | {row['p99_us']:,.0f} us | {p99} | {cpu} | "
+                  f"{row['load'][0]:.1f}-{row['load'][1]:.1f} |")  # fmt: skip
+    peers2 = summary.get("secure peers/2", {})
+    if peers2:
+        print(f"\ntargets, 2 agents: secure peers / plain ticks/s {peers2['ticks_ratio']:.2f} "
+              f"(>= {TICKS_TARGET}: {'met' if peers2['ticks_ratio'] >= TICKS_TARGET else 'NOT met'}"
+              f"), p99 {peers2['p99_ratio']:.2f} x plain (<= {P99_TARGET}: "
+              f"{'met' if peers2['p99_ratio'] <= P99_TARGET else 'NOT met'})")  # fmt: skip
+    return summary
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=3)
@@ -97,7 +150,13 @@ def main() -> None:
         help="only these agent counts (repeatable; default 2 and 4)",
     )  # fmt: skip
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    ap.add_argument("--table", type=Path, metavar="JSON", help="print the table of a saved run")
     args = ap.parse_args()
+    if args.table is not None:
+        saved = json.loads(args.table.read_text())
+        episodes = {int(n): e for n, e in saved["episodes"].items()}
+        table(saved["machine"], episodes, saved["rounds"])
+        return
     episodes = QUICK_EPISODES if args.quick else EPISODES
     episodes = {n: e for n, e in episodes.items() if not args.agents or n in args.agents}
     machine = machine_info()
@@ -134,52 +193,7 @@ def main() -> None:
                     s["p99_ratio"] = s["tick_latency_us"]["p99"] / plain["tick_latency_us"]["p99"]
             rounds.append(got)
     machine["loadavg_end"] = machine_info()["loadavg"]
-    loads = [x for r in rounds for s in r.values() for x in s["load"]]
-
-    print(f"\n{machine_line(machine)}; load at the end {machine['loadavg_end']}")
-    print(f"grid-paper, seed 0, {args.rounds} rounds, episodes {episodes}; load average "
-          f"(1 min) during the runs {min(loads):.1f}-{max(loads):.1f}\n")  # fmt: skip
-    print("| agents | run | ticks/s (median) | / plain (median; per round) | tick p50 | tick p99 "
-          "| p99 / plain | CPU per tick | load (1 min) |")  # fmt: skip
-    print("|---:|---|---:|---|---:|---:|---:|---:|---|")
-    summary = {}
-    for n in episodes:
-        for label in rows:
-            runs = [r[f"{label}/{n}"] for r in rounds]
-
-            def med(f, runs=runs):
-                vals = [f(s) for s in runs]
-                vals = [v for v in vals if v is not None]
-                return statistics.median(vals) if vals else None
-
-            row = {
-                "ticks_per_second": med(lambda s: s["ticks_per_second"]),
-                "p50_us": med(lambda s: s["tick_latency_us"]["p50"]),
-                "p99_us": med(lambda s: s["tick_latency_us"]["p99"]),
-                "cpu_us_per_tick": med(lambda s: s["cpu_us_per_tick"]),
-                "load": [
-                    min(x for s in runs for x in s["load"]),
-                    max(x for s in runs for x in s["load"]),
-                ],
-            }
-            ratio = p99 = "-"
-            if label != "plain":
-                row["ticks_ratio"] = med(lambda s: s["ticks_ratio"])
-                row["p99_ratio"] = med(lambda s: s["p99_ratio"])
-                each = ", ".join(f"{s['ticks_ratio']:.2f}" for s in runs)
-                ratio = f"**{row['ticks_ratio']:.2f}** ({each})"
-                p99 = f"{row['p99_ratio']:.2f}"
-            summary[f"{label}/{n}"] = row
-            cpu = f"{row['cpu_us_per_tick']:,.0f} us" if row["cpu_us_per_tick"] else "-"
-            print(f"| {n} | {label} | {row['ticks_per_second']:,.0f} | {ratio} | "
-                  f"{row['p50_us']:,.0f} us | {row['p99_us']:,.0f} us | {p99} | {cpu} | "
-                  f"{row['load'][0]:.1f}-{row['load'][1]:.1f} |")  # fmt: skip
-    peers2 = summary.get("secure peers/2", {})
-    if peers2:
-        print(f"\ntargets, 2 agents: secure peers / plain ticks/s {peers2['ticks_ratio']:.2f} "
-              f"(>= {TICKS_TARGET}: {'met' if peers2['ticks_ratio'] >= TICKS_TARGET else 'NOT met'}"
-              f"), p99 {peers2['p99_ratio']:.2f} x plain (<= {P99_TARGET}: "
-              f"{'met' if peers2['p99_ratio'] <= P99_TARGET else 'NOT met'})")  # fmt: skip
+    summary = table(machine, episodes, rounds)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(
         json.dumps(
