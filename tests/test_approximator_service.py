@@ -111,8 +111,22 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
         local.fit(data, env.observation_space)
         assert local.act(np.array(states))[0].tolist() == act["actions"]
 
-        # bad requests: an error reply each, with the reason, and the service keeps serving
+        # an agent asking for itself gets its own column alone (from the cached answers)
         act_key = f"{root}/approximator/act"
+        for agent in (0, 1):
+            ok, mine = ask(z, act_key, {**good, "agent": agent})
+            assert ok and mine["agents"] == [agent] and mine["version"] == 1, mine
+            assert mine["actions"] == [[row[agent]] for row in act["actions"]]
+            assert mine["distance"] == act["distance"]
+        # a foreign client's query without the field is still answered in full, as before
+        ok, again = ask(z, act_key, good)
+        assert ok and again == act
+        # bad values of the field are refused, saying why
+        for bad, reason in ((7, "unknown-agent"), (-1, "range"), ("0", "field"), (True, "field")):
+            ok, err = ask(z, act_key, {**good, "agent": bad})
+            assert ok is False and err["reason"] == reason and "agent" in err["message"], err
+
+        # bad requests: an error reply each, with the reason, and the service keeps serving
         cases = {
             "malformed": b"\xc1garbage",
             "version": {**good, "v": 2},
@@ -166,11 +180,12 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
         assert versions == sorted(versions) and set(versions) <= {1, 2}
         ok, after = ask(z, act_key, {**good, "method": "mlp"})
         assert ok and after["version"] == 2
-
     # restart: the models come back from runs/<run>/approximator/
     procs.stop_all()
     stats = json.loads((tmp_path / run / "approximator-0.stats.json").read_text())
     assert stats["fits"] == 3 and stats["act_queries"] >= 3
+    assert stats["cache"]["hits"] > 0 and stats["cache"]["misses"] > 0
+    assert stats["drops"]["act/unknown-agent"] == 1
     assert stats["drops"]["act/width"] == 1 and stats["drops"]["act/oversized"] == 1
     assert stats["drops"]["fit/options"] == 1
     procs.procs.clear()
@@ -181,8 +196,23 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
         wait_alive(z, f"{root}/alive/approximator/0")
         ok, again = ask(z, f"{root}/approximator/act", good)
         assert ok and again["actions"] == act["actions"] and again["version"] == 1
-        ok, res = ask(z, f"{root}/approximator/fit", {**fit, "methods": ["kernel"]}, timeout=60)
+        # 300 states answered by kernel version 1 (and cached), asked again after a refit
+        rng = np.random.default_rng(5)
+        wide = np.column_stack([rng.integers(lo, hi + 1, 300) for lo, hi in
+                                zip(env.observation_space.low, env.observation_space.high,
+                                    strict=True)]).tolist()  # fmt: skip
+        wide_q = {**good, "states": wide}
+        ok, wide1 = ask(z, f"{root}/approximator/act", wide_q)
+        assert ok and wide1["version"] == 1
+        refit = {**fit, "methods": ["kernel"], "options": {"kernel": {"bandwidth": 2.0}}}
+        ok, res = ask(z, f"{root}/approximator/fit", refit, timeout=60)
         assert ok and res["models"][0]["version"] == 2
+        # the new version's answers, computed by it: nothing of version 1 comes from the cache
+        ok, wide2 = ask(z, f"{root}/approximator/act", wide_q)
+        v2 = ModelStore(rd.path / "approximator").load_models()["kernel"][0]
+        assert ok and wide2["version"] == 2
+        assert wide2["actions"] == v2.act(np.array(wide))[0].tolist()
+        assert wide2["actions"] != wide1["actions"]  # the refit changed some answers
 
         # robots asking the service over the bus act exactly as with the saved model here
         keys = Keys(run)
