@@ -160,6 +160,9 @@ class AgentProcess:
             self.drops.drop("obs", exc.reason, exc)
             return
         ev = self._eval_msg
+        if ev is None and msg.method is None and self.replicas == 1 == len(msg.episode):
+            self._train_one_lane(msg, payload)  # a plain run's tick
+            return
         if (ev is not None) != (msg.method is not None):
             why = "a training tick during the evaluation" if ev else "an evaluation tick"
             self.drops.drop("obs", "phase", f"tick {msg.tick}: {why}")
@@ -208,6 +211,42 @@ class AgentProcess:
             st["ticks"] += 1
             st["answered"] += answered
             st["fallbacks"].update(failures)
+
+    def _train_one_lane(self, msg: Obs, payload: bytes) -> None:
+        """:meth:`_handle` for a training tick of one lane (a plain run), without the lane
+        loops: the same checks, drops, decisions and reply."""
+        robot = self.robot
+        state = None
+        if msg.episode[0] is not None:
+            try:
+                state = self._space.index(msg.observation[0])
+            except ValueError as exc:
+                self.drops.drop("obs", "range", exc)
+                return
+        tick = msg.tick
+        with self._lock:
+            if tick == self._last_tick and self._answered_again(tick, payload):
+                return
+            if tick != self._expected_tick:
+                why = "stale-tick" if tick < self._expected_tick else "unexpected-tick"
+                self.drops.drop("obs", why, f"tick {tick}, expected tick {self._expected_tick}")
+                return
+            self._expected_tick = tick + 1
+            # the learner's state is the lock's; Learning.decide is Robot.decide
+            terminated, truncated = msg.terminated, msg.truncated
+            actions = robot.decide((state,), msg.reward, terminated, truncated)
+            if terminated[0] or truncated[0]:  # an idle lane never ends
+                robot.learn()  # a snapshot may be due: the tick's updates come first
+                self._count_episode()
+            if not self._final_acked:
+                reply = Act.pack(tick, actions, self._saved)
+                self._last_tick, self._last_reply, self._last_obs = tick, reply, payload
+                self._act_pub.put(reply)
+                robot.learn()  # after the answer is on its way (see Robot.decide)
+                return
+        self._writer.flush()  # the run's last answer, once the final snapshot is on disk
+        with self._lock:
+            self._reply(tick, actions, payload)
 
     def _reply(self, tick: int, actions, payload: bytes, answered=0, failures=None) -> None:
         """Send (and keep, for resends) the answer to ``tick`` (caller holds the lock).  Its

@@ -88,6 +88,26 @@ class Robot:
         its random numbers in the same order in both.
         """
         prevs = self._prevs
+        if len(states) == 1 == len(prevs):  # one lane (a plain run): no lane loop
+            state = states[0]
+            if state is None:
+                return [None]
+            learner = self.learner
+            term, trunc = terminated[0], truncated[0]
+            prev = prevs[0]
+            if prev is not None:
+                s, a = prev
+                if term or trunc or s == state:
+                    learner.update(s, a, rewards[0], state, term, 0)
+                else:
+                    self._deferred.append((s, a, rewards[0], state, 0))
+            if term or trunc:
+                prevs[0] = None
+                learner.end_episode(0)
+                return [None]
+            action = learner.act(state)
+            prevs[0] = (state, action)
+            return [action]
         if len(prevs) != len(states):
             if any(p is not None for p in prevs):
                 raise ValueError(f"{len(states)} lanes, this robot plays {len(prevs)}")

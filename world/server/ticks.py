@@ -148,13 +148,10 @@ class TickDriver:
         payloads, by_view = {}, {}
         pack = Obs.pack
         for i, v in zip(self.agent_ids, views, strict=True):
-            key = (v.observation, v.reward)
+            key = (v[3], v[4])  # (observation, reward)
             p = by_view.get(key)
             if p is None:
-                p = by_view[key] = pack(
-                    v.tick, v.episode, v.step, v.observation, v.reward, v.terminated,
-                    v.truncated, v.method,
-                )  # fmt: skip
+                p = by_view[key] = pack(*v)  # LaneViews has pack's arguments, in order
             payloads[i] = p
         self._payloads = payloads
         self._t_tick = time.perf_counter()
@@ -196,13 +193,19 @@ class TickDriver:
                 self.drops.drop("act", why, f"agent {aid} tick {msg.tick}, world at {self.tick}")
             elif aid not in self._pending:
                 self.stats.duplicates += 1
-            elif [a is None for a in msg.action] != self._nil_list:
+            elif (
+                (msg.action[0] is None) != self._nil[0]
+                if lanes == 1 == len(msg.action)
+                else [a is None for a in msg.action] != self._nil_list
+            ):
                 nil = [r for r, d in enumerate(self._nil) if d]
                 self.drops.drop(
                     "act", "protocol", f"agent {aid} tick {msg.tick}: expected nil exactly at "
                     f"lanes {nil}",
                 )  # fmt: skip
-            elif (msg.answered or 0) + sum(msg.failed.values()) > lanes:
+            elif (msg.answered or msg.fallbacks) and (
+                (msg.answered or 0) + sum(msg.failed.values()) > lanes
+            ):
                 self.drops.drop("act", "range", f"agent {aid}: more answers than lanes")
             else:
                 self._actions[aid] = msg.action
@@ -226,12 +229,15 @@ class TickDriver:
                 if dt > STALL_SECONDS:
                     stats.stalls += 1
                     stats.stall_seconds += dt
-            answered, failures = 0, Counter()
-            for n, f in self._reports.values():  # what the approximator did (evaluation)
-                answered += n
-                failures.update(f)
+            answered, failures = 0, None
+            if self._reports:  # what the approximator did (evaluation)
+                failures = Counter()
+                for n, f in self._reports.values():
+                    answered += n
+                    failures.update(f)
             sched = self.schedule
-            ended = sched.advance([self._actions[i] for i in self.agent_ids], answered, failures)
+            actions = self._actions
+            ended = sched.advance([actions[i] for i in self.agent_ids], answered, failures)
             if ended:
                 self._on_advanced(ended)
             if sched.finished:
