@@ -316,7 +316,11 @@ class Act(Message):
             and (saved is None or (saved.__class__ is int and 0 <= saved < I63))
             and (answered is None or (answered.__class__ is int and 0 <= answered < I63))
             and fallbacks is None
-            and _actions_ok(action)
+            and (
+                (a := action[0]) is None or (a.__class__ is int and 0 <= a < 65536)
+                if len(action) == 1  # one lane: no loop
+                else _actions_ok(action)
+            )
         ):
             return cls._fill(
                 {

@@ -201,14 +201,17 @@ class Lockstep:
 
     def _one_lane_views(self) -> list[LaneViews]:
         e = self._episode[0]
-        head = (self.tick, (e,), (0 if e is None else self.envs[0].steps,))
-        tail = ((self._terminated[0],), (self._truncated[0],), None)
-        obs, rewards = self._obs[0], self._rewards[0]
+        tick, episode = self.tick, (e,)
+        step = (0 if e is None else self.envs[0].steps,)
+        term, trunc = (self._terminated[0],), (self._truncated[0],)
+        rewards = self._rewards[0]
         if e is None:
-            return [_new(LaneViews, (*head, ((),), (rewards[i],), *tail))
-                    for i in range(self.n_agents)]  # fmt: skip
-        return [_new(LaneViews, (*head, (obs[i],), (rewards[i],), *tail))
-                for i in range(self.n_agents)]  # fmt: skip
+            return [_new(LaneViews, (tick, episode, step, ((),), (r,), term, trunc, None))
+                    for r in rewards]  # fmt: skip
+        return [  # both one per agent
+            _new(LaneViews, (tick, episode, step, (o,), (r,), term, trunc, None))
+            for o, r in zip(self._obs[0], rewards, strict=False)
+        ]
 
     def advance(
         self, actions: Sequence[Sequence[int | None]], *_reports: object
@@ -218,6 +221,19 @@ class Lockstep:
         if self.finished:
             raise RuntimeError("the run is finished")
         self.tick += 1
+        if self.lanes == 1 and not (
+            self._episode[0] is None or self._terminated[0] or self._truncated[0]
+        ):  # the plain run's step (every tick but an episode's last): no lane loop
+            res = self.envs[0].step([a[0] for a in actions])  # type: ignore[misc]
+            self._joint[0] = res.observation
+            self._obs[0] = res.observations
+            self._rewards[0] = rewards = res.rewards
+            ret = self._returns[0]
+            for i, x in enumerate(rewards):
+                ret[i] += x
+            self._terminated[0] = res.terminated
+            self._truncated[0] = res.truncated
+            return []  # nothing ended: done (< episodes) is unchanged
         ended = []
         lane_of = (lambda r: r) if self.lanes > 1 else (lambda r: None)
         for r in range(self.lanes):
