@@ -157,34 +157,36 @@ class Obs(Message):
         method = get("method")
         # the validators' checks, inline (one pass over the lanes): this arrives every tick
         if (
-            tick.__class__ is int
+            episode.__class__ is list
+            and len(episode) == 1  # one lane (a plain run): no per-lane loop
+            and tick.__class__ is int
             and 0 <= tick < I63
-            and episode.__class__ is list
-            and 0 < (n := len(episode)) <= MAX_LANES
             and step.__class__ is list
             and obs.__class__ is list
             and reward.__class__ is list
             and terminated.__class__ is list
             and truncated.__class__ is list
-            and len(step) == n == len(obs) == len(reward) == len(terminated) == len(truncated)
+            and len(step) == len(obs) == len(reward) == len(terminated) == len(truncated) == 1
             and (method is None or method in EVAL_METHODS)
         ):
-            if n == 1:  # one lane (a plain run): no per-lane loop
-                e, s, o, r = episode[0], step[0], obs[0], reward[0]
-                t, u = terminated[0], truncated[0]
-                if (
-                    e.__class__ is int
-                    and 0 <= e < I63
-                    and s.__class__ is int
-                    and 0 <= s < I63
-                    and o.__class__ is list
-                    and 0 < len(o) <= MAX_VECTOR
-                    and (r.__class__ is float or r.__class__ is int)
-                    and math.isfinite(r)
-                    and t.__class__ is bool
-                    and u.__class__ is bool
-                    and _ints_ok(o)
-                ):
+            e, s, o, r = episode[0], step[0], obs[0], reward[0]
+            t, u = terminated[0], truncated[0]
+            if (
+                e.__class__ is int
+                and 0 <= e < I63
+                and s.__class__ is int
+                and 0 <= s < I63
+                and o.__class__ is list
+                and 0 < len(o) <= MAX_VECTOR
+                and (r.__class__ is float or r.__class__ is int)
+                and math.isfinite(r)
+                and t.__class__ is bool
+                and u.__class__ is bool
+            ):
+                for x in o:
+                    if x.__class__ is not int or not -I31 <= x < I31:
+                        break
+                else:
                     return cls._fill(
                         {
                             "tick": tick,
@@ -197,7 +199,20 @@ class Obs(Message):
                             "method": method,
                         }
                     )
-                return cls._from_body(body)  # raises with the precise reason
+            return cls._from_body(body)  # raises with the precise reason (or: an idle lane)
+        if (
+            tick.__class__ is int
+            and 0 <= tick < I63
+            and episode.__class__ is list
+            and 0 < (n := len(episode)) <= MAX_LANES
+            and step.__class__ is list
+            and obs.__class__ is list
+            and reward.__class__ is list
+            and terminated.__class__ is list
+            and truncated.__class__ is list
+            and len(step) == n == len(obs) == len(reward) == len(terminated) == len(truncated)
+            and (method is None or method in EVAL_METHODS)
+        ):
             for e, s, o, r, t, u in zip(
                 episode, step, obs, reward, terminated, truncated, strict=False
             ):
