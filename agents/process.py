@@ -232,10 +232,10 @@ class AgentProcess:
                 self.drops.drop("obs", why, f"tick {tick}, expected tick {self._expected_tick}")
                 return
             self._expected_tick = tick + 1
-            # the learner's state is the lock's; Learning.decide is Robot.decide
-            terminated, truncated = msg.terminated, msg.truncated
-            actions = robot.decide((state,), msg.reward, terminated, truncated)
-            if terminated[0] or truncated[0]:  # an idle lane never ends
+            # the learner's state is the lock's; Learning.decide is Robot.decide, of one lane
+            terminated, truncated = msg.terminated[0], msg.truncated[0]
+            actions = [robot.decide_one(state, msg.reward[0], terminated, truncated)]
+            if terminated or truncated:  # an idle lane never ends
                 robot.learn()  # a snapshot may be due: the tick's updates come first
                 self._count_episode()
             if not self._final_acked:

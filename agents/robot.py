@@ -89,25 +89,7 @@ class Robot:
         """
         prevs = self._prevs
         if len(states) == 1 == len(prevs):  # one lane (a plain run): no lane loop
-            state = states[0]
-            if state is None:
-                return [None]
-            learner = self.learner
-            term, trunc = terminated[0], truncated[0]
-            prev = prevs[0]
-            if prev is not None:
-                s, a = prev
-                if term or trunc or s == state:
-                    learner.update(s, a, rewards[0], state, term, 0)
-                else:
-                    self._deferred.append((s, a, rewards[0], state, 0))
-            if term or trunc:
-                prevs[0] = None
-                learner.end_episode(0)
-                return [None]
-            action = learner.act(state)
-            prevs[0] = (state, action)
-            return [action]
+            return [self.decide_one(states[0], rewards[0], terminated[0], truncated[0])]
         if len(prevs) != len(states):
             if any(p is not None for p in prevs):
                 raise ValueError(f"{len(states)} lanes, this robot plays {len(prevs)}")
@@ -135,6 +117,34 @@ class Robot:
             prevs[r] = (state, action)
             actions.append(action)
         return actions
+
+    def decide_one(
+        self, state: int | None, reward: float, terminated: bool, truncated: bool
+    ) -> int | None:
+        """:meth:`decide` for a tick of one lane (a plain run), without the lists: the same
+        updates, random draws and answer."""
+        prevs = self._prevs
+        if len(prevs) != 1:
+            if any(p is not None for p in prevs):
+                raise ValueError(f"1 lane, this robot plays {len(prevs)}")
+            prevs = self._prevs = [None]
+        if state is None:
+            return None
+        learner = self.learner
+        prev = prevs[0]
+        if prev is not None:
+            s, a = prev
+            if terminated or truncated or s == state:
+                learner.update(s, a, reward, state, terminated, 0)
+            else:
+                self._deferred.append((s, a, reward, state, 0))
+        if terminated or truncated:
+            prevs[0] = None
+            learner.end_episode(0)
+            return None
+        action = learner.act(state)
+        prevs[0] = (state, action)
+        return action
 
     def learn(self) -> None:
         """Apply the updates :meth:`decide` left for later, if any (in lane order)."""

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from operator import itemgetter
 from typing import NamedTuple
 
 from world.base import DELIVERED, Observation, World
@@ -42,6 +43,7 @@ class LaneViews(NamedTuple):
 
 
 _new = tuple.__new__
+_first = itemgetter(0)
 
 
 @dataclass(frozen=True)
@@ -224,7 +226,7 @@ class Lockstep:
         if self.lanes == 1 and not (
             self._episode[0] is None or self._terminated[0] or self._truncated[0]
         ):  # the plain run's step (every tick but an episode's last): no lane loop
-            res = self.envs[0].step([a[0] for a in actions])  # type: ignore[misc]
+            res = self.envs[0].step(list(map(_first, actions)))  # type: ignore[misc]
             self._joint[0] = res.observation
             self._obs[0] = res.observations
             self._rewards[0] = rewards = res.rewards

@@ -236,8 +236,8 @@ class TickDriver:
                     answered += n
                     failures.update(f)
             sched = self.schedule
-            actions = self._actions
-            ended = sched.advance([actions[i] for i in self.agent_ids], answered, failures)
+            ended = sched.advance(list(map(self._actions.__getitem__, self.agent_ids)),
+                                  answered, failures)  # fmt: skip
             if ended:
                 self._on_advanced(ended)
             if sched.finished:
