@@ -218,7 +218,9 @@ def test_replicated_run_over_the_bus_equals_local_through_a_crash(tmp_path):
     ]
     events = up.run.read_recoveries()
     (event,) = [e for e in events if e["cause"] == "agent 1 rejoined"]
-    assert event["to_episode"] in (6, 12)
+    # rolled back to a checkpoint of the run (every 6 episodes) before its end: which one
+    # depends on how far the run got before the kill landed (18 was seen at load 15)
+    assert event["to_episode"] % 6 == 0 and 6 <= event["to_episode"] < 36, event
 
 
 @pytest.mark.multiprocess
