@@ -501,3 +501,27 @@ def test_arena_layout_errors_are_clear(tmp_path):
     bad.write_text("width = [1800, \n")
     with pytest.raises(ValueError, match=r"arena layout file .*bad\.toml"):
         load_arena(bad)
+
+
+# Digests of a short arena-paper run (seed 3, 30 episodes, in-process), computed on main before
+# reward shaping, start sets and the held-out evaluation sets were added: none of them may
+# change what arena-paper learns.
+ARENA_PAPER_SPEC_DIGEST = "a461b22e6abc115b"
+ARENA_PAPER_SNAPSHOTS_SHA256 = "7e1f1f9b8fd1a97049b90ca4a7ad2e39aa0483ab80979e1daffcf674aafda4c9"
+ARENA_PAPER_EPISODES_SHA256 = "c3a94a7c7799a950e03fc0ddbe0a166556c157c033a588e43ca382654332a8b9"
+
+
+def test_arena_paper_learns_exactly_what_it_learned_before_shaping_existed():
+    from deploy.local import train_local
+
+    spec = load_spec(ROOT / "deploy" / "specs" / "arena-paper.toml")
+    assert spec.digest() == ARENA_PAPER_SPEC_DIGEST
+    run = train_local(spec.with_overrides(seed=3, episodes=30))
+    h = hashlib.sha256()
+    for r in run.robots:
+        h.update(r.snapshot())
+    assert h.hexdigest() == ARENA_PAPER_SNAPSHOTS_SHA256
+    records = [{k: v for k, v in r.items() if not k.startswith("greedy")} for r in run.records]
+    assert "shaped_returns" not in records[0]
+    digest = hashlib.sha256(json.dumps(records, sort_keys=True).encode()).hexdigest()
+    assert digest == ARENA_PAPER_EPISODES_SHA256
