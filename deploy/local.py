@@ -78,16 +78,18 @@ def run_episodes(
     on_episode: Callable[[EpisodeSummary], None] | None = None,
     *,
     drain_every: int = 0,
+    shaping=None,
 ) -> None:
     """Train ``robots`` for ``episodes`` episodes in ``worlds`` (one, or the replicas of
-    ``[world] replicas``: the lanes), calling ``on_episode`` with each finished episode."""
+    ``[world] replicas``: the lanes), calling ``on_episode`` with each finished episode;
+    ``shaping``: the spec's reward shaping (``RunSpec.shaping()``), None for none."""
 
     def ended(summaries: list) -> None:
         if on_episode is not None:
             for summary in summaries:
                 on_episode(summary)
 
-    loop = Lockstep(worlds, episodes, drain_every=drain_every)
+    loop = Lockstep(worlds, episodes, drain_every=drain_every, shaping=shaping)
     play(loop, robots, [Learning(r) for r in robots], ended)
 
 
@@ -125,7 +127,8 @@ def train_local(
             bar.episode(summary.steps, summary.returns, summary.delivered)
 
     try:
-        run_episodes(replicas, robots, spec.run.episodes, on_episode, drain_every=every_snap)
+        run_episodes(replicas, robots, spec.run.episodes, on_episode, drain_every=every_snap,
+                     shaping=spec.shaping())  # fmt: skip
     finally:
         if bar is not None:
             bar.close()

@@ -174,6 +174,7 @@ def run_world(
             resume=resume,
             history_limit=history_limit,
             evaluation=evaluation,
+            shaping=spec.shaping(),
         )
         try:
             settle_heap()

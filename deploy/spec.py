@@ -6,6 +6,7 @@
     [world]        kind, layout, agents, max_steps, obstacles, layout_seed   (world.config)
     [learner]      alpha, gamma, delta_win, delta_lose, epsilon, epsilon_decay, epsilon_min,
                    trace_lambda                                            (learner.wolf_phc)
+    [reward]       shaping, shaping_scale   (training rewards only; ours, world.shaping)
     [snapshots]    every        (publish / write each agent's snapshot every K episodes)
     [evaluation]   every        (in-process runs: greedy check of the joint policy every N)
     [approximator] method, timeout, ask   (how robots use the approximator in evaluation)
@@ -29,6 +30,7 @@ import numpy as np
 from bus.keys import check_run
 from learner.wolf_phc import WoLFPHCConfig
 from world.config import WorldConfig
+from world.shaping import SHAPINGS, PotentialShaping
 
 
 class SpecError(ValueError):
@@ -88,6 +90,29 @@ class ApproximatorConfig:
 
 
 @dataclass(frozen=True)
+class RewardConfig:
+    """What the learners are rewarded with in training (ours, not the paper's: the paper
+    has the world's rewards only).  ``shaping = "potential"``: potential-based shaping
+    (:mod:`world.shaping`), ``r + shaping_scale * (gamma * Phi(s') - Phi(s))`` with the
+    learners' gamma, which leaves the optimal policy unchanged; ``"none"`` (the default):
+    the world's rewards as they are.  Episode records keep the unshaped returns and, with
+    shaping, the shaped ones apart; evaluations are always on the unshaped task."""
+
+    shaping: str = "none"
+    shaping_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.shaping not in SHAPINGS:
+            raise ValueError(f"reward.shaping must be one of {SHAPINGS}, got {self.shaping!r}")
+        if not 0 < self.shaping_scale <= 1000:
+            raise ValueError(f"reward.shaping_scale must be in (0, 1000], got {self.shaping_scale}")
+
+    @property
+    def is_default(self) -> bool:
+        return self.shaping == "none" and self.shaping_scale == 1.0
+
+
+@dataclass(frozen=True)
 class SupervisionConfig:
     restarts: int = 3
     backoff: float = 0.5
@@ -104,6 +129,7 @@ class RunSpec:
     run: RunConfig = field(default_factory=RunConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     learner: WoLFPHCConfig = field(default_factory=WoLFPHCConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
     snapshots: SnapshotConfig = field(default_factory=SnapshotConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     approximator: ApproximatorConfig = field(default_factory=ApproximatorConfig)
@@ -122,8 +148,27 @@ class RunSpec:
     def agent_seed(self, agent_id: int) -> int:
         return derive_seed(self.run.seed, "agent", agent_id)
 
+    def shaping(self) -> PotentialShaping | None:
+        """The training schedule's reward shaping (``world.episodes.Lockstep``), or None."""
+        if self.reward.shaping == "none":
+            return None
+        return PotentialShaping(self.learner.gamma, self.reward.shaping_scale)
+
+    def __post_init__(self) -> None:
+        if self.reward.shaping != "none" and self.world.kind != "arena":
+            raise ValueError(
+                f"reward.shaping = {self.reward.shaping!r} needs a world with a potential "
+                f"(the arena), not {self.world.kind!r}"
+            )
+
     def to_dict(self) -> dict:
-        return {f.name: _clean(asdict(getattr(self, f.name))) for f in fields(self)}
+        # [reward] left at its default is left out: a spec without shaping keeps the digest
+        # it had before the table existed
+        return {
+            f.name: _clean(asdict(getattr(self, f.name)))
+            for f in fields(self)
+            if not (f.name == "reward" and self.reward.is_default)
+        }
 
     def digest(self) -> str:
         """Content hash of the resolved spec (what world and agents must agree on)."""
@@ -171,6 +216,7 @@ _SECTIONS = {
     "run": RunConfig,
     "world": WorldConfig,
     "learner": WoLFPHCConfig,
+    "reward": RewardConfig,
     "snapshots": SnapshotConfig,
     "evaluation": EvaluationConfig,
     "approximator": ApproximatorConfig,
@@ -201,7 +247,10 @@ def spec_from_dict(data: dict, source: str = "<spec>") -> RunSpec:
             parts[name] = cls(**table)
         except (TypeError, ValueError) as exc:
             raise SpecError(f"{source}: {exc}") from exc
-    return RunSpec(**parts)
+    try:
+        return RunSpec(**parts)
+    except ValueError as exc:
+        raise SpecError(f"{source}: {exc}") from exc
 
 
 def _type_ok(value: object, annotation: str) -> bool:
@@ -245,7 +294,8 @@ def _coerce_floats(spec: RunSpec) -> RunSpec:
     ap = replace(spec.approximator, timeout=float(spec.approximator.timeout))
     sup = replace(spec.supervision, backoff=float(spec.supervision.backoff))
     learner = replace(ln, **{k: float(v) for k, v in asdict(ln).items()})
-    return replace(spec, learner=learner, approximator=ap, supervision=sup)
+    reward = replace(spec.reward, shaping_scale=float(spec.reward.shaping_scale))
+    return replace(spec, learner=learner, reward=reward, approximator=ap, supervision=sup)
 
 
 def dumps_toml(data: dict) -> str:

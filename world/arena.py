@@ -38,8 +38,14 @@ x runs right, y up, the origin is the room's bottom-left corner.  Rules, as impl
 * **Starts**: ``starts = "random"`` (section 4.2: "the start points are randomly selected"):
   uniform free poses at least four moves from any collision (rims 210 mm from walls,
   obstacles and the box, 410 mm from each other; 110 mm with more than four robots),
-  headings uniform;
-  ``"tests"`` cycles through Table 2's three tests; ``"test1"`` etc. is one of them.
+  headings uniform; ``start_clearance`` (ours, default 210 mm) changes the rims' distance
+  from walls, obstacles and the box (Table 2's poses are 47-50 mm from a wall);
+  ``"tests"`` cycles through Table 2's three tests; ``"test1"`` etc. is one of them;
+  ``"mix"`` (ours) draws, per episode, one of Table 2's tests with probability
+  ``tests_share`` (default 0.25) and a random start otherwise, from the episode's generator.
+* **Shaping potential** (ours, not the paper's; :mod:`world.shaping`): :meth:`Arena.potentials`
+  gives each robot's Phi from the true (noise-free) distances d bins; the world's rewards
+  stay the paper's, the training schedule shapes them (:class:`world.episodes.Lockstep`).
 
 Deterministic: the physics space is built afresh at every reset and stepped single-threaded,
 and all randomness comes from a generator seeded from (seed, episode), so the same seed,
@@ -61,6 +67,7 @@ from pymunk._chipmunk import ffi, lib
 
 from world.base import DELIVERED, STEP_LIMIT, Observation, Start, StepResult, World
 from world.layout_files import builtin_names, read_layout_toml
+from world.shaping import arena_potential
 from world.spaces import MultiDiscrete
 
 FORWARD, TURN_CW, TURN_CCW, STAND = range(4)
@@ -89,6 +96,8 @@ DELIVERY_REWARD = 10.0
 COLLISION = "collision"
 MAX_AGENTS = 8
 OBSERVATIONS = ("joint", "local")
+START_MODES = ("random", "tests", "mix")  # and every named start of the layout
+MIX_TESTS_SHARE = 0.25  # starts = "mix": the default share of episodes from the tests
 
 # collision types, and shape-filter categories for the range sensors
 _ROBOT, _WALL, _OBSTACLE, _BOX = 1, 2, 3, 4
@@ -267,6 +276,8 @@ class Arena(World):
         bearing_noise: float = 0.0,
         substeps: int = SUBSTEPS,
         collision_reward: float = 0.0,
+        start_clearance: float = START_CLEARANCE,
+        tests_share: float = MIX_TESTS_SHARE,
         seed: int = 0,
     ) -> None:
         if not 1 <= n_agents <= MAX_AGENTS:
@@ -276,17 +287,21 @@ class Arena(World):
         if observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
         tests = [k for k, v in layout.starts.items() if len(v) == n_agents]
-        if starts not in ("random", "tests", *tests):
+        if starts not in (*START_MODES, *tests):
             raise ValueError(
-                f"starts must be 'random', 'tests' or one of {tests} (arena {layout.name!r}, "
-                f"{n_agents} agents), got {starts!r}"
+                f"starts must be 'random', 'tests', 'mix' or one of {tests} (arena "
+                f"{layout.name!r}, {n_agents} agents), got {starts!r}"
             )
-        if starts == "tests" and not tests:
+        if starts in ("tests", "mix") and not tests:
             raise ValueError(f"arena {layout.name!r} has no start sets for {n_agents} agents")
         if not 1 <= substeps <= 100:
             raise ValueError(f"substeps must be in 1..100, got {substeps}")
         if sensor_noise < 0 or bearing_noise < 0:
             raise ValueError("sensor_noise and bearing_noise must be >= 0")
+        if not 0.0 <= start_clearance <= 1000.0:
+            raise ValueError(f"start_clearance must be in 0..1000 mm, got {start_clearance}")
+        if not 0.0 <= tests_share <= 1.0:
+            raise ValueError(f"tests_share must be in 0..1, got {tests_share}")
         self.layout = layout
         self.n_agents = n_agents
         self.max_steps = max_steps
@@ -296,6 +311,8 @@ class Arena(World):
         self.bearing_noise = float(bearing_noise)
         self.substeps = substeps
         self.collision_reward = float(collision_reward)
+        self.start_clearance = float(start_clearance)
+        self.tests_share = float(tests_share)
         self._tests = tuple(layout.starts[k] for k in tests)
         self._test_names = tuple(tests)
         per = (2,) * len(SENSOR_ANGLES) + (8, 8, 1)
@@ -324,6 +341,7 @@ class Arena(World):
         self._joint: Observation = ()
         self._obs: tuple[Observation, ...] = ()
         self._ranges: list[list[float]] = []
+        self._dists: list[float] = []  # per robot: the true distance d bins (no noise)
         self._starts_space = self._static_space()
         self._build()
 
@@ -451,9 +469,16 @@ class Arena(World):
         if episode is not None:
             self._rng = np.random.default_rng([self._seed, int(episode)])
         if start is None:
-            if self.starts_mode == "random":
-                start = self.random_start(self._rng)
-            elif self.starts_mode == "tests":
+            mode = self.starts_mode
+            if mode == "mix":  # one draw decides, then the same generator places the robots
+                u = float(self._rng.random())
+                if u < self.tests_share:
+                    start = self._tests[int(self._rng.integers(len(self._tests)))]
+                else:
+                    start = self.random_start(self._rng, self.start_clearance)
+            elif mode == "random":
+                start = self.random_start(self._rng, self.start_clearance)
+            elif mode == "tests":
                 k = episode if episode is not None else self._cycle
                 self._cycle = k + 1
                 start = self._tests[k % len(self._tests)]
@@ -467,11 +492,12 @@ class Arena(World):
         self._sense()
         return self._joint
 
-    def random_start(self, rng: np.random.Generator) -> Start:
-        """Uniform poses whose rims lie :data:`START_CLEARANCE` from walls, obstacles and the
-        box and :data:`START_SEPARATION` from each other (110 mm with more than four robots,
-        which do not fit otherwise); headings uniform."""
-        lay, r, c = self.layout, ROBOT_RADIUS, START_CLEARANCE
+    def random_start(self, rng: np.random.Generator, clearance: float = START_CLEARANCE) -> Start:
+        """Uniform poses whose rims lie ``clearance`` (default :data:`START_CLEARANCE`, four
+        moves) from walls, obstacles and the box and :data:`START_SEPARATION` from each
+        other (110 mm with more than four robots, which do not fit otherwise); headings
+        uniform."""
+        lay, r, c = self.layout, ROBOT_RADIUS, clearance
         apart = 2 * r + (START_SEPARATION if self.n_agents <= 4 else 110.0)
         sensed = pymunk.ShapeFilter(mask=_CAT_WALL | _CAT_OBSTACLE | _CAT_BOX)
         for _ in range(1000):
@@ -577,6 +603,7 @@ class Arena(World):
         held = self._held
         values: list[int] = []
         ranges: list[list[float]] = []
+        dists: list[float] = []
         for i in range(n):
             body = self._robots[i]
             px, py = fast.position(body)
@@ -600,6 +627,7 @@ class Arena(World):
                 dist = fast.gap(self._box_shape, px, py) - r
                 tx, ty = bx, by
             bearing = math.degrees(math.atan2(ty - py, tx - px) - th)
+            dists.append(dist)
             if z is not None:
                 dist += noise * z[i][5]
                 bearing += bnoise * z[i][6]
@@ -609,6 +637,7 @@ class Arena(World):
             values += row
             ranges.append(seen)
         self._ranges = ranges
+        self._dists = dists
         joint = tuple(values)
         self._joint = joint
         if self.observation_mode == "joint":
@@ -625,6 +654,12 @@ class Arena(World):
         dx = max(x0 - x, 0.0, x - x1)
         dy = max(y0 - y, 0.0, y - y1)
         return math.hypot(dx, dy)
+
+    def potentials(self) -> tuple[float, ...]:
+        """Each robot's shaping potential (:func:`world.shaping.arena_potential`, ours, not
+        the paper's) from the true distances of the current state: its rim's gap to the box,
+        or, while it holds, the box's distance to the goal region."""
+        return tuple(arena_potential(h, d) for h, d in zip(self._held, self._dists, strict=True))
 
     # -- views --------------------------------------------------------------------------------
     @property

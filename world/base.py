@@ -108,6 +108,11 @@ class World(ABC):
         """Reseed the world's own generator (random starts, sensor noise); worlds without
         randomness ignore it."""
 
+    def potentials(self) -> tuple[float, ...] | None:
+        """Each agent's shaping potential Phi in the current state (:mod:`world.shaping`),
+        if the world defines one; None otherwise (no shaping possible)."""
+        return None
+
     def optimal_steps(self, start: Start | None = None) -> int | None:
         """The exact minimum number of steps to complete the task from ``start``, if the
         world can compute it (the grid's solver); None otherwise."""

@@ -24,6 +24,8 @@ _ONLY = {
     "bearing_noise": "arena",
     "substeps": "arena",
     "collision_reward": "arena",
+    "start_clearance": "arena",
+    "tests_share": "arena",
 }
 _DEFAULTS = {
     "grid": {"max_steps": 500, "obstacles": 6},
@@ -38,7 +40,7 @@ _DEFAULTS = {
     },
 }
 _MAX_AGENTS = {"grid": MAX_AGENTS, "arena": 8}
-_FLOATS = ("sensor_noise", "bearing_noise", "collision_reward")
+_FLOATS = ("sensor_noise", "bearing_noise", "collision_reward", "start_clearance", "tests_share")
 
 
 @dataclass(frozen=True)
@@ -52,8 +54,12 @@ class WorldConfig:
     ``layout_seed``, or from the run seed if unset.  ``max_steps`` defaults to 500 (grid) and
     2,000 (arena).  Arena only: ``observation`` (``joint``: the 16 values of eq. 25;
     ``local``: a robot's own 8 and its teammates' grasp flags), ``starts`` (``random``,
-    ``tests``, ``test1``..``test3``), ``sensor_noise`` (mm) and ``bearing_noise`` (degrees),
-    ``substeps`` (physics steps per action) and ``collision_reward``.
+    ``tests``, ``test1``..``test3``, or ``mix``: a share ``tests_share``, default 0.25, of the
+    episodes from Table 2's tests and the rest random), ``start_clearance`` (random starts:
+    mm between a robot's rim and walls, obstacles and the box; default 210, four moves),
+    ``sensor_noise`` (mm) and ``bearing_noise`` (degrees), ``substeps`` (physics steps per
+    action) and ``collision_reward``.  ``start_clearance`` and ``tests_share`` left unset
+    stay out of the spec's digest (their defaults are the arena's).
     """
 
     kind: str = "grid"
@@ -68,6 +74,8 @@ class WorldConfig:
     bearing_noise: float | None = None
     substeps: int | None = None
     collision_reward: float | None = None
+    start_clearance: float | None = None  # random starts (arena): default 210 mm
+    tests_share: float | None = None  # starts = "mix" (arena): default 0.25
     replicas: int | None = None  # copies of the task stepped each tick (None: 1, the paper's)
 
     def __post_init__(self) -> None:
@@ -109,10 +117,22 @@ class WorldConfig:
             raise ValueError(
                 f"world.observation must be 'joint' or 'local', not {self.observation!r}"
             )
-        if not (self.starts in ("random", "tests") or self.starts.startswith("test")):
+        if not (self.starts in ("random", "tests", "mix") or self.starts.startswith("test")):
             raise ValueError(
-                f"world.starts must be 'random', 'tests' or a test name, not {self.starts!r}"
+                f"world.starts must be 'random', 'tests', 'mix' or a test name, not {self.starts!r}"
             )
+        if self.tests_share is not None:
+            if self.starts != "mix":
+                raise ValueError("world.tests_share applies to starts = 'mix' only")
+            if not 0 <= self.tests_share <= 1:
+                raise ValueError(f"world.tests_share must be in 0..1, got {self.tests_share}")
+        if self.start_clearance is not None:
+            if self.starts not in ("random", "mix"):
+                raise ValueError("world.start_clearance applies to starts 'random' and 'mix' only")
+            if not 0 <= self.start_clearance <= 1000:
+                raise ValueError(
+                    f"world.start_clearance must be in 0..1000 mm, got {self.start_clearance}"
+                )
         if not 1 <= self.substeps <= 100:
             raise ValueError(f"world.substeps must be in 1..100, got {self.substeps}")
         for key in ("sensor_noise", "bearing_noise"):
@@ -148,6 +168,12 @@ class WorldConfig:
                 bearing_noise=self.bearing_noise,
                 substeps=self.substeps,
                 collision_reward=self.collision_reward,
+                **(
+                    {}
+                    if self.start_clearance is None
+                    else {"start_clearance": self.start_clearance}
+                ),
+                **({} if self.tests_share is None else {"tests_share": self.tests_share}),
                 seed=seed,
             )
         if self.layout == "random":

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from world.base import DELIVERED, Observation, World
+from world.shaping import PotentialShaping
 
 
 class LaneViews(NamedTuple):
@@ -52,6 +53,9 @@ class EpisodeSummary:
     delivered: bool
     outcome: str | None  # world.base.World.outcome: delivered, step-limit, collision, ...
     replica: int | None = None  # replicated runs (more than one lane): the lane that played it
+    # with reward shaping (world.shaping): what the learners were given; ``returns`` stays
+    # the task's own (unshaped) rewards
+    shaped_returns: tuple[float, ...] | None = None
 
     def to_dict(self) -> dict:
         d = {
@@ -63,6 +67,8 @@ class EpisodeSummary:
         }
         if self.replica is not None:
             d["replica"] = self.replica
+        if self.shaped_returns is not None:
+            d["shaped_returns"] = list(self.shaped_returns)
         return d
 
 
@@ -83,6 +89,12 @@ class Lockstep:
     multiple of ``drain_every``) falls between episodes everywhere and is all the run's
     state: (episodes done, next tick).
 
+    ``shaping`` (:class:`world.shaping.PotentialShaping`, ours, not the paper's): the agents
+    are shown ``r + scale * (gamma * Phi(s') - Phi(s))`` (Phi of a terminal state 0, Phi from
+    :meth:`world.base.World.potentials`) instead of the world's rewards; the summaries keep
+    both returns (``returns`` the world's, ``shaped_returns`` the agents').  The world itself
+    is untouched, so evaluations play the unshaped task.
+
     ``start_episode``/``start_tick``: resume at a checkpoint (a world's episode is a function
     of its seed and the episode number, see :meth:`world.base.World.reset`, so nothing else
     of the world needs restoring).
@@ -96,6 +108,7 @@ class Lockstep:
         drain_every: int = 0,
         start_episode: int = 0,
         start_tick: int = 0,
+        shaping: PotentialShaping | None = None,
     ) -> None:
         envs = [envs] if isinstance(envs, World) else list(envs)
         if not envs:
@@ -106,6 +119,9 @@ class Lockstep:
             raise ValueError(f"cannot start at episode {start_episode} of {episodes}")
         if drain_every and start_episode % drain_every and len(envs) > 1:
             raise ValueError(f"episode {start_episode} is not a checkpoint (every {drain_every})")
+        if shaping is not None and type(envs[0]).potentials is World.potentials:
+            raise ValueError(f"the {envs[0].kind} world has no potential to shape rewards with")
+        self.shaping = shaping
         self.envs = envs
         self.lanes = len(envs)
         self.n_agents = envs[0].n_agents
@@ -121,6 +137,8 @@ class Lockstep:
         self._obs: list[tuple[Observation, ...]] = [()] * n
         self._rewards: list[tuple[float, ...]] = [(0.0,) * self.n_agents] * n
         self._returns: list[list[float]] = [[0.0] * self.n_agents for _ in range(n)]
+        self._shaped: list[list[float]] = [[0.0] * self.n_agents for _ in range(n)]
+        self._phi: list[tuple[float, ...]] = [()] * n  # with shaping: Phi of each lane's state
         self._terminated = [False] * n
         self._truncated = [False] * n
         self._start_free()
@@ -144,6 +162,9 @@ class Lockstep:
                 self._rewards[r] = (0.0,) * self.n_agents
                 self._returns[r] = [0.0] * self.n_agents
                 self._terminated[r] = self._truncated[r] = False
+                if self.shaping is not None:
+                    self._shaped[r] = [0.0] * self.n_agents
+                    self._phi[r] = env.potentials()
 
     def expected_nil(self) -> tuple[bool, ...]:
         """Per lane: agents answer None there this tick (idle, or its episode ended)."""
@@ -235,6 +256,7 @@ class Lockstep:
                         outcome == DELIVERED,
                         outcome,
                         lane_of(r),
+                        None if self.shaping is None else tuple(self._shaped[r]),
                     )
                 )
                 self._episode[r] = None  # idle until the next episode starts
@@ -245,10 +267,19 @@ class Lockstep:
             res = env.step([a[r] for a in actions])  # type: ignore[misc]
             self._joint[r] = res.observation
             self._obs[r] = res.observations
-            self._rewards[r] = res.rewards
             ret = self._returns[r]
             for i, x in enumerate(res.rewards):
                 ret[i] += x
+            if self.shaping is None:
+                self._rewards[r] = res.rewards
+            else:
+                phi = env.potentials()
+                shaped = self.shaping.rewards(res.rewards, self._phi[r], phi, res.terminated)
+                self._phi[r] = phi
+                self._rewards[r] = shaped
+                got = self._shaped[r]
+                for i, x in enumerate(shaped):
+                    got[i] += x
             self._terminated[r] = res.terminated
             self._truncated[r] = res.truncated
         if self.done == self.episodes:

@@ -39,6 +39,7 @@ from world.server.feeds import STATE_BATCH_SECONDS, Feeds
 from world.server.recovery import Recovery, RunStore
 from world.server.roster import AgentLost, Roster
 from world.server.ticks import TickDriver, WorldStats
+from world.shaping import PotentialShaping
 
 __all__ = ["AgentLost", "Evaluation", "RunStore", "Timeouts", "WorldServer", "WorldStats"]
 
@@ -61,7 +62,8 @@ class WorldServer:
     ``store``: where episodes, checkpoints and recoveries go (None: nowhere, no
     checkpoints); ``checkpoint_every``: episodes between checkpoints; ``resume``: roll the
     run back to its newest checkpoint before the first tick; ``evaluation``: the phase after
-    training (announced in ``info``)."""
+    training (announced in ``info``); ``shaping``: the training rewards' shaping (the
+    run spec's, :class:`world.episodes.Lockstep`)."""
 
     def __init__(
         self,
@@ -76,8 +78,10 @@ class WorldServer:
         resume: bool = False,
         history_limit: int = DEFAULT_LIMIT,
         evaluation: Evaluation | None = None,
+        shaping: PotentialShaping | None = None,
     ) -> None:
         self.session, self.keys, self.info = session, keys, info
+        self.shaping = shaping
         self.worlds = list(worlds)
         self.env = self.worlds[0]
         self.agent_ids = list(info.agents)
@@ -162,7 +166,8 @@ class WorldServer:
     # -- training ----------------------------------------------------------------------------
     def _make_loop(self, episode: int, tick: int) -> Lockstep:
         return Lockstep(self.worlds, self.info.episodes, drain_every=self.checkpoint_every,
-                        start_episode=episode, start_tick=tick)  # fmt: skip
+                        start_episode=episode, start_tick=tick,
+                        shaping=self.shaping)  # fmt: skip
 
     def _begin(self, loop: Lockstep) -> None:
         """Drive ``loop`` with the learning agents (caller holds the lock)."""
