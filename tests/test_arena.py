@@ -349,6 +349,51 @@ def test_random_starts_are_seeded_by_episode_and_keep_clear():
             assert 0 not in robot_values(a.observations()[0], i)[:5]  # 210 mm clear: none near
 
 
+def _wall_gap(pose, lay):
+    x, y = pose[0], pose[1]
+    return min(x, lay.width - x, y, lay.height - y) - R
+
+
+def test_training_start_sets_random_with_clearance_tests_and_mix():
+    lay = load_arena("paper")
+    tests = [lay.starts[t] for t in ("test1", "test2", "test3")]
+    near = Arena(lay, 2, seed=9, start_clearance=40.0)
+    gaps = []
+    for e in range(200):
+        near.reset(episode=e)
+        gaps += [_wall_gap(p, lay) for p in near.poses()]
+    assert min(gaps) >= 40.0 - 1e-9 and min(gaps) < 210.0  # closer than the 210 mm rule
+    mix = Arena(lay, 2, seed=9, starts="mix", tests_share=0.25, start_clearance=40.0)
+    twin = Arena(lay, 2, seed=9, starts="mix", tests_share=0.25, start_clearance=40.0)
+    drawn = []
+    for e in range(400):
+        mix.reset(episode=e)
+        drawn.append(tuple(tuple(round(c, 9) for c in p) for p in mix.poses()))
+    again = []
+    for e in reversed(range(400)):  # seeded by (seed, episode) alone: any order
+        twin.reset(episode=e)
+        again.append(tuple(tuple(round(c, 9) for c in p) for p in twin.poses()))
+    assert again[::-1] == drawn
+    as_tests = {tuple(tuple(round(c, 9) for c in p) for p in t) for t in tests}
+    from_tests = [d in as_tests for d in drawn]
+    assert 0.18 < sum(from_tests) / 400 < 0.32  # 25 % expected: 100 +- 3.5 sd
+    assert {d for d in drawn if d in as_tests} == as_tests  # every test comes up
+    none = Arena(lay, 2, seed=9, starts="mix", tests_share=0.0)
+    for e in range(20):
+        none.reset(episode=e)
+        assert tuple(tuple(round(c, 9) for c in p) for p in none.poses()) not in as_tests
+    only = Arena(lay, 2, seed=9, starts="mix", tests_share=1.0)
+    for e in range(20):
+        only.reset(episode=e)
+        assert tuple(tuple(round(c, 9) for c in p) for p in only.poses()) in as_tests
+    with pytest.raises(SpecError, match="tests_share applies to starts = 'mix' only"):
+        spec_from_dict({"world": {"kind": "arena", "tests_share": 0.5}})
+    with pytest.raises(SpecError, match="start_clearance applies"):
+        spec_from_dict({"world": {"kind": "arena", "starts": "tests", "start_clearance": 40}})
+    with pytest.raises(SpecError, match="applies to kind 'arena' only"):
+        spec_from_dict({"world": {"kind": "grid", "start_clearance": 40}})
+
+
 def test_arena_spec_is_table_4_and_keys_are_checked_per_kind(tmp_path):
     spec = load_spec(ROOT / "deploy" / "specs" / "arena-paper.toml")
     ln = spec.learner
@@ -424,9 +469,10 @@ def test_a_reset_does_not_depend_on_earlier_episodes():
 
 # -- the arena over the bus ----------------------------------------------------------------------
 @pytest.mark.multiprocess
-def test_up_with_the_arena_gives_the_same_snapshots_as_local_training(tmp_path):
-
-    spec = str(ROOT / "deploy" / "specs" / "arena-paper.toml")
+@pytest.mark.parametrize("name", ["arena-paper", "arena-learn"])
+def test_up_with_the_arena_gives_the_same_snapshots_as_local_training(tmp_path, name):
+    """arena-learn: mixed starts and shaped rewards are the same over the bus."""
+    spec = str(ROOT / "deploy" / "specs" / f"{name}.toml")
     common = ["--spec", spec, "--episodes", "20", "--seed", "3", "--runs-dir", str(tmp_path),
               "--no-progress"]  # fmt: skip
     r = run_wolfpack("up", *common, "--run", "dist", "--no-approximator",
@@ -440,6 +486,7 @@ def test_up_with_the_arena_gives_the_same_snapshots_as_local_training(tmp_path):
     records = dist.read_episodes()
     assert strip_greedy(records) == strip_greedy(local.read_episodes()) and len(records) == 20
     assert {rec["outcome"] for rec in records} <= {"collision", "delivered", "step-limit"}
+    assert all(("shaped_returns" in rec) == (name == "arena-learn") for rec in records)
     info = json.loads((dist.path / "report.json").read_text())
     assert info["bus"]["drops"] == {} and info["agents"] == 2
 
