@@ -165,6 +165,7 @@ def write_evaluation(
         "lanes": plan.lanes,
         "escape": plan.escape,
         "methods": [r.to_dict() for r in results],
+        **({"world": dict(plan.world)} if getattr(plan, "world", ()) else {}),
         **(extra or {}),
     }
     run_dir.write_json(f"eval-{plan.starts_name}.json", report)

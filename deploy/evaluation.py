@@ -179,7 +179,17 @@ def evaluation_plan(
         ask=ask or spec.approximator.ask,
         escape=escape,
         timeout=spec.approximator.timeout if timeout is None else timeout,
+        world=tuple(sorted(env.evaluation_overrides(starts).items())),
     )
+
+
+def evaluation_worlds(spec, plan) -> list[World]:
+    """One world per lane of ``plan``: the run's, with the plan's evaluation-only settings
+    (``plan.world``, e.g. sensor noise for the arena's ``*-noisy`` sets)."""
+    from dataclasses import replace
+
+    config = replace(spec.world, **dict(plan.world)) if plan.world else spec.world
+    return [config.build(spec.world_seed()) for _ in range(plan.lanes)]
 
 
 def run_evaluation(
@@ -245,7 +255,7 @@ def run_evaluation(
             models[method] = None
         asks[method] = lambda agent_id, col, model=model: model_ask(model, col)
     robots = robots_from_snapshots(snaps, env, plan.ask)
-    envs = [spec.world.build(spec.world_seed()) for _ in range(plan.lanes)]
+    envs = evaluation_worlds(spec, plan)
     loop = play_lanes(envs, robots, plan, asks)
     results = loop_results(loop, env, plan.starts)
     where = "robots in this process" + (", approximator over the bus" if client else "")

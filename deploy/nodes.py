@@ -153,14 +153,14 @@ def run_world(
     run_dir.write_spec(spec.to_toml())
     plan = None
     if evaluate is not None:
-        from deploy.evaluation import evaluation_plan
+        from deploy.evaluation import evaluation_plan, evaluation_worlds
 
         plan = evaluation_plan(spec, env, evaluate, ("qtable", "kernel", "mlp"))
     with run_dir.episodes_writer(keep) as episodes, open_session(conf) as session:
         evaluation = None
         if plan is not None:
             evaluation = Evaluation(
-                plan, [spec.world.build(spec.world_seed()) for _ in range(plan.lanes)],
+                plan, evaluation_worlds(spec, plan),
                 **_evaluation_hooks(spec, env, run_dir, session, keys, plan),
             )  # fmt: skip
         server = WorldServer(

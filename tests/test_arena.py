@@ -332,10 +332,54 @@ def test_paper_room_keeps_every_coordinate_of_table_2():
     ]
     env = Arena(lay, 2)
     sets = env.evaluation_starts()
-    assert list(sets) == ["tests", "random"] and len(sets["random"]) == 20
+    held = ["tests", "perturbed", "random"]
+    assert list(sets) == [*held, *(f"{k}-noisy" for k in held)]
+    assert [len(sets[k]) for k in held] == [3, 30, 100]
     assert env.reference_start() == lay.starts["test1"]
-    for start in sets["tests"] + sets["random"]:
+    for start in sets["tests"] + sets["perturbed"] + sets["random"]:
         env.reset(start)  # every start is free
+
+
+def test_the_held_out_evaluation_sets_are_the_committed_file_and_keep_their_rules():
+    from world import arena_sets
+
+    env = Arena(load_arena("paper"), 2)
+    committed = arena_sets.builtin_file("paper").read_text()
+    assert arena_sets.dumps(arena_sets.make_sets(env)) == committed  # regenerated: the same
+    sets = env.evaluation_starts()
+    tests = sets["tests"]
+    assert tests == tuple(load_arena("paper").starts[t] for t in ("test1", "test2", "test3"))
+    for k, start in enumerate(sets["perturbed"]):
+        test = tests[k // arena_sets.PERTURBED_PER_TEST]
+        for (x, y, h), (tx, ty, th) in zip(start, test, strict=True):
+            assert math.hypot(x - tx, y - ty) <= arena_sets.PERTURB_MM + 1e-3
+            assert abs((h - th + 180.0) % 360.0 - 180.0) <= arena_sets.PERTURB_DEG + 1e-3
+    assert len(set(sets["perturbed"])) == 30 and len(set(sets["random"])) == 100
+    for start in sets["random"]:  # the 210 mm rule (rims from everything, 410 mm apart)
+        assert env.is_free(start[:1], 210.0 - 1e-3) and env.is_free(start[1:], 210.0 - 1e-3)
+        (x1, y1, _), (x2, y2, _) = start
+        assert math.hypot(x1 - x2, y1 - y2) >= 2 * R + 410.0 - 1e-3
+    # the noisy variants: the same starts, played with sensor noise (evaluation only)
+    assert sets["random-noisy"] == sets["random"]
+    assert env.evaluation_overrides("perturbed-noisy") == {"sensor_noise": 10.0,
+                                                           "bearing_noise": 5.0}  # fmt: skip
+    assert env.evaluation_overrides("perturbed") == {}
+
+
+def test_a_noisy_evaluation_set_plays_in_noisy_worlds_the_training_world_stays_clean():
+    from deploy.evaluation import evaluation_plan, evaluation_worlds
+
+    spec = load_spec(ROOT / "deploy" / "specs" / "arena-learn.toml")
+    env = spec.world.build(spec.world_seed())
+    plan = evaluation_plan(spec, env, "tests-noisy", ("qtable",))
+    assert dict(plan.world) == {"sensor_noise": 10.0, "bearing_noise": 5.0}
+    worlds = evaluation_worlds(spec, plan)
+    assert len(worlds) == 3 and all(w.sensor_noise == 10.0 for w in worlds)
+    assert all(w.bearing_noise == 5.0 for w in worlds) and env.sensor_noise == 0.0
+    clean = evaluation_worlds(spec, evaluation_plan(spec, env, "tests", ("qtable",)))
+    assert all(w.sensor_noise == 0.0 for w in clean)
+    with pytest.raises(ValueError, match="has no start set 'bottom-row'"):
+        evaluation_plan(spec, env, "bottom-row", ("qtable",))
 
 
 def test_random_starts_are_seeded_by_episode_and_keep_clear():
@@ -572,3 +616,32 @@ def test_arena_paper_learns_exactly_what_it_learned_before_shaping_existed():
     assert "shaped_returns" not in records[0]
     digest = hashlib.sha256(json.dumps(records, sort_keys=True).encode()).hexdigest()
     assert digest == ARENA_PAPER_EPISODES_SHA256
+
+
+@pytest.mark.multiprocess
+def test_up_evaluates_arena_learn_on_a_held_out_noisy_set_as_in_process(tmp_path):
+    """``wolfpack up --spec arena-learn --evaluate perturbed-noisy``: the world drives the agent
+    processes over the 30 perturbed tests in noisy worlds; every method's figures equal the
+    in-process evaluation of the same run (the service's saved models)."""
+    from deploy.evaluation import run_evaluation
+
+    text = (ROOT / "deploy" / "specs" / "arena-learn.toml").read_text()
+    assert "timeout = 0.1\n" in text
+    spec = tmp_path / "arena-learn.toml"  # a loaded machine must not turn answers into fallbacks
+    spec.write_text(text.replace("timeout = 0.1\n", "timeout = 5.0\n", 1))
+    r = run_wolfpack("up", "--spec", str(spec), "--episodes", "20", "--seed", "3",
+                     "--runs-dir", str(tmp_path), "--run", "heldout", "--no-progress",
+                     "--evaluate", "perturbed-noisy",
+                     "--listen", f"tcp/127.0.0.1:{free_port()}", cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    rd = RunDir(tmp_path / "heldout")
+    dist = json.loads((rd.path / "eval-perturbed-noisy.json").read_text())
+    assert dist["robots"] == "agent processes" and dist["n_starts"] == 30
+    assert dist["world"] == {"bearing_noise": 5.0, "sensor_noise": 10.0}
+    local = run_evaluation(load_spec(rd.path / "spec.toml"), rd,
+                           methods=["qtable", "kernel", "mlp"], starts="perturbed-noisy",
+                           png=False, log=lambda *_: None)  # fmt: skip
+    assert [m["method"] for m in dist["methods"]] == ["qtable", "kernel", "mlp"]
+    for got, want in zip(dist["methods"], local["methods"], strict=True):
+        assert got == want, got["method"]
+    assert all(len(m["steps_by_start"]) == 30 for m in dist["methods"])

@@ -65,6 +65,7 @@ import numpy as np
 import pymunk
 from pymunk._chipmunk import ffi, lib
 
+from world import arena_sets
 from world.base import DELIVERED, STEP_LIMIT, Observation, Start, StepResult, World
 from world.layout_files import builtin_names, read_layout_toml
 from world.shaping import arena_potential
@@ -712,17 +713,52 @@ class Arena(World):
             "observation": self.observation_mode,
         }
 
+    def test_starts(self) -> tuple[Start, ...]:
+        """The layout's named starts for this many robots (Table 2's tests), in file order."""
+        return self._tests
+
+    def is_free(self, start: Start, gap: float = 0.0) -> bool:
+        """Whether every robot of ``start`` has its rim ``gap`` mm clear of walls, obstacles,
+        the box and the other robots (a start the world accepts, with a margin)."""
+        r = ROBOT_RADIUS
+        sensed = pymunk.ShapeFilter(mask=_CAT_WALL | _CAT_OBSTACLE | _CAT_BOX)
+        for k, pose in enumerate(start):
+            x, y = float(pose[0]), float(pose[1])
+            if not (r + gap < x < self.layout.width - r - gap):
+                return False
+            if not (r + gap < y < self.layout.height - r - gap):
+                return False
+            if self._starts_space.point_query_nearest((x, y), r + gap, sensed) is not None:
+                return False
+            for other in start[k + 1 :]:
+                if math.hypot(x - float(other[0]), y - float(other[1])) < 2 * r + gap:
+                    return False
+        return True
+
     def evaluation_starts(self) -> dict[str, tuple[Start, ...]]:
-        """``tests``: Table 2's three tests (two robots); ``random``: 20 random starts drawn
-        with seed 0 (the same for every run)."""
+        """The held-out sets (:mod:`world.arena_sets`): ``tests`` (Table 2), ``perturbed``
+        (30 perturbed tests), ``random`` (100 starts, 210 mm rule), read from the built-in
+        arena's committed file or, for other layouts, drawn by the same rules; then the
+        same sets again as ``<set>-noisy`` (:meth:`evaluation_overrides`: sensor noise)."""
         if self._eval_starts is None:
-            sets: dict[str, tuple[Start, ...]] = {}
-            if self._tests:
-                sets["tests"] = self._tests
-            rng = np.random.default_rng(0)
-            sets["random"] = tuple(self.random_start(rng) for _ in range(20))
-            self._eval_starts = sets
+            sets = arena_sets.load_sets(self.layout.name, self.n_agents)
+            if sets is None or (sets.get("tests") or ()) != self._tests:
+                made = arena_sets.make_sets(self)["sets"]
+                sets = {
+                    k: tuple(tuple(tuple(c for c in p) for p in s) for s in v["starts"])
+                    for k, v in made.items()
+                }
+            if not self._tests:
+                sets.pop("tests", None)
+            sets = {k: v for k, v in sets.items() if v}
+            noisy = {k + arena_sets.NOISY_SUFFIX: v for k, v in sets.items()}
+            self._eval_starts = {**sets, **noisy}
         return self._eval_starts
+
+    def evaluation_overrides(self, name: str) -> dict[str, float]:
+        """World settings an evaluation set plays with: ``<set>-noisy``, sensor noise 10 mm
+        and bearing noise 5 degrees (:data:`world.arena_sets.NOISY`); others none."""
+        return dict(arena_sets.NOISY) if name.endswith(arena_sets.NOISY_SUFFIX) else {}
 
     def render_ansi(self, cell: float = 100.0) -> str:
         """The room as text, top first, ``cell`` mm a character: '#' walls and obstacles,

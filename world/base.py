@@ -108,6 +108,11 @@ class World(ABC):
         """Reseed the world's own generator (random starts, sensor noise); worlds without
         randomness ignore it."""
 
+    def evaluation_overrides(self, name: str) -> dict[str, Any]:
+        """``[world]`` settings the evaluation set ``name`` is played with (e.g. the arena's
+        ``*-noisy`` sets: sensor noise); none by default."""
+        return {}
+
     def potentials(self) -> tuple[float, ...] | None:
         """Each agent's shaping potential Phi in the current state (:mod:`world.shaping`),
         if the world defines one; None otherwise (no shaping possible)."""

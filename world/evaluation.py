@@ -42,7 +42,9 @@ training's."""
 class EvaluationPlan:
     """What an evaluation plays: every start of the set ``starts_name`` once per method,
     ``lanes`` of them at a time; how robots ask the approximator (``ask``, ``timeout``) and
-    whether they use the loop escape (``escape``, not eq. 26)."""
+    whether they use the loop escape (``escape``, not eq. 26); ``world``: ``[world]``
+    settings the lanes' worlds play with instead of the run's (``World.evaluation_overrides``:
+    the arena's ``*-noisy`` sets add sensor noise), as (key, value) pairs."""
 
     starts_name: str
     starts: tuple[Start, ...]
@@ -51,6 +53,7 @@ class EvaluationPlan:
     ask: str = "unvisited"
     escape: bool = False
     timeout: float = 0.1
+    world: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         if not self.starts:

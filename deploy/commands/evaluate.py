@@ -27,8 +27,9 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runs-dir", default="runs", type=Path, help="run directories (default ./runs)")
     p.add_argument(
         "--starts",
-        help="start set: the world's own (grid: layout, bottom-row; arena: tests, random) "
-        "or, on the grid, random-free (default: bottom-row on the grid, tests in the arena)",
+        help="start set: the world's own (grid: layout, bottom-row; arena: tests, perturbed, "
+        "random and their -noisy variants, played with sensor noise) or, on the grid, "
+        "random-free (default: bottom-row on the grid, tests in the arena)",
     )
     p.add_argument("--count", type=int, default=100, help="random-free: how many starts")
     p.add_argument("--method", choices=["qtable", "kernel", "mlp", "all"], default="all")
