@@ -1,37 +1,39 @@
-"""Study: does WoLF-PHC learn the Khepera arena (section 4.2), and what do the approximators
-add from starts the Q-tables never saw?  Over seeds, per configuration.
+"""Study: does the Khepera arena (section 4.2) learn, seed by seed, on held-out starts?
 
 Run from the project root, in the project's virtualenv::
 
-    python bench/arena_study.py                                   # 5 seeds, both configurations
-    python bench/arena_study.py --configs local --seeds 5 --episodes 3000
-    python bench/arena_study.py --quick                           # 2 seeds, a few episodes
-    python bench/arena_study.py --configs paper-penalty:1500 --methods qtable,qtable+escape \
-        --out bench/out/arena_variants.json                       # no figures drawn (--out)
+    python bench/arena_study.py                        # learn, control and paper, seeds 10-14
+    python bench/arena_study.py --configs learn:30000 --seeds 10,11,12,13,14 --jobs 2
+    python bench/arena_study.py --quick                # 2 seeds, a few hundred episodes
+    python bench/arena_study.py --table                # the tables again, from the JSON
 
-Per seed (one subprocess each, ``--jobs`` at a time), for each configuration:
+Configurations (``name:episodes`` on the command line; defaults below):
 
-1. Train ``arena-paper`` (Table 4; random starts) in-process, the loop of ``wolfpack train
-   --local``; every ``--check-every`` episodes the greedy joint policy (eq. 26, Q-tables alone)
-   runs Table 2's three tests.  Recorded: outcomes of training episodes, and the first check
-   at which all three tests deliver ("training episodes until the three tests deliver").
-2. At the end, ``wolfpack eval``'s own evaluation (:func:`deploy.evaluation.evaluate`) from
-   the three tests and the 20 fixed random starts (Figures 10-12), with the Q-tables alone,
-   the kernel and the MLP (the approximator's default modes, fitted in-process on the final
-   snapshots; they answer the states a robot's table never visited).
+* ``learn`` (30,000 episodes): ``deploy/specs/arena-learn.toml`` as it is: local observation,
+  Table 4, potential-based shaping, training starts mixed (a quarter from Table 2's tests,
+  the rest random 40 mm from walls).  Shaping, the local state and the mixed starts are
+  ours, not the paper's.
+* ``control`` (5,000 episodes, a smaller budget): the same spec with ``[reward] shaping =
+  "none"``: what shaping adds.  Its episodes run long (most reach the 2,000-step limit), so
+  the budget is smaller; the table says so.
+* ``paper`` (5,000 episodes): ``deploy/specs/arena-paper.toml`` as it is (joint state,
+  Table 4, random starts 210 mm from everything, the paper's rewards).
 
-Configurations: ``paper`` is the spec as it is (every robot observes the joint 16 values of
-eq. 25); ``local`` gives each robot its own 8 values and its teammate's grasp flag; the
-``-explore`` variants keep epsilon at 0.1 at least (Table 4's decay, 0.8 x 0.7^episode,
-leaves no exploration after about 15 episodes); the ``-penalty`` ones also keep it and make a
-collision cost -1 (``collision_reward``, ours: the paper rewards grasp and delivery only).
-The three tests are also run with ``wolfpack eval``'s loop escape (a robot seeing an
-observation again for the k-th time in an episode shifts its greedy action by k), reported
-apart: it is not the paper's policy.
+Per seed (one subprocess each, ``--jobs`` at a time), in-process (the loop of ``wolfpack
+train --local``):
 
-Writes ``bench/out/arena_study.json``, prints the tables, and draws
-``docs/arena_learning.png`` (share of the three tests delivered per check) and, when any
-greedy episode delivered, ``docs/arena_delivered.png`` (the first one found).
+1. train; every ``--check-every`` (3,000) episodes the greedy joint policy (eq. 26, the
+   Q-tables alone) runs Table 2's three tests;
+2. at the end the greedy Q-tables play every held-out set of ``world/arenas/paper.eval.json``
+   (unshaped task, evaluation only): ``tests`` (3), ``perturbed`` (30), ``random`` (100,
+   210 mm rule, their own seed), and the same three in noisy worlds (``*-noisy``: sensor
+   noise 10 mm, bearing noise 5 degrees).  Figures: delivered, mean steps of deliveries,
+   collisions, step limits;
+3. CPU seconds (``time.process_time``) of training with its checks, and of the evaluation.
+
+Writes ``bench/out/arena_study.json`` (and the final snapshots in
+``bench/out/arena_study/<config>-<seed>/``, which ``bench/arena_second_phase.py`` can use),
+prints the tables in Markdown.
 """
 
 from __future__ import annotations
@@ -50,162 +52,134 @@ from pathlib import Path
 from _machine import machine_info, machine_line
 
 ROOT = Path(__file__).resolve().parent.parent
-SPEC = ROOT / "deploy" / "specs" / "arena-paper.toml"
+SPECS = ROOT / "deploy" / "specs"
 OUT = ROOT / "bench" / "out" / "arena_study.json"
-DOCS = ROOT / "docs"
-# configuration: ([world] overrides, [learner] overrides)
+SNAPS = ROOT / "bench" / "out" / "arena_study"
+# name: (spec file, [reward] overrides, default episodes)
 CONFIGS = {
-    "paper": ({}, {}),
-    "local": ({"observation": "local"}, {}),
-    "paper-explore": ({}, {"epsilon_min": 0.1}),
-    "local-explore": ({"observation": "local"}, {"epsilon_min": 0.1}),
-    # ours, not the paper's: a collision costs -1 (it still ends the episode), exploration kept
-    "paper-penalty": ({"collision_reward": -1.0}, {"epsilon_min": 0.1}),
-    "local-penalty": ({"observation": "local", "collision_reward": -1.0}, {"epsilon_min": 0.1}),
+    "learn": ("arena-learn.toml", {}, 30_000),
+    "control": ("arena-learn.toml", {"shaping": "none"}, 5_000),
+    "paper": ("arena-paper.toml", {}, 5_000),
 }
-METHODS = ("qtable", "kernel", "mlp")
-ESCAPE = "qtable+escape"  # the Q-tables with wolfpack eval's loop escape (not eq. 26)
+SETS = ("tests", "perturbed", "random", "tests-noisy", "perturbed-noisy", "random-noisy")
+SEEDS = (10, 11, 12, 13, 14)  # fresh: the earlier studies used 0-4
+CHECK_EVERY = 3_000
 
 
 # -- one seed (in a child process) -------------------------------------------------------------
-def _spec(config: str, seed: int, episodes: int):
+def study_spec(config: str, seed: int, episodes: int):
     from deploy.spec import load_spec
 
-    spec = load_spec(SPEC)
-    world, learner = CONFIGS[config]
+    file, reward, _ = CONFIGS[config]
+    spec = load_spec(SPECS / file)
     return replace(
         spec,
-        world=replace(spec.world, **world),
-        learner=replace(spec.learner, **learner),
+        reward=replace(spec.reward, **reward),
         evaluation=replace(spec.evaluation, every=0),
     ).with_overrides(seed=seed, episodes=episodes, name=f"study-{config}-{seed}")
 
 
-def training_delivery(config: str, seed: int, episodes: int) -> dict | None:
-    """Replay a seed's training (the same spec and seed give the same run) keeping the
-    world's frames, up to its first delivered training episode (an exploring policy, not a
-    greedy one): the picture of a delivered path when no greedy episode delivered."""
-    from deploy.local import make_robots
-    from world.episodes import Lockstep
+def evaluate_sets(spec, robots, sets=SETS) -> dict:
+    """The greedy Q-tables (eq. 26) from every start of every held-out set: the evaluation
+    phase's own loop and policies (what ``wolfpack up --evaluate`` plays), all starts of a
+    set in lanes at once, the tables alone."""
+    from agents.policy import Greedy
+    from deploy.evaluation import evaluation_plan, evaluation_worlds
+    from deploy.local import play
+    from world.evaluation import EvaluationLoop
 
-    spec = _spec(config, seed, episodes)
     env = spec.world.build(spec.world_seed())
-    robots = make_robots(spec, env.n_actions, env.observation_space)
-    loop = Lockstep(env, episodes)
-    frames = [env.frame()]
-    while not loop.finished:
-        actions = [
-            r.observe(v.observation, v.reward, v.terminated, v.truncated)
-            for r, v in zip(robots, loop.views(), strict=True)
-        ]
-        summary = loop.advance(actions)
-        if summary is None:
-            frames.append(env.frame())
-            continue
-        if summary.delivered:
-            return {"episode": summary.episode, "frames": frames, "scene": env.scene()}
-        frames = [env.frame()]
-    return None
+    out = {}
+    for name in sets:
+        plan = evaluation_plan(spec, env, name, ("qtable",))
+        loop = EvaluationLoop(evaluation_worlds(spec, plan), plan.starts, plan.methods)
+        play(loop, robots, [Greedy(r) for r in robots])
+        out[name] = summarise_rollouts(loop.episodes("qtable"))
+    return out
 
 
-def run_seed(
-    config: str, seed: int, episodes: int, check_every: int, methods: list[str] | None = None
-) -> dict:
+def summarise_rollouts(rolls) -> dict:
+    delivered = [r.delivered for r in rolls]
+    steps = [r.steps for r in rolls if r.delivered]
+    outcomes = [r.outcome for r in rolls]
+    return {
+        "starts": len(rolls),
+        "delivered": sum(delivered),
+        "delivered_each": delivered,
+        "mean_steps": round(statistics.mean(steps), 1) if steps else None,
+        "collisions": outcomes.count("collision"),
+        "step_limit": outcomes.count("step-limit"),
+    }
+
+
+def run_seed(config: str, seed: int, episodes: int, check_every: int) -> dict:
     from agents.evaluate import greedy_rollout
-    from approximator.data import from_snapshots
-    from approximator.models import build_model
-    from deploy.evaluation import ModelFallback, escape_rollout, evaluate
     from deploy.local import make_robots, run_episodes
 
-    spec = _spec(config, seed, episodes)
+    spec = study_spec(config, seed, episodes)
     env = spec.world.build(spec.world_seed())
     check_env = spec.world.build(spec.world_seed())
     tests = check_env.evaluation_starts()["tests"]
     robots = make_robots(spec, env.n_actions, env.observation_space)
     outcomes: list[str] = []
+    returns: list[float] = []
+    shaped: list[float] = []
     checks: list[dict] = []
-    t0 = time.perf_counter()
     steps = [0]
+    cpu0, wall0 = time.process_time(), time.perf_counter()
 
     def on_episode(summary) -> None:
         outcomes.append(summary.outcome)
         steps[0] += summary.steps
+        returns.append(sum(summary.returns))
+        if summary.shaped_returns is not None:
+            shaped.append(sum(summary.shaped_returns))
         done = summary.episode + 1
-        if done % check_every == 0:
+        if done % check_every == 0 or done == episodes:
             rolls = [greedy_rollout(check_env, robots, s) for s in tests]
-            escaped = [escape_rollout(check_env, robots, s) for s in tests]
-            checks.append(
-                {
-                    "episode": done,
-                    "delivered": [r.delivered for r in rolls],
-                    "steps": [r.steps for r in rolls],
-                    "outcomes": [r.outcome for r in rolls],
-                    "escape_delivered": [r.delivered for r in escaped],
-                    "escape_steps": [r.steps for r in escaped],
-                }
-            )
+            checks.append({"episode": done, "delivered": [r.delivered for r in rolls],
+                           "steps": [r.steps for r in rolls],
+                           "outcomes": [r.outcome for r in rolls]})  # fmt: skip
             recent = outcomes[-check_every:]
             counts = ", ".join(f"{o} {recent.count(o)}" for o in sorted(set(recent)))
             print(f"[{config} seed {seed}] episode {done}: {steps[0]:,} steps, "
-                  f"{time.perf_counter() - t0:.0f} s; last {check_every}: {counts}; "
+                  f"{time.process_time() - cpu0:.0f} s CPU; last {len(recent)}: {counts}; "
                   f"tests {[r.outcome for r in rolls]}", file=sys.stderr, flush=True)  # fmt: skip
 
-    run_episodes(env, robots, episodes, on_episode)
-    train_seconds = time.perf_counter() - t0
-    first_all = next((c["episode"] for c in checks if all(c["delivered"])), None)
-    first_escape = next((c["episode"] for c in checks if all(c["escape_delivered"])), None)
-    snaps = {r.agent_id: r.snapshot() for r in robots}
-    print(f"[{config} seed {seed}] trained: {steps[0]:,} steps in {train_seconds:.0f} s; "
-          "fitting and evaluating", file=sys.stderr, flush=True)  # fmt: skip
-    t1 = time.perf_counter()
-
-    evaluation: dict = {}
-    delivered_frames = None
-    methods = [*METHODS, ESCAPE] if methods is None else methods
-    data = from_snapshots(snaps, env.observation_space)
-    models = {}
-    for method in [m for m in ("kernel", "mlp") if m in methods]:
-        model = build_model(method)
-        model.fit(data, env.observation_space)
-        models[method] = model
-    for set_name in ("tests", "random"):
-        starts = list(check_env.evaluation_starts()[set_name])
-        for method in methods:
-            factory = None
-            if method in models:
-                cache: dict = {}
-
-                def factory(agent_id, col, model=models[method], cache=cache):
-                    return ModelFallback(model, col, cache)
-
-            res = evaluate(check_env, snaps, method, starts, fallback_factory=factory,
-                           escape=method == ESCAPE)  # fmt: skip
-            d = res.to_dict()
-            d.pop("fallback_failures", None)
-            d["delivered_each"] = list(res.outcomes)
-            evaluation[f"{set_name}/{method}"] = d
-            if delivered_frames is None:
-                for frames, ok in zip(res.paths, res.outcomes, strict=True):
-                    if ok:
-                        delivered_frames = {"set": set_name, "method": method, "frames": frames}
-                        break
-    print(f"[{config} seed {seed}] evaluated in {time.perf_counter() - t1:.0f} s",
+    run_episodes(env, robots, episodes, on_episode, shaping=spec.shaping())
+    train_cpu = time.process_time() - cpu0
+    train_wall = time.perf_counter() - wall0
+    snap_dir = SNAPS / f"{config}-{seed}"
+    snap_dir.mkdir(parents=True, exist_ok=True)
+    for r in robots:
+        (snap_dir / f"agent-{r.agent_id}.msgpack").write_bytes(r.snapshot())
+    (snap_dir / "spec.toml").write_text(spec.to_toml())
+    cpu1 = time.process_time()
+    evaluation = evaluate_sets(spec, robots)
+    eval_cpu = time.process_time() - cpu1
+    print(f"[{config} seed {seed}] trained in {train_cpu:.0f} s CPU, evaluated in "
+          f"{eval_cpu:.0f} s: " + ", ".join(f"{k} {v['delivered']}/{v['starts']}"
+                                            for k, v in evaluation.items()),
           file=sys.stderr, flush=True)  # fmt: skip
+    last = outcomes[-1000:]
     return {
         "config": config,
         "seed": seed,
         "episodes": episodes,
+        "spec_digest": spec.digest(),
         "training_steps": steps[0],
-        "train_seconds": round(train_seconds, 1),
+        "train_cpu_seconds": round(train_cpu, 1),
+        "train_wall_seconds": round(train_wall, 1),
+        "eval_cpu_seconds": round(eval_cpu, 1),
         "outcomes": {o: outcomes.count(o) for o in sorted(set(outcomes))},
-        "outcomes_last_500": {o: outcomes[-500:].count(o) for o in sorted(set(outcomes))},
+        "outcomes_last_1000": {o: last.count(o) for o in sorted(set(last))},
+        "mean_return_last_1000": round(statistics.mean(returns[-1000:]), 3),
+        "mean_shaped_return_last_1000": (
+            round(statistics.mean(shaped[-1000:]), 3) if shaped else None
+        ),
         "states": [r.learner.n_states for r in robots],
         "checks": checks,
-        "episodes_until_tests_deliver": first_all,
-        "episodes_until_tests_deliver_escape": first_escape,
         "evaluation": evaluation,
-        "delivered_frames": delivered_frames,
-        "scene": env.scene(),
     }
 
 
@@ -214,217 +188,193 @@ def child(job: dict) -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(job)]
-    # the child's progress lines (stderr) go straight to ours
     proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env, check=False)
     if proc.returncode != 0:
         raise RuntimeError(f"child {job} failed ({proc.returncode}), its stderr above")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def summarise(results: list[dict], configs: list[str]) -> str:
+def held(r: dict, last: int = 3) -> bool:
+    """All three tests delivered at each of the last ``last`` checks."""
+    checks = r["checks"][-last:]
+    return len(checks) == last and all(all(c["delivered"]) for c in checks)
+
+
+def first_all(r: dict) -> int | None:
+    return next((c["episode"] for c in r["checks"] if all(c["delivered"])), None)
+
+
+def _med(xs):
+    xs = [x for x in xs if x is not None]
+    return statistics.median(xs) if xs else None
+
+
+def _fmt(x, spec="g"):
+    return "-" if x is None else format(x, spec)
+
+
+def tables(results: list[dict], configs: list[str]) -> str:
     lines = []
-    lines.append(
-        "| configuration | seeds | training episodes until the three tests deliver: greedy "
-        "Q-tables (eq. 26) | with the loop escape | training episodes: collision / step limit "
-        "/ delivered (last 500) | states per robot | training steps, seconds per seed (median) |"
+    head = (
+        "| config (episodes) | seed | tests /3 | perturbed /30 | random /100 | noisy: tests, "
+        "perturbed, random | mean steps (tests, random) | collisions (perturbed, random) | "
+        "checks: tests delivered every 3,000 episodes | 3/3 at last three checks | "
+        "states / robot | CPU s: train, eval |"
     )
-    lines.append("|---|---:|---|---|---|---:|---|")
+    lines += [head, "|---|---|---:|---:|---:|---|---|---|---|---|---:|---|"]
     for c in configs:
-        rs = [r for r in results if r["config"] == c]
-        first = _median_first([r["episodes_until_tests_deliver"] for r in rs], rs[0]["episodes"])
-        first_escape = _median_first(
-            [r["episodes_until_tests_deliver_escape"] for r in rs], rs[0]["episodes"]
-        )
-        last = [r["outcomes_last_500"] for r in rs]
-        tot = {k: sum(x.get(k, 0) for x in last) for k in ("collision", "step-limit", "delivered")}
-        n = sum(tot.values()) or 1
-        states = statistics.median(max(r["states"]) for r in rs)
-        share = {k: 100 * v / n for k, v in tot.items()}
+        rs = sorted((r for r in results if r["config"] == c), key=lambda r: r["seed"])
+        if not rs:
+            continue
+        for r in rs:
+            ev = r["evaluation"]
+            checks = " ".join(str(sum(ch["delivered"])) for ch in r["checks"])
+            lines.append(
+                f"| {c} ({r['episodes']:,}) | {r['seed']} | {ev['tests']['delivered']} | "
+                f"{ev['perturbed']['delivered']} | {ev['random']['delivered']} | "
+                f"{ev['tests-noisy']['delivered']}, {ev['perturbed-noisy']['delivered']}, "
+                f"{ev['random-noisy']['delivered']} | {_fmt(ev['tests']['mean_steps'])}, "
+                f"{_fmt(ev['random']['mean_steps'])} | {ev['perturbed']['collisions']}, "
+                f"{ev['random']['collisions']} | {checks} | {'yes' if held(r) else 'no'} | "
+                f"{max(r['states']):,} | {r['train_cpu_seconds']:.0f}, "
+                f"{r['eval_cpu_seconds']:.0f} |"
+            )
+
+        def m(key, s, rs=rs):
+            return _med([r["evaluation"][s][key] for r in rs])
+
+        n_held = sum(held(r) for r in rs)
         lines.append(
-            f"| {c} ({rs[0]['episodes']} episodes) | {len(rs)} | {first} | {first_escape} | "
-            f"{share['collision']:.0f} % / "
-            f"{share['step-limit']:.0f} % / {share['delivered']:.1f} % | {states:,.0f} | "
-            f"{statistics.median(r['training_steps'] for r in rs):,.0f} in "
-            f"{statistics.median(r['train_seconds'] for r in rs):.0f} s |"
+            f"| **{c} median** | {len(rs)} seeds | {_fmt(m('delivered', 'tests'))} | "
+            f"{_fmt(m('delivered', 'perturbed'))} | {_fmt(m('delivered', 'random'))} | "
+            f"{_fmt(m('delivered', 'tests-noisy'))}, {_fmt(m('delivered', 'perturbed-noisy'))}, "
+            f"{_fmt(m('delivered', 'random-noisy'))} | {_fmt(m('mean_steps', 'tests'))}, "
+            f"{_fmt(m('mean_steps', 'random'))} | {_fmt(m('collisions', 'perturbed'))}, "
+            f"{_fmt(m('collisions', 'random'))} | first 3/3 at (median of seeds that got "
+            f"there): {_fmt(_med([first_all(r) for r in rs]))} | {n_held}/{len(rs)} | "
+            f"{_fmt(_med([max(r['states']) for r in rs]), ',.0f')} | "
+            f"{_fmt(_med([r['train_cpu_seconds'] for r in rs]), '.0f')}, "
+            f"{_fmt(_med([r['eval_cpu_seconds'] for r in rs]), '.0f')} |"
         )
     lines.append("")
     lines.append(
-        "| configuration | starts | method | delivered (all seeds) | per seed | mean steps of "
-        "deliveries | steps answered by the approximator |"
+        "| config | seed | training episodes: collision / step limit / delivered (last 1,000) "
+        "| mean return, unshaped (shaped), last 1,000 | training steps |"
     )
-    lines.append("|---|---|---|---:|---|---:|---:|")
+    lines.append("|---|---|---|---|---:|")
     for c in configs:
-        rs = [r for r in results if r["config"] == c]
-        for set_name in ("tests", "random"):
-            for m in (*METHODS, ESCAPE):
-                ev = [r["evaluation"][f"{set_name}/{m}"] for r in rs
-                      if f"{set_name}/{m}" in r["evaluation"]]  # fmt: skip
-                if not ev:  # not evaluated (--methods)
-                    continue
-                delivered = sum(e["delivered"] for e in ev)
-                total = sum(e["starts"] for e in ev)
-                per = ", ".join(str(e["delivered"]) for e in ev)
-                means = [e["mean_steps"] for e in ev if e["mean_steps"] is not None]
-                share = statistics.mean(e["approximator_share"] for e in ev)
-                mean = f"{statistics.mean(means):.0f}" if means else "-"
-                lines.append(
-                    f"| {c} | {set_name} | {m} | {delivered}/{total} "
-                    f"({100 * delivered / total:.0f} %) | {per} | {mean} | {100 * share:.0f} % |"
-                )
+        for r in sorted((r for r in results if r["config"] == c), key=lambda r: r["seed"]):
+            o = r["outcomes_last_1000"]
+            n = sum(o.values()) or 1
+            sh = r["mean_shaped_return_last_1000"]
+            lines.append(
+                f"| {c} | {r['seed']} | {100 * o.get('collision', 0) / n:.0f} % / "
+                f"{100 * o.get('step-limit', 0) / n:.0f} % / "
+                f"{100 * o.get('delivered', 0) / n:.1f} % | {r['mean_return_last_1000']:.2f}"
+                f"{'' if sh is None else f' ({sh:.2f})'} | {r['training_steps']:,} |"
+            )
     return "\n".join(lines)
 
 
-def _median_first(firsts: list, episodes: int) -> str:
-    got = sorted(f for f in firsts if f is not None)
-    if not got:
-        return f"never within {episodes} (0/{len(firsts)} seeds)"
-    return f"{statistics.median(got):g} ({len(got)}/{len(firsts)} seeds)"
+def targets(results: list[dict]) -> str:
+    rs = [r for r in results if r["config"] == "learn"]
+    if not rs:
+        return ""
+    n = len(rs)
+    all3 = sum(r["evaluation"]["tests"]["delivered"] == 3 and held(r) for r in rs)
+    pert = _med([r["evaluation"]["perturbed"]["delivered"] for r in rs])
+    rand = _med([r["evaluation"]["random"]["delivered"] for r in rs])
+    cpu = _med([r["train_cpu_seconds"] for r in rs])
+    worst = max(r["train_cpu_seconds"] for r in rs)
+    eps = max(r["episodes"] for r in rs)
+
+    def ok(b):
+        return "met" if b else "MISSED"
+
+    return "\n".join([
+        f"- all three tests greedily on >= 4 of 5 seeds and at the last three checks: "
+        f"{all3}/{n} seeds: {ok(all3 >= 4 * n / 5)}",
+        f"- >= 60 % of the perturbed tests (median seed): {_fmt(pert)}/30 = "
+        f"{100 * pert / 30:.0f} %: {ok(pert >= 18)}",
+        f"- >= 60 % of the 100 random starts (median seed): {_fmt(rand)}/100: {ok(rand >= 60)}",
+        f"- <= 30,000 episodes and 4 min CPU per seed: {eps:,} episodes, training CPU median "
+        f"{cpu:.0f} s, worst {worst:.0f} s: {ok(eps <= 30_000 and worst <= 240)}",
+    ])  # fmt: skip
 
 
-def plot(results: list[dict], configs: list[str]) -> list[Path]:
-    try:
-        from viewer.plots import _pyplot, _save, arena_episode
-    except ImportError:
-        return []
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 4.2), dpi=110)
-    for c in configs:
-        rs = [r for r in results if r["config"] == c]
-        if not rs or not rs[0]["checks"]:
-            continue
-        xs = [ch["episode"] for ch in rs[0]["checks"]]
-        for key, style in (("delivered", "-"), ("escape_delivered", ":")):
-            ys = [statistics.mean(sum(r["checks"][k][key]) / 3 for r in rs) for k in range(len(xs))]
-            label = f"{c} ({len(rs)} seeds)" + (", loop escape" if style == ":" else "")
-            ax.plot(xs, ys, ls=style, lw=1.6, marker=".", label=label)
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_xlabel("training episodes")
-    ax.set_ylabel("Table 2's tests delivered (greedy Q-tables)")
-    ax.set_title("Khepera arena: WoLF-PHC (Table 4), random training starts")
-    ax.legend(fontsize=8)
-    out = [_save(plt, fig, DOCS / "arena_learning.png")]
-    for r in results:
-        d = r.get("delivered_frames")
-        if d:
-            title = (f"{r['config']}, seed {r['seed']}: delivered from a {d['set']} start "
-                     f"({d['method']}), {len(d['frames']) - 1} steps")  # fmt: skip
-            out.append(arena_episode(r["scene"], d["frames"], DOCS / "arena_delivered.png",
-                                     title=title))  # fmt: skip
-            break
-    return out
-
-
-def replot() -> None:
-    saved = json.loads(OUT.read_text())
-    results = saved["results"]
-    configs = list(dict.fromkeys(r["config"] for r in results))
-    for path in plot(results, configs):
-        print(f"drawn: {path}")
-    if any(
-        any(e["delivered"] for e in r["evaluation"].values() if "delivered" in e) for r in results
-    ):
-        print("a greedy episode delivered: run the study itself to draw it")
-        return
-    for r in results:  # the first seed, in run order, with a delivered training episode
-        if not r["outcomes"].get("delivered"):
-            continue
-        job = {"task": "training-delivery", "config": r["config"], "seed": r["seed"],
-               "episodes": r["episodes"]}  # fmt: skip
-        got = child(job)
-        from viewer.plots import arena_episode
-
-        title = (f"{r['config']}, seed {r['seed']}: training episode {got['episode']} "
-                 f"(exploring), delivered in {len(got['frames']) - 1} steps")  # fmt: skip
-        out = arena_episode(got["scene"], got["frames"], DOCS / "arena_delivered.png", title=title)
-        print(f"drawn: {out}")
-        return
-    print("no training episode delivered either: no picture")
-
-
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--configs", default=",".join(CONFIGS),
-                   help=f"of {list(CONFIGS)}, each optionally with its own episode budget "
-                   "(local:1500)")  # fmt: skip
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--episodes", type=int, default=2000)
-    p.add_argument("--check-every", type=int, default=100)
-    p.add_argument("--jobs", type=int, default=2)
-    p.add_argument("--methods", default=",".join((*METHODS, ESCAPE)),
-                   help=f"evaluated at the end, of {[*METHODS, ESCAPE]} (kernel and MLP on "
-                   "the joint state cost minutes per seed)")  # fmt: skip
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=OUT,
-        help="raw results (JSON), rewritten after every finished seed",
-    )
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--replot", action="store_true",
-                   help=f"redraw from {OUT.relative_to(ROOT)}: the learning plot, and when "
-                   "no greedy episode delivered, the first delivered training episode "
-                   "(replayed)")  # fmt: skip
-    p.add_argument("--child", help=argparse.SUPPRESS)
-    args = p.parse_args()
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--configs", default="learn,paper,control",
+                    help="comma-separated name[:episodes] (learn, control, paper)")  # fmt: skip
+    ap.add_argument("--seeds", default=",".join(map(str, SEEDS)))
+    ap.add_argument("--check-every", type=int, default=CHECK_EVERY)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--quick", action="store_true", help="seeds 10, 11; 600 episodes each")
+    ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--table", action="store_true", help="print the tables of --out and stop")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
     if args.child:
         job = json.loads(args.child)
-        task = training_delivery if job.pop("task", None) == "training-delivery" else run_seed
-        print(json.dumps(task(**job)))
-        return
-    if args.replot:
-        replot()
-        return
-    if args.quick:
-        args.seeds, args.episodes, args.check_every = 2, 20, 10
-    # "local:1500" gives that configuration its own episode budget
-    parts = [x.partition(":") for x in args.configs.split(",")]
-    budgets = {c: int(n or args.episodes) for c, _, n in parts}
-    configs = list(budgets)
-    if unknown := set(configs) - set(CONFIGS):
-        p.error(f"unknown configurations {sorted(unknown)}, of {list(CONFIGS)}")
-    methods = args.methods.split(",")
-    if unknown := set(methods) - {*METHODS, ESCAPE}:
-        p.error(f"unknown methods {sorted(unknown)}, of {[*METHODS, ESCAPE]}")
-    jobs = [
-        {
-            "config": c,
-            "seed": s,
-            "episodes": budgets[c],
-            "check_every": args.check_every,
-            "methods": methods,
-        }
-        for c in configs
-        for s in range(args.seeds)
-    ]
-    machine = machine_info()
+        print(json.dumps(run_seed(**job)))
+        return 0
+    if args.table:
+        saved = json.loads(args.out.read_text())
+        print(tables(saved["results"], saved["configs"]))
+        print(targets(saved["results"]))
+        return 0
+    seeds = [10, 11] if args.quick else [int(s) for s in args.seeds.split(",")]
+    configs, budget = [], {}
+    for item in args.configs.split(","):
+        name, _, n = item.partition(":")
+        if name not in CONFIGS:
+            ap.error(f"unknown configuration {name!r}; known: {list(CONFIGS)}")
+        configs.append(name)
+        budget[name] = 600 if args.quick else int(n or CONFIGS[name][2])
+    check = 200 if args.quick else args.check_every
+    jobs = [{"config": c, "seed": s, "episodes": budget[c], "check_every": check}
+            for c in configs for s in seeds]  # fmt: skip
+    before = machine_info()
     t0 = time.perf_counter()
-    results = []
-    args.out.parent.mkdir(parents=True, exist_ok=True)
+    walls: dict[str, float] = {}
+    loads: list[list[float]] = []
+    results: list[dict] = []
+    saved: dict = {}
 
-    def save(table: str | None) -> None:
-        slim = [{k: v for k, v in r.items() if k not in ("delivered_frames", "scene")}
-                for r in results]  # fmt: skip
-        args.out.write_text(json.dumps({"machine": machine, "args": vars(args) | {"out": str(
-            args.out)}, "complete": table is not None, "results": slim, "table": table},
-            indent=1))  # fmt: skip
+    def save() -> None:  # after every finished seed: a study cut short keeps what it did
+        saved.update({
+            "command": " ".join(["python", "bench/arena_study.py", *sys.argv[1:]]),
+            "configs": configs,
+            "seeds": seeds,
+            "budget": budget,
+            "check_every": check,
+            "jobs": args.jobs,
+            "wall_seconds": round(time.perf_counter() - t0, 1),
+            "wall_seconds_until_config_done": walls,
+            "machine_before": before,
+            "loadavg_at_each_seed_done": loads,
+            "results": results,
+        })  # fmt: skip
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(saved, indent=1))
 
-    with ThreadPoolExecutor(args.jobs) as pool:
-        for r in pool.map(child, jobs):
-            results.append(r)
-            save(None)
-            print(f"  {r['config']} seed {r['seed']}: until tests deliver "
-                  f"{r['episodes_until_tests_deliver']}, outcomes {r['outcomes']}, "
-                  f"{r['train_seconds']} s ({time.perf_counter() - t0:.0f} s)",
-                  flush=True)  # fmt: skip
-    table = summarise(results, configs)
-    print(f"\nmachine: {machine_line(machine)}; {time.perf_counter() - t0:.0f} s, {args.jobs} jobs")
-    print(table)
-    save(table)
-    if args.out != OUT:  # docs/'s figures are the default run's
-        return
-    for path in plot(results, configs):
-        print(f"drawn: {path}")
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        futures = [(j, pool.submit(child, j)) for j in jobs]
+        for j, f in futures:
+            results.append(f.result())
+            walls[j["config"]] = round(time.perf_counter() - t0, 1)
+            loads.append([round(x, 2) for x in os.getloadavg()])
+            save()
+    wall = time.perf_counter() - t0
+    after = machine_info()
+    saved["machine_after"] = after
+    save()
+    print(f"{len(jobs)} runs in {wall:.0f} s wall ({walls}); before: {machine_line(before)}; "
+          f"after: load {after['loadavg']}")  # fmt: skip
+    print(tables(results, configs))
+    print(targets(results))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
