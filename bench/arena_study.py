@@ -26,9 +26,9 @@ train --local``):
    Q-tables alone) runs Table 2's three tests;
 2. at the end the greedy Q-tables play every held-out set of ``world/arenas/paper.eval.json``
    (unshaped task, evaluation only): ``tests`` (3), ``perturbed`` (30), ``random`` (100,
-   210 mm rule, their own seed), and the same three in noisy worlds (``*-noisy``: sensor
-   noise 10 mm, bearing noise 5 degrees).  Figures: delivered, mean steps of deliveries,
-   collisions, step limits;
+   210 mm rule, their own seed), and (``learn`` only: the evaluation's CPU) the same three
+   in noisy worlds (``*-noisy``: sensor noise 10 mm, bearing noise 5 degrees).  Figures:
+   delivered, mean steps of deliveries, collisions, step limits;
 3. CPU seconds (``time.process_time``) of training with its checks, and of the evaluation.
 
 Writes ``bench/out/arena_study.json`` (and the final snapshots in
@@ -155,7 +155,7 @@ def run_seed(config: str, seed: int, episodes: int, check_every: int) -> dict:
         (snap_dir / f"agent-{r.agent_id}.msgpack").write_bytes(r.snapshot())
     (snap_dir / "spec.toml").write_text(spec.to_toml())
     cpu1 = time.process_time()
-    evaluation = evaluate_sets(spec, robots)
+    evaluation = evaluate_sets(spec, robots, SETS if config == "learn" else SETS[:3])
     eval_cpu = time.process_time() - cpu1
     print(f"[{config} seed {seed}] trained in {train_cpu:.0f} s CPU, evaluated in "
           f"{eval_cpu:.0f} s: " + ", ".join(f"{k} {v['delivered']}/{v['starts']}"
@@ -213,6 +213,12 @@ def _fmt(x, spec="g"):
     return "-" if x is None else format(x, spec)
 
 
+def _noisy(ev: dict) -> str:
+    if "tests-noisy" not in ev:
+        return "not played"
+    return ", ".join(str(ev[f"{k}-noisy"]["delivered"]) for k in ("tests", "perturbed", "random"))
+
+
 def tables(results: list[dict], configs: list[str]) -> str:
     lines = []
     head = (
@@ -232,8 +238,7 @@ def tables(results: list[dict], configs: list[str]) -> str:
             lines.append(
                 f"| {c} ({r['episodes']:,}) | {r['seed']} | {ev['tests']['delivered']} | "
                 f"{ev['perturbed']['delivered']} | {ev['random']['delivered']} | "
-                f"{ev['tests-noisy']['delivered']}, {ev['perturbed-noisy']['delivered']}, "
-                f"{ev['random-noisy']['delivered']} | {_fmt(ev['tests']['mean_steps'])}, "
+                f"{_noisy(ev)} | {_fmt(ev['tests']['mean_steps'])}, "
                 f"{_fmt(ev['random']['mean_steps'])} | {ev['perturbed']['collisions']}, "
                 f"{ev['random']['collisions']} | {checks} | {'yes' if held(r) else 'no'} | "
                 f"{max(r['states']):,} | {r['train_cpu_seconds']:.0f}, "
@@ -241,7 +246,7 @@ def tables(results: list[dict], configs: list[str]) -> str:
             )
 
         def m(key, s, rs=rs):
-            return _med([r["evaluation"][s][key] for r in rs])
+            return _med([r["evaluation"][s][key] for r in rs if s in r["evaluation"]])
 
         n_held = sum(held(r) for r in rs)
         lines.append(
