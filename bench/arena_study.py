@@ -183,6 +183,29 @@ def run_seed(config: str, seed: int, episodes: int, check_every: int) -> dict:
     }
 
 
+def shared_run(job: dict) -> dict:
+    """``run_seed(**job)``, computed once for all studies running at the same time: the first
+    to start a (config, seed, episodes, check_every) claims it, the others wait for its
+    result file (``bench/out/arena_study/<config>-<seed>/result-*.json``)."""
+    d = SNAPS / f"{job['config']}-{job['seed']}"
+    d.mkdir(parents=True, exist_ok=True)
+    key = f"{job['episodes']}-{job['check_every']}"
+    result, claim = d / f"result-{key}.json", d / f"running-{key}"
+    if result.exists():
+        return json.loads(result.read_text())
+    try:
+        os.close(os.open(claim, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        while not result.exists():
+            time.sleep(5)
+        return json.loads(result.read_text())
+    r = run_seed(**job)
+    tmp = result.with_suffix(".tmp")
+    tmp.write_text(json.dumps(r))
+    tmp.replace(result)
+    return r
+
+
 # -- the parent ----------------------------------------------------------------------------------
 def child(job: dict) -> dict:
     env = dict(os.environ)
@@ -321,7 +344,7 @@ def main() -> int:
     args = ap.parse_args()
     if args.child:
         job = json.loads(args.child)
-        print(json.dumps(run_seed(**job)))
+        print(json.dumps(shared_run(job)))
         return 0
     if args.table:
         saved = json.loads(args.out.read_text())
