@@ -330,6 +330,28 @@ def targets(results: list[dict]) -> str:
     ])  # fmt: skip
 
 
+def collect(out: Path) -> int:
+    """Studies run side by side (sharing seeds' results, :func:`shared_run`): one file."""
+    found: dict[tuple, dict] = {}
+    runs = []
+    for f in sorted(OUT.parent.glob("arena_study*.json")):
+        if f.resolve() == out.resolve():
+            continue
+        saved = json.loads(f.read_text())
+        runs.append({k: v for k, v in saved.items() if k != "results"} | {"file": f.name})
+        for r in saved["results"]:
+            found[(r["config"], r["seed"], r["episodes"])] = r
+    for f in sorted(SNAPS.glob("*/result-*.json")):
+        r = json.loads(f.read_text())
+        found.setdefault((r["config"], r["seed"], r["episodes"]), r)
+    results = sorted(found.values(), key=lambda r: (list(CONFIGS).index(r["config"]), r["seed"]))
+    configs = [c for c in CONFIGS if any(r["config"] == c for r in results)]
+    out.write_text(json.dumps({"runs": runs, "configs": configs, "results": results}, indent=1))
+    print(tables(results, configs))
+    print(targets(results))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--configs", default="learn,paper,control",
@@ -340,12 +362,17 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="seeds 10, 11; 600 episodes each")
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--table", action="store_true", help="print the tables of --out and stop")
+    ap.add_argument("--collect", action="store_true",
+                    help="merge every bench/out/arena_study*.json and finished seed result into "
+                    "--out, print the tables")  # fmt: skip
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         job = json.loads(args.child)
         print(json.dumps(shared_run(job)))
         return 0
+    if args.collect:
+        return collect(args.out)
     if args.table:
         saved = json.loads(args.out.read_text())
         print(tables(saved["results"], saved["configs"]))
