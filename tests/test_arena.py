@@ -332,10 +332,54 @@ def test_paper_room_keeps_every_coordinate_of_table_2():
     ]
     env = Arena(lay, 2)
     sets = env.evaluation_starts()
-    assert list(sets) == ["tests", "random"] and len(sets["random"]) == 20
+    held = ["tests", "perturbed", "random"]
+    assert list(sets) == [*held, *(f"{k}-noisy" for k in held)]
+    assert [len(sets[k]) for k in held] == [3, 30, 100]
     assert env.reference_start() == lay.starts["test1"]
-    for start in sets["tests"] + sets["random"]:
+    for start in sets["tests"] + sets["perturbed"] + sets["random"]:
         env.reset(start)  # every start is free
+
+
+def test_the_held_out_evaluation_sets_are_the_committed_file_and_keep_their_rules():
+    from world import arena_sets
+
+    env = Arena(load_arena("paper"), 2)
+    committed = arena_sets.builtin_file("paper").read_text()
+    assert arena_sets.dumps(arena_sets.make_sets(env)) == committed  # regenerated: the same
+    sets = env.evaluation_starts()
+    tests = sets["tests"]
+    assert tests == tuple(load_arena("paper").starts[t] for t in ("test1", "test2", "test3"))
+    for k, start in enumerate(sets["perturbed"]):
+        test = tests[k // arena_sets.PERTURBED_PER_TEST]
+        for (x, y, h), (tx, ty, th) in zip(start, test, strict=True):
+            assert math.hypot(x - tx, y - ty) <= arena_sets.PERTURB_MM + 1e-3
+            assert abs((h - th + 180.0) % 360.0 - 180.0) <= arena_sets.PERTURB_DEG + 1e-3
+    assert len(set(sets["perturbed"])) == 30 and len(set(sets["random"])) == 100
+    for start in sets["random"]:  # the 210 mm rule (rims from everything, 410 mm apart)
+        assert env.is_free(start[:1], 210.0 - 1e-3) and env.is_free(start[1:], 210.0 - 1e-3)
+        (x1, y1, _), (x2, y2, _) = start
+        assert math.hypot(x1 - x2, y1 - y2) >= 2 * R + 410.0 - 1e-3
+    # the noisy variants: the same starts, played with sensor noise (evaluation only)
+    assert sets["random-noisy"] == sets["random"]
+    assert env.evaluation_overrides("perturbed-noisy") == {"sensor_noise": 10.0,
+                                                           "bearing_noise": 5.0}  # fmt: skip
+    assert env.evaluation_overrides("perturbed") == {}
+
+
+def test_a_noisy_evaluation_set_plays_in_noisy_worlds_the_training_world_stays_clean():
+    from deploy.evaluation import evaluation_plan, evaluation_worlds
+
+    spec = load_spec(ROOT / "deploy" / "specs" / "arena-learn.toml")
+    env = spec.world.build(spec.world_seed())
+    plan = evaluation_plan(spec, env, "tests-noisy", ("qtable",))
+    assert dict(plan.world) == {"sensor_noise": 10.0, "bearing_noise": 5.0}
+    worlds = evaluation_worlds(spec, plan)
+    assert len(worlds) == 3 and all(w.sensor_noise == 10.0 for w in worlds)
+    assert all(w.bearing_noise == 5.0 for w in worlds) and env.sensor_noise == 0.0
+    clean = evaluation_worlds(spec, evaluation_plan(spec, env, "tests", ("qtable",)))
+    assert all(w.sensor_noise == 0.0 for w in clean)
+    with pytest.raises(ValueError, match="has no start set 'bottom-row'"):
+        evaluation_plan(spec, env, "bottom-row", ("qtable",))
 
 
 def test_random_starts_are_seeded_by_episode_and_keep_clear():
@@ -347,6 +391,51 @@ def test_random_starts_are_seeded_by_episode_and_keep_clear():
         a.reset(episode=e)
         for i in range(2):
             assert 0 not in robot_values(a.observations()[0], i)[:5]  # 210 mm clear: none near
+
+
+def _wall_gap(pose, lay):
+    x, y = pose[0], pose[1]
+    return min(x, lay.width - x, y, lay.height - y) - R
+
+
+def test_training_start_sets_random_with_clearance_tests_and_mix():
+    lay = load_arena("paper")
+    tests = [lay.starts[t] for t in ("test1", "test2", "test3")]
+    near = Arena(lay, 2, seed=9, start_clearance=40.0)
+    gaps = []
+    for e in range(200):
+        near.reset(episode=e)
+        gaps += [_wall_gap(p, lay) for p in near.poses()]
+    assert min(gaps) >= 40.0 - 1e-9 and min(gaps) < 210.0  # closer than the 210 mm rule
+    mix = Arena(lay, 2, seed=9, starts="mix", tests_share=0.25, start_clearance=40.0)
+    twin = Arena(lay, 2, seed=9, starts="mix", tests_share=0.25, start_clearance=40.0)
+    drawn = []
+    for e in range(400):
+        mix.reset(episode=e)
+        drawn.append(tuple(tuple(round(c, 9) for c in p) for p in mix.poses()))
+    again = []
+    for e in reversed(range(400)):  # seeded by (seed, episode) alone: any order
+        twin.reset(episode=e)
+        again.append(tuple(tuple(round(c, 9) for c in p) for p in twin.poses()))
+    assert again[::-1] == drawn
+    as_tests = {tuple(tuple(round(c, 9) for c in p) for p in t) for t in tests}
+    from_tests = [d in as_tests for d in drawn]
+    assert 0.18 < sum(from_tests) / 400 < 0.32  # 25 % expected: 100 +- 3.5 sd
+    assert {d for d in drawn if d in as_tests} == as_tests  # every test comes up
+    none = Arena(lay, 2, seed=9, starts="mix", tests_share=0.0)
+    for e in range(20):
+        none.reset(episode=e)
+        assert tuple(tuple(round(c, 9) for c in p) for p in none.poses()) not in as_tests
+    only = Arena(lay, 2, seed=9, starts="mix", tests_share=1.0)
+    for e in range(20):
+        only.reset(episode=e)
+        assert tuple(tuple(round(c, 9) for c in p) for p in only.poses()) in as_tests
+    with pytest.raises(SpecError, match="tests_share applies to starts = 'mix' only"):
+        spec_from_dict({"world": {"kind": "arena", "tests_share": 0.5}})
+    with pytest.raises(SpecError, match="start_clearance applies"):
+        spec_from_dict({"world": {"kind": "arena", "starts": "tests", "start_clearance": 40}})
+    with pytest.raises(SpecError, match="applies to kind 'arena' only"):
+        spec_from_dict({"world": {"kind": "grid", "start_clearance": 40}})
 
 
 def test_arena_spec_is_table_4_and_keys_are_checked_per_kind(tmp_path):
@@ -424,9 +513,10 @@ def test_a_reset_does_not_depend_on_earlier_episodes():
 
 # -- the arena over the bus ----------------------------------------------------------------------
 @pytest.mark.multiprocess
-def test_up_with_the_arena_gives_the_same_snapshots_as_local_training(tmp_path):
-
-    spec = str(ROOT / "deploy" / "specs" / "arena-paper.toml")
+@pytest.mark.parametrize("name", ["arena-paper", "arena-learn"])
+def test_up_with_the_arena_gives_the_same_snapshots_as_local_training(tmp_path, name):
+    """arena-learn: mixed starts and shaped rewards are the same over the bus."""
+    spec = str(ROOT / "deploy" / "specs" / f"{name}.toml")
     common = ["--spec", spec, "--episodes", "20", "--seed", "3", "--runs-dir", str(tmp_path),
               "--no-progress"]  # fmt: skip
     r = run_wolfpack("up", *common, "--run", "dist", "--no-approximator",
@@ -440,6 +530,7 @@ def test_up_with_the_arena_gives_the_same_snapshots_as_local_training(tmp_path):
     records = dist.read_episodes()
     assert strip_greedy(records) == strip_greedy(local.read_episodes()) and len(records) == 20
     assert {rec["outcome"] for rec in records} <= {"collision", "delivered", "step-limit"}
+    assert all(("shaped_returns" in rec) == (name == "arena-learn") for rec in records)
     info = json.loads((dist.path / "report.json").read_text())
     assert info["bus"]["drops"] == {} and info["agents"] == 2
 
@@ -501,3 +592,56 @@ def test_arena_layout_errors_are_clear(tmp_path):
     bad.write_text("width = [1800, \n")
     with pytest.raises(ValueError, match=r"arena layout file .*bad\.toml"):
         load_arena(bad)
+
+
+# Digests of a short arena-paper run (seed 3, 30 episodes, in-process), computed on main before
+# reward shaping, start sets and the held-out evaluation sets were added: none of them may
+# change what arena-paper learns.
+ARENA_PAPER_SPEC_DIGEST = "a461b22e6abc115b"
+ARENA_PAPER_SNAPSHOTS_SHA256 = "7e1f1f9b8fd1a97049b90ca4a7ad2e39aa0483ab80979e1daffcf674aafda4c9"
+ARENA_PAPER_EPISODES_SHA256 = "c3a94a7c7799a950e03fc0ddbe0a166556c157c033a588e43ca382654332a8b9"
+
+
+def test_arena_paper_learns_exactly_what_it_learned_before_shaping_existed():
+    from deploy.local import train_local
+
+    spec = load_spec(ROOT / "deploy" / "specs" / "arena-paper.toml")
+    assert spec.digest() == ARENA_PAPER_SPEC_DIGEST
+    run = train_local(spec.with_overrides(seed=3, episodes=30))
+    h = hashlib.sha256()
+    for r in run.robots:
+        h.update(r.snapshot())
+    assert h.hexdigest() == ARENA_PAPER_SNAPSHOTS_SHA256
+    records = [{k: v for k, v in r.items() if not k.startswith("greedy")} for r in run.records]
+    assert "shaped_returns" not in records[0]
+    digest = hashlib.sha256(json.dumps(records, sort_keys=True).encode()).hexdigest()
+    assert digest == ARENA_PAPER_EPISODES_SHA256
+
+
+@pytest.mark.multiprocess
+def test_up_evaluates_arena_learn_on_a_held_out_noisy_set_as_in_process(tmp_path):
+    """``wolfpack up --spec arena-learn --evaluate perturbed-noisy``: the world drives the agent
+    processes over the 30 perturbed tests in noisy worlds; every method's figures equal the
+    in-process evaluation of the same run (the service's saved models)."""
+    from deploy.evaluation import run_evaluation
+
+    text = (ROOT / "deploy" / "specs" / "arena-learn.toml").read_text()
+    assert "timeout = 0.1\n" in text
+    spec = tmp_path / "arena-learn.toml"  # a loaded machine must not turn answers into fallbacks
+    spec.write_text(text.replace("timeout = 0.1\n", "timeout = 5.0\n", 1))
+    r = run_wolfpack("up", "--spec", str(spec), "--episodes", "20", "--seed", "3",
+                     "--runs-dir", str(tmp_path), "--run", "heldout", "--no-progress",
+                     "--evaluate", "perturbed-noisy",
+                     "--listen", f"tcp/127.0.0.1:{free_port()}", cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    rd = RunDir(tmp_path / "heldout")
+    dist = json.loads((rd.path / "eval-perturbed-noisy.json").read_text())
+    assert dist["robots"] == "agent processes" and dist["n_starts"] == 30
+    assert dist["world"] == {"bearing_noise": 5.0, "sensor_noise": 10.0}
+    local = run_evaluation(load_spec(rd.path / "spec.toml"), rd,
+                           methods=["qtable", "kernel", "mlp"], starts="perturbed-noisy",
+                           png=False, log=lambda *_: None)  # fmt: skip
+    assert [m["method"] for m in dist["methods"]] == ["qtable", "kernel", "mlp"]
+    for got, want in zip(dist["methods"], local["methods"], strict=True):
+        assert got == want, got["method"]
+    assert all(len(m["steps_by_start"]) == 30 for m in dist["methods"])
