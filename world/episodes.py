@@ -244,8 +244,10 @@ class Lockstep:
         if self.finished:
             raise RuntimeError("the run is finished")
         self.tick += 1
-        if self.lanes == 1 and not (
-            self._episode[0] is None or self._terminated[0] or self._truncated[0]
+        if (
+            self.lanes == 1
+            and self.shaping is None
+            and not (self._episode[0] is None or self._terminated[0] or self._truncated[0])
         ):  # the plain run's step (every tick but an episode's last): no lane loop
             res = self.envs[0].step(list(map(_first, actions)))  # type: ignore[misc]
             self._joint[0] = res.observation
