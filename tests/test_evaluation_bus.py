@@ -7,6 +7,7 @@ finishes."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import threading
@@ -14,6 +15,7 @@ import time
 from pathlib import Path
 
 import msgpack
+import psutil
 import pytest
 import zenoh
 from test_faults import Up, kill_after_the_last_episode
@@ -235,7 +237,17 @@ def test_resume_of_a_run_stopped_during_its_evaluation_evaluates_without_retrain
     with client(f"tcp/127.0.0.1:{up.port}") as z:
         first = FirstEvalObs(z, root)
         assert first.seen.wait(150), up.text()
+        # hold the evaluation where it is (the answer cache made it fast enough to end before
+        # a Ctrl-C landed, seen on a fresh clone): the agents stopped, the world waits for them
+        agents = [up.child("agent-0"), up.child("agent-1")]
+        world = up.child("world")
+        for a in agents:
+            a.suspend()
         up.proc.send_signal(signal.SIGINT)
+        world.wait(60)  # stopped by up mid-evaluation, before any agent could answer again
+        for a in agents:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                a.resume()  # its SIGTERM from up is then handled
         up.finish(60)
     rd = RunDir(tmp_path / run)
     assert not (rd.path / "eval-bottom-row.json").exists()

@@ -13,16 +13,14 @@ so that every run, study and commit evaluates on exactly the same starts.
   ranges and d, 5 degrees on the bearing): evaluation only, the training world keeps its own.
 
 The sets and noise are ours (the paper shows three pictures, no test sets).  A test
-regenerates the file and compares; ``python -m world.arena_sets paper`` rewrites it.
+regenerates the file and compares; ``python -m world.make_arena_sets paper`` rewrites it.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import sys
 from importlib import resources
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -98,7 +96,7 @@ def make_sets(env: Any) -> dict[str, Any]:
     return {
         "arena": env.layout.name,
         "agents": env.n_agents,
-        "made_by": f"python -m world.arena_sets {env.layout.name}",
+        "made_by": f"python -m world.make_arena_sets {env.layout.name}",
         "sets": sets,
         "noisy": {"suffix": NOISY_SUFFIX, **NOISY},
     }
@@ -138,18 +136,3 @@ def load_sets(name: str, n_agents: int) -> dict[str, tuple[Start, ...]] | None:
         k: tuple(tuple(tuple(float(c) for c in p) for p in s) for s in v["starts"])
         for k, v in content["sets"].items()
     }
-
-
-def main(argv: list[str]) -> int:
-    from world.arena import Arena, load_arena
-
-    for name in argv or ["paper"]:
-        env = Arena(load_arena(name), 2)
-        path = Path(str(builtin_file(name)))
-        path.write_text(dumps(make_sets(env)))
-        print(f"wrote {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
