@@ -33,6 +33,14 @@ def child_env() -> dict:
     return dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
 
 
+def sigint_default() -> None:
+    """``preexec_fn`` of a child the test will Ctrl-C: SIGINT back to its default, so that
+    Python installs its KeyboardInterrupt handler even when the test run was started in the
+    background of a non-interactive shell (which ignores SIGINT, and children inherit that;
+    seen on a fresh clone whose suite was started with ``&``)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def run_wolfpack(*args: str, cwd: Path, timeout: float = 180) -> subprocess.CompletedProcess:
     return subprocess.run(
         wolfpack_argv(*args), cwd=cwd, capture_output=True, text=True, timeout=timeout,

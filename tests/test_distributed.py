@@ -22,7 +22,7 @@ import zenoh
 from bus.net import free_port, wait_for_port
 from storage.rundir import RunDir
 
-from conftest import PAPER, run_wolfpack, wolfpack_argv
+from conftest import PAPER, run_wolfpack, sigint_default, wolfpack_argv
 
 
 def client_session(endpoint: str) -> zenoh.Session:
@@ -348,7 +348,7 @@ def start_up(tmp_path, run, episodes=400, restarts=3):
                       "--runs-dir", str(tmp_path), "--listen", f"tcp/127.0.0.1:{port}",
                       "--no-progress"),
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])},
+        env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])}, preexec_fn=sigint_default,
     )  # fmt: skip
     lines = []
     for line in p.stdout:

@@ -23,7 +23,7 @@ from bus.net import free_port, wait_for_port
 from bus.session import make_config
 from storage.rundir import RunDir, atomic_write
 
-from conftest import PAPER, wolfpack_argv
+from conftest import PAPER, sigint_default, wolfpack_argv
 from test_distributed import assert_same_snapshots, strip_greedy, train_locally
 
 
@@ -39,6 +39,7 @@ class Up:
                           f"tcp/127.0.0.1:{self.port}", "--no-progress", *args),
             cwd=tmp_path, stdout=self.log.open("w"), stderr=subprocess.STDOUT,
             env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])}, start_new_session=True,
+            preexec_fn=sigint_default,
         )  # fmt: skip
 
     def episodes(self) -> int:
