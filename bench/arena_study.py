@@ -42,13 +42,13 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
+from _children import run_child
 from _machine import machine_info, machine_line
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -208,13 +208,7 @@ def shared_run(job: dict) -> dict:
 
 # -- the parent ----------------------------------------------------------------------------------
 def child(job: dict) -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(job)]
-    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env, check=False)
-    if proc.returncode != 0:
-        raise RuntimeError(f"child {job} failed ({proc.returncode}), its stderr above")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return run_child(__file__, job)
 
 
 def held(r: dict, last: int = 3) -> bool:
