@@ -1,0 +1,295 @@
+"""The guided second phase on the arena: after a first phase on Table 2's starts only, the
+team keeps learning from random starts (a) plainly (WoLF-PHC as it is), (b) guided: in a
+state its Q-table never visited a robot takes the kernel smoother's action (eqs. 16-21,
+refitted on the current tables every ``--refit`` episodes) instead of a uniform random one,
+and (c) from scratch (fresh tables, the same random starts).  The paper's Figure 1 promise,
+"avoid retraining", measured: episodes of the second phase until the greedy team delivers
+from at least 70 % of the 100 held-out random starts.
+
+Run from the project root, in the project's virtualenv::
+
+    python bench/arena_guided.py                               # seeds 10-12, all variants
+    python bench/arena_guided.py --seeds 10 --episodes 3000 --check 1000 --jobs 1
+
+Per seed, the first phase is ``bench/arena_second_phase.py``'s (``arena-learn`` with
+``starts = "tests"``, ``--first`` episodes), trained once and kept in ``bench/out/`` (a
+pickle of the learners, random generators included, so every variant continues from the
+very same state).  The second phase is ``arena-learn`` with ``starts = "random"`` (40 mm
+clearance, shaping, ours as in the spec): the same start sequence (drawn from the seed and
+the episode number) for every variant.  Plain and guided continue the first phase's learners
+(epsilon has decayed to 0 there: they explore through pi and, in unvisited states, a random
+action or the kernel's); scratch starts from Table 4's epsilon.
+
+Every ``--check`` episodes (and at 0) the greedy team (eq. 26) plays the 100 held-out random
+starts of ``world/arenas/paper.eval.json`` on the unshaped task: plain and scratch with the
+tables alone, guided with the kernel answering the states the tables never visited (its use
+in the paper), and the tables alone beside it.  A variant stops at the first check reaching
+the target, or after ``--episodes``.  Guided exploration: with probability epsilon a
+random action (as WoLF-PHC), otherwise the kernel's action for this robot (``ask =
+"unvisited"``).  Writes ``bench/out/arena_guided.json`` and prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import statistics
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+from _children import run_child
+from _machine import machine_info, machine_line
+from arena_second_phase import first_phase_spec, rollout
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "bench" / "out" / "arena_guided.json"
+CACHE = ROOT / "bench" / "out" / "arena_guided"
+VARIANTS = ("plain", "guided", "scratch")
+TARGET = 0.70
+
+
+def second_phase_spec(seed: int, episodes: int):
+    """``arena-learn`` from random starts only (the spec's 40 mm clearance), no checks."""
+    spec = first_phase_spec(seed, episodes)
+    from deploy.spec import load_spec
+
+    learn = load_spec(ROOT / "deploy" / "specs" / "arena-learn.toml")
+    world = replace(spec.world, starts="random", tests_share=None,
+                    start_clearance=learn.world.start_clearance)  # fmt: skip
+    return replace(spec, world=world).with_overrides(name=f"guided-{seed}")
+
+
+def first_phase(seed: int, first: int) -> tuple[list, dict]:
+    """The first phase's learners (trained once per seed and episodes, then read back)."""
+    from deploy.local import make_robots, run_episodes
+
+    episodes = first
+    path = CACHE / f"first-{seed}-{episodes}.pkl"
+    if path.exists():
+        kept = pickle.loads(path.read_bytes())
+        return kept["learners"], kept["info"]
+    spec = first_phase_spec(seed, episodes)
+    env = spec.world.build(spec.world_seed())
+    robots = make_robots(spec, env.n_actions, env.observation_space)
+    cpu = time.process_time()
+    run_episodes(env, robots, episodes, shaping=spec.shaping())
+    info = {"episodes": episodes, "cpu_seconds": round(time.process_time() - cpu, 1),
+            "states": [r.learner.n_states for r in robots]}  # fmt: skip
+    learners = [r.learner for r in robots]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(pickle.dumps({"learners": learners, "info": info}))
+    return learners, info
+
+
+def fit_kernel(robots, space):
+    from approximator.data import from_snapshots
+    from approximator.models import build_model
+
+    model = build_model("kernel")
+    model.fit(from_snapshots({r.agent_id: r.snapshot() for r in robots}, space), space)
+    return model
+
+
+class Guide:
+    """The kernel's action for a robot in a state its table never visited, one model for
+    the team (refitted by :meth:`refit`), each answer kept until the next refit."""
+
+    def __init__(self, robots, space) -> None:
+        self.robots, self.space = robots, space
+        self.model, self.answers = None, {}
+        self.asked = self.computed = 0
+        self.fit_cpu = 0.0
+
+    def refit(self) -> None:
+        t = time.process_time()
+        self.model, self.answers = fit_kernel(self.robots, self.space), {}
+        self.fit_cpu += time.process_time() - t
+
+    def action(self, col: int, state: int) -> int:
+        self.asked += 1
+        acts = self.answers.get(state)
+        if acts is None:
+            import numpy as np
+
+            obs = np.array([self.space.unindex(state)], dtype=np.int64)
+            acts = self.answers[state] = self.model.act(obs)[0][0].tolist()
+            self.computed += 1
+        return int(acts[col])
+
+    def wrap(self, robot) -> None:
+        """Replace ``robot.learner.act`` (WoLF-PHC's behaviour policy, eq. 10's text) in
+        unvisited states; visited states act as before."""
+        learner, col = robot.learner, robot.agent_id
+        plain_act = learner.act
+
+        def act(state):
+            if self.model is None or learner.has_state(state):
+                return plain_act(state)
+            rng = learner._rng
+            if rng.random() < learner.epsilon:
+                return rng.randrange(learner.n_actions)
+            return self.action(col, state)
+
+        learner.act = act
+
+    def answer_of(self, col: int):
+        """For :func:`arena_second_phase.rollout`: the model's action at an observation."""
+        return lambda o: self.action(col, self.space.index(o))
+
+
+def check(play, robots, starts, guide=None) -> dict:
+    rolls = [rollout(play, robots, s, k, None if guide is None else
+                     [guide.answer_of(c) for c in range(len(robots))])
+             for k, s in enumerate(starts)]  # fmt: skip
+    steps = [r["steps"] for r in rolls if r["delivered"]]
+    return {
+        "delivered": sum(r["delivered"] for r in rolls),
+        "collisions": sum(r["outcome"] == "collision" for r in rolls),
+        "mean_steps": round(statistics.mean(steps), 1) if steps else None,
+    }
+
+
+def run_variant(seed: int, variant: str, first: int, episodes: int, check_every: int,
+                refit: int) -> dict:  # fmt: skip
+    from collections import Counter
+
+    from agents.policy import Learning
+    from deploy.local import make_robots
+    from deploy.local import play as play_episodes
+    from world.episodes import Lockstep
+
+    learners, first_info = first_phase(seed, first)
+    spec = second_phase_spec(seed, episodes)
+    env = spec.world.build(spec.world_seed())
+    robots = make_robots(spec, env.n_actions, env.observation_space)
+    if variant != "scratch":
+        for r, learner in zip(robots, learners, strict=True):
+            r.reset_to(learner)
+    guide = None
+    if variant == "guided":
+        guide = Guide(robots, env.observation_space)
+        guide.refit()
+        for r in robots:
+            guide.wrap(r)
+    play = spec.world.build(spec.world_seed())
+    starts = play.evaluation_starts()["random"]
+    curve, reached = [], None
+    outcomes: Counter = Counter()
+    shaping = spec.shaping()
+
+    def on_ended(summaries) -> None:
+        outcomes.update(s.outcome for s in summaries)
+
+    cpu0 = time.process_time()
+    train_cpu = check_cpu = 0.0
+    done = 0
+    while True:
+        t = time.process_time()
+        point = {"episodes": done, **check(play, robots, starts, guide)}
+        if guide is not None:
+            point["tables_alone"] = check(play, robots, starts)["delivered"]
+        point["states"] = [r.learner.n_states for r in robots]
+        check_cpu += time.process_time() - t
+        curve.append(point)
+        print(f"[seed {seed} {variant}] {done} episodes: {point['delivered']}/{len(starts)}",
+              file=sys.stderr, flush=True)  # fmt: skip
+        if reached is None and point["delivered"] >= TARGET * len(starts):
+            reached = done
+            break
+        if done >= episodes:
+            break
+        block = min(check_every, episodes - done)
+        t = time.process_time()
+        # one block, in pieces of ``refit`` episodes when guided; episodes are numbered on
+        # (start_episode), so the start sequence is one for every variant
+        step = refit if guide is not None else block
+        for k in range(done, done + block, step):
+            n = min(step, done + block - k)
+            loop = Lockstep(env, k + n, start_episode=k, shaping=shaping)
+            play_episodes(loop, robots, [Learning(r) for r in robots], on_ended)
+            if guide is not None:
+                guide.refit()
+        train_cpu += time.process_time() - t
+        done += block
+    return {
+        "seed": seed,
+        "variant": variant,
+        "first_phase": first_info,
+        "reached": reached,
+        "curve": curve,
+        "training_outcomes": dict(outcomes),
+        "train_cpu_seconds": round(train_cpu, 1),
+        "check_cpu_seconds": round(check_cpu, 1),
+        "cpu_seconds": round(time.process_time() - cpu0, 1),
+        "guide": None if guide is None else {
+            "asked": guide.asked, "computed": guide.computed,
+            "fit_cpu_seconds": round(guide.fit_cpu, 1)},
+    }  # fmt: skip
+
+
+def child(job: dict) -> dict:
+    return run_child(__file__, job)
+
+
+def table(rows: list[dict], episodes: int) -> str:
+    out = [
+        "| seed | variant | episodes to >= 70 % of 100 random starts | delivered at 0 | "
+        "at the end (tables alone) | training episodes delivered | CPU s |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in sorted(rows, key=lambda r: (r["seed"], VARIANTS.index(r["variant"]))):
+        last = r["curve"][-1]
+        alone = f" ({last['tables_alone']})" if "tables_alone" in last else ""
+        n = sum(r["training_outcomes"].values())
+        share = f"{100 * r['training_outcomes'].get('delivered', 0) / n:.0f} %" if n else "-"
+        reached = r["reached"] if r["reached"] is not None else f"> {episodes:,}"
+        out.append(f"| {r['seed']} | {r['variant']} | {reached} | {r['curve'][0]['delivered']} | "
+                   f"{last['delivered']}{alone} at {last['episodes']:,} | {share} | "
+                   f"{r['cpu_seconds']:.0f} |")  # fmt: skip
+    return "\n".join(out)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", default="10,11,12")
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--first", type=int, default=6000, help="first-phase episodes")
+    ap.add_argument("--episodes", type=int, default=15_000, help="second-phase episodes at most")
+    ap.add_argument("--check", type=int, default=1500, help="episodes between greedy checks")
+    ap.add_argument("--refit", type=int, default=500, help="guided: episodes between refits")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        job = json.loads(args.child)
+        print(json.dumps(run_variant(**job) if "variant" in job else first_phase(**job)[1]))
+        return 0
+    seeds = [int(s) for s in args.seeds.split(",")]
+    variants = args.variants.split(",")
+    before = machine_info()
+    t0 = time.perf_counter()
+    # the first phases first (one per seed, kept), so the variants never train them twice
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        list(pool.map(child, [{"seed": s, "first": args.first} for s in seeds]))
+        jobs = [{"seed": s, "variant": v, "first": args.first, "episodes": args.episodes,
+                 "check_every": args.check, "refit": args.refit}
+                for s in seeds for v in variants]  # fmt: skip
+        rows = list(pool.map(child, jobs))
+    wall = time.perf_counter() - t0
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({
+        "command": " ".join(["python", "bench/arena_guided.py", *sys.argv[1:]]),
+        "wall_seconds": round(wall, 1), "machine_before": before,
+        "machine_after": machine_info(), "rows": rows}, indent=1))  # fmt: skip
+    print(f"{len(rows)} runs in {wall:.0f} s wall; {machine_line(before)}")
+    print(table(rows, args.episodes))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
