@@ -2,9 +2,9 @@
 team keeps learning from random starts (a) plainly (WoLF-PHC as it is), (b) guided: in a
 state its Q-table never visited a robot takes the kernel smoother's action (eqs. 16-21,
 refitted on the current tables every ``--refit`` episodes) instead of a uniform random one,
-and (c) from scratch (fresh tables, the same random starts).  The paper's Figure 1 promise,
-"avoid retraining", measured: episodes of the second phase until the greedy team delivers
-from at least 70 % of the 100 held-out random starts.
+and (c) from scratch (fresh tables, the same random starts); (d) ``guided-loop``, below.
+The paper's Figure 1 promise, "avoid retraining", measured: episodes of the second phase
+until the greedy team delivers from at least 70 % of the 100 held-out random starts.
 
 Run from the project root, in the project's virtualenv::
 
@@ -26,7 +26,10 @@ tables alone, guided with the kernel answering the states the tables never visit
 in the paper), and the tables alone beside it.  A variant stops at the first check reaching
 the target, or after ``--episodes``.  Guided exploration: with probability epsilon a
 random action (as WoLF-PHC), otherwise the kernel's action for this robot (``ask =
-"unvisited"``).  Writes ``bench/out/arena_guided.json`` and prints a Markdown table.
+"unvisited"``).  ``guided-loop`` (ours, not the paper's): the kernel also answers, in
+training and at the checks, where the team's joint observation came back within the episode
+(a loop in visited rows; ``kernel+loop`` of bench/arena_second_phase.py).  Writes
+``bench/out/arena_guided.json`` and prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ from arena_second_phase import first_phase_spec, rollout
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "arena_guided.json"
 CACHE = ROOT / "bench" / "out" / "arena_guided"
-VARIANTS = ("plain", "guided", "scratch")
+VARIANTS = ("plain", "guided", "scratch", "guided-loop")
 TARGET = 0.70
 
 
@@ -98,11 +101,12 @@ class Guide:
     """The kernel's action for a robot in a state its table never visited, one model for
     the team (refitted by :meth:`refit`), each answer kept until the next refit."""
 
-    def __init__(self, robots, space) -> None:
+    def __init__(self, robots, space, loops_of=None) -> None:
         self.robots, self.space = robots, space
         self.model, self.answers = None, {}
         self.asked = self.computed = 0
         self.fit_cpu = 0.0
+        self.loops = None if loops_of is None else Loops(loops_of)
 
     def refit(self) -> None:
         t = time.process_time()
@@ -126,8 +130,12 @@ class Guide:
         learner, col = robot.learner, robot.agent_id
         plain_act = learner.act
 
+        loops = self.loops
+
         def act(state):
-            if self.model is None or learner.has_state(state):
+            if self.model is None or (
+                learner.has_state(state) and (loops is None or not loops.repeating())
+            ):
                 return plain_act(state)
             rng = learner._rng
             if rng.random() < learner.epsilon:
@@ -141,9 +149,38 @@ class Guide:
         return lambda o: self.action(col, self.space.index(o))
 
 
+class Loops:
+    """Whether the team's joint observation has come back within the episode (``guided-loop``:
+    the robots are told so, as ``kernel+loop`` in bench/arena_second_phase.py; not the paper's
+    policy).  Counted once a tick, cleared at every reset of ``env``."""
+
+    def __init__(self, env) -> None:
+        from collections import Counter
+
+        self.env, self.seen, self.tick, self.repeat = env, Counter(), -1, False
+        reset = env.reset
+
+        def counted_reset(*args, **kwargs):
+            self.seen.clear()
+            self.tick = -1
+            return reset(*args, **kwargs)
+
+        env.reset = counted_reset
+
+    def repeating(self) -> bool:
+        env = self.env
+        if env.steps != self.tick:
+            self.tick = env.steps
+            joint = env.observations()
+            self.seen[joint] += 1
+            self.repeat = self.seen[joint] > 1
+        return self.repeat
+
+
 def check(play, robots, starts, guide=None) -> dict:
-    rolls = [rollout(play, robots, s, k, None if guide is None else
-                     [guide.answer_of(c) for c in range(len(robots))])
+    answers = None if guide is None else [guide.answer_of(c) for c in range(len(robots))]
+    loop_ask = guide is not None and guide.loops is not None
+    rolls = [rollout(play, robots, s, k, answers, loop_ask=loop_ask)
              for k, s in enumerate(starts)]  # fmt: skip
     steps = [r["steps"] for r in rolls if r["delivered"]]
     return {
@@ -170,8 +207,8 @@ def run_variant(seed: int, variant: str, first: int, episodes: int, check_every:
         for r, learner in zip(robots, learners, strict=True):
             r.reset_to(learner)
     guide = None
-    if variant == "guided":
-        guide = Guide(robots, env.observation_space)
+    if variant.startswith("guided"):
+        guide = Guide(robots, env.observation_space, env if variant == "guided-loop" else None)
         guide.refit()
         for r in robots:
             guide.wrap(r)
