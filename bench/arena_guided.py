@@ -283,10 +283,56 @@ def table(rows: list[dict], episodes: int) -> str:
         alone = f" ({last['tables_alone']})" if "tables_alone" in last else ""
         n = sum(r["training_outcomes"].values())
         share = f"{100 * r['training_outcomes'].get('delivered', 0) / n:.0f} %" if n else "-"
-        reached = r["reached"] if r["reached"] is not None else f"> {episodes:,}"
+        reached = f"{r['reached']:,}" if r["reached"] is not None else f"> {episodes:,}"
         out.append(f"| {r['seed']} | {r['variant']} | {reached} | {r['curve'][0]['delivered']} | "
                    f"{last['delivered']}{alone} at {last['episodes']:,} | {share} | "
                    f"{r['cpu_seconds']:.0f} |")  # fmt: skip
+    return "\n".join(out)
+
+
+def summary(rows: list[dict]) -> str:
+    """Per seed: episodes to the target of guided and scratch over plain's; then medians."""
+    by = {(r["seed"], r["variant"]): r for r in rows}
+    seeds = sorted({r["seed"] for r in rows})
+    variants = [v for v in VARIANTS if any((s, v) in by for s in seeds)]
+
+    def reached(s, v):
+        r = by.get((s, v))
+        return None if r is None else r["reached"]
+
+    def fmt(x, cap):
+        return f"> {cap:,}" if x is None else f"{x:,}"
+
+    out = ["| seed | " + " | ".join(variants) + " | guided / plain | guided / scratch |",
+           "|---|" + "---:|" * (len(variants) + 2)]  # fmt: skip
+    for s in seeds:
+        cap = max(p["episodes"] for v in variants if (s, v) in by for p in by[s, v]["curve"])
+        e = {v: reached(s, v) for v in variants}
+
+        def ratio(a, b, cap=cap):
+            if a is None or b is None:
+                return "< " + f"{a / cap:.2f}" if a is not None and b is None else "-"
+            return f"{a / b:.2f}"
+
+        out.append(f"| {s} | " + " | ".join(fmt(e[v], cap) for v in variants)
+                   + f" | {ratio(e.get('guided'), e.get('plain'))}"
+                   f" | {ratio(e.get('guided'), e.get('scratch'))} |")  # fmt: skip
+
+    def median(v):  # not reached counts as the longest (censored at the budget)
+        xs = sorted((reached(s, v) for s in seeds if (s, v) in by),
+                    key=lambda x: float("inf") if x is None else x)  # fmt: skip
+        if len(xs) % 2 == 0:
+            a, b = xs[len(xs) // 2 - 1], xs[len(xs) // 2]
+            return None if a is None or b is None else (a + b) // 2
+        return xs[len(xs) // 2]
+
+    cap = max(p["episodes"] for r in rows for p in r["curve"])
+    m = {v: median(v) for v in variants}
+    out.append("| **median** | " + " | ".join(f"**{fmt(m[v], cap)}**" for v in variants) + " | "
+               + (f"**{m['guided'] / m['plain']:.2f}**" if m.get("guided") and m.get("plain")
+                  else "-") + " | "
+               + (f"**{m['guided'] / m['scratch']:.2f}**" if m.get("guided") and m.get("scratch")
+                  else "-") + " |")  # fmt: skip
     return "\n".join(out)
 
 
@@ -300,8 +346,25 @@ def main() -> int:
     ap.add_argument("--refit", type=int, default=500, help="guided: episodes between refits")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument(
+        "--collect",
+        nargs="+",
+        type=Path,
+        metavar="JSON",
+        help="print the table of earlier outputs together (and write --out)",
+    )
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.collect:
+        parts = [json.loads(p.read_text()) for p in args.collect]
+        rows = [r for part in parts for r in part["rows"]]
+        if args.out != OUT:
+            args.out.write_text(json.dumps({"parts": [
+                {k: v for k, v in part.items() if k != "rows"} for part in parts],
+                "rows": rows}, indent=1))  # fmt: skip
+        print(summary(rows) + "\n\n" + table(rows, max(
+            max(p["episodes"] for p in r["curve"]) for r in rows)))  # fmt: skip
+        return 0
     if args.child:
         job = json.loads(args.child)
         print(json.dumps(run_variant(**job) if "variant" in job else first_phase(**job)[1]))
@@ -324,7 +387,7 @@ def main() -> int:
         "wall_seconds": round(wall, 1), "machine_before": before,
         "machine_after": machine_info(), "rows": rows}, indent=1))  # fmt: skip
     print(f"{len(rows)} runs in {wall:.0f} s wall; {machine_line(before)}")
-    print(table(rows, args.episodes))
+    print(summary(rows) + "\n\n" + table(rows, args.episodes))
     return 0
 
 
