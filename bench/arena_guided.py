@@ -53,6 +53,7 @@ OUT = ROOT / "bench" / "out" / "arena_guided.json"
 CACHE = ROOT / "bench" / "out" / "arena_guided"
 VARIANTS = ("plain", "guided", "scratch", "guided-loop")
 TARGET = 0.70
+EARLY = 4000  # the summary also gives every variant's check at this many episodes
 
 
 def second_phase_spec(seed: int, episodes: int):
@@ -303,8 +304,17 @@ def summary(rows: list[dict]) -> str:
     def fmt(x, cap):
         return f"> {cap:,}" if x is None else f"{x:,}"
 
-    out = ["| seed | " + " | ".join(variants) + " | guided / plain | guided / scratch |",
-           "|---|" + "---:|" * (len(variants) + 2)]  # fmt: skip
+    early = EARLY
+
+    def at(s, v, e):
+        r = by.get((s, v))
+        hit = [p["delivered"] for p in r["curve"] if p["episodes"] == e] if r else []
+        # a run that stopped at the target before ``e`` keeps its last check
+        return hit[0] if hit else (r["curve"][-1]["delivered"] if r else None)
+
+    out = ["| seed | " + " | ".join(variants) + " | guided / plain | guided / scratch | "
+           + f"delivered at {early:,} ({', '.join(variants)}) |",
+           "|---|" + "---:|" * (len(variants) + 2) + "---|"]  # fmt: skip
     for s in seeds:
         cap = max(p["episodes"] for v in variants if (s, v) in by for p in by[s, v]["curve"])
         e = {v: reached(s, v) for v in variants}
@@ -316,7 +326,8 @@ def summary(rows: list[dict]) -> str:
 
         out.append(f"| {s} | " + " | ".join(fmt(e[v], cap) for v in variants)
                    + f" | {ratio(e.get('guided'), e.get('plain'))}"
-                   f" | {ratio(e.get('guided'), e.get('scratch'))} |")  # fmt: skip
+                   f" | {ratio(e.get('guided'), e.get('scratch'))} | "
+                   + ", ".join(str(at(s, v, early)) for v in variants) + " |")  # fmt: skip
 
     def median(v):  # not reached counts as the longest (censored at the budget)
         xs = sorted((reached(s, v) for s in seeds if (s, v) in by),
@@ -332,8 +343,24 @@ def summary(rows: list[dict]) -> str:
                + (f"**{m['guided'] / m['plain']:.2f}**" if m.get("guided") and m.get("plain")
                   else "-") + " | "
                + (f"**{m['guided'] / m['scratch']:.2f}**" if m.get("guided") and m.get("scratch")
-                  else "-") + " |")  # fmt: skip
+                  else "-") + " | " + ", ".join(
+                   f"{statistics.median(at(s, v, early) for s in seeds if (s, v) in by):g}"
+                   for v in variants) + " |")  # fmt: skip
     return "\n".join(out)
+
+
+def plot(rows: list[dict], out: Path) -> None:
+    sys.path.insert(0, str(ROOT))
+    from viewer.plots import check_curves
+
+    panels: dict = {}
+    for r in sorted(rows, key=lambda r: (r["seed"], VARIANTS.index(r["variant"]))):
+        panels.setdefault(f"seed {r['seed']}", {})[r["variant"]] = [
+            (p["episodes"], p["delivered"]) for p in r["curve"]]  # fmt: skip
+    check_curves(panels, out, target=100 * TARGET, ylabel="random starts delivered (/100)",
+                 title="The arena's second phase from random starts after Table 2's: greedy "
+                 "checks (guided: the kernel answers unvisited states)")  # fmt: skip
+    print(f"wrote {out}")
 
 
 def main() -> int:
@@ -353,6 +380,7 @@ def main() -> int:
         metavar="JSON",
         help="print the table of earlier outputs together (and write --out)",
     )
+    ap.add_argument("--png", type=Path, help="also draw the checks per seed (a PNG)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.collect:
@@ -364,6 +392,8 @@ def main() -> int:
                 "rows": rows}, indent=1))  # fmt: skip
         print(summary(rows) + "\n\n" + table(rows, max(
             max(p["episodes"] for p in r["curve"]) for r in rows)))  # fmt: skip
+        if args.png:
+            plot(rows, args.png)
         return 0
     if args.child:
         job = json.loads(args.child)
@@ -388,6 +418,8 @@ def main() -> int:
         "machine_after": machine_info(), "rows": rows}, indent=1))  # fmt: skip
     print(f"{len(rows)} runs in {wall:.0f} s wall; {machine_line(before)}")
     print(summary(rows) + "\n\n" + table(rows, args.episodes))
+    if args.png:
+        plot(rows, args.png)
     return 0
 
 

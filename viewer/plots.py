@@ -3,7 +3,8 @@
 ``learning_curves`` draws one run's ``episodes.jsonl``: every agent's return and the steps
 per episode (with the exact optimum), deliveries, and, for in-process runs, when the greedy
 joint policy delivers; ``greedy_path`` the final greedy path on the map; ``method_summary``
-and ``evaluation_paths`` an evaluation's success rates, path ratios and delivered paths.
+and ``evaluation_paths`` an evaluation's success rates, path ratios and delivered paths;
+``check_curves`` a study's greedy checks per seed and variant.
 """
 
 from __future__ import annotations
@@ -166,6 +167,40 @@ def study_curves(curves: dict[str, list[float]], out: Path, *, title: str, paper
     ax.set_ylabel("seeds whose greedy policy delivers")
     ax.set_title(title)
     ax.legend(loc="lower right", fontsize=8)
+    return _save(plt, fig, out)
+
+
+def check_curves(
+    panels: dict[str, dict[str, Sequence[tuple[int, float]]]],
+    out: Path,
+    *,
+    title: str,
+    target: float | None = None,
+    ylabel: str = "delivered (%)",
+):
+    """One panel per key of ``panels`` (a seed), a line per variant through its checks
+    (episodes, value), the target as a dotted line."""
+    plt = _pyplot()
+    n = len(panels)
+    cols = min(n, 3)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.3 * rows), dpi=110,
+                             squeeze=False, sharey=True)  # fmt: skip
+    for ax, (name, lines) in zip(axes.flat, panels.items(), strict=False):
+        for label, points in lines.items():
+            ax.plot([p[0] for p in points], [p[1] for p in points], marker="o", ms=3, lw=1.6,
+                    label=label)  # fmt: skip
+        if target is not None:
+            ax.axhline(target, color="0.3", ls=":", lw=1)
+        ax.set_title(name)
+        ax.set_xlabel("episodes")
+        ax.grid(alpha=0.3)
+    for ax in axes[:, 0]:
+        ax.set_ylabel(ylabel)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    axes.flat[0].legend(loc="lower right", fontsize=8)
+    fig.suptitle(title)
     return _save(plt, fig, out)
 
 
