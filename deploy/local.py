@@ -58,15 +58,19 @@ def play(
     the world server and the agent processes do together over the bus, each robot answering
     every lane of a tick with its policy (``agents.policy``) and then doing what can wait.
     ``on_ended`` gets what ended at each tick (episode summaries, evaluation episodes)."""
+    failures: Counter = Counter()
     while not schedule.finished:
-        actions, answered, failures = [], 0, Counter()
+        actions, answered = [], 0
         for robot, policy, v in zip(robots, policies, schedule.views(), strict=True):
             acts, n, failed = policy.decide(v, lane_states(robot, v))
             policy.after()
             actions.append(acts)
             answered += n
-            failures.update(failed)
+            if failed:
+                failures.update(failed)
         ended = schedule.advance(actions, answered, failures)
+        if failures:  # a fresh one for the next tick (an empty one serves every tick)
+            failures = Counter()
         if ended and on_ended is not None:
             on_ended(ended)
 

@@ -142,6 +142,8 @@ class WoLFPHC:
         self._step_win = c.delta_win / (self.n_actions - 1)
         self._step_lose = c.delta_lose / (self.n_actions - 1)
         self._actions = range(self.n_actions)
+        self._lambda = c.trace_lambda
+        self._decay = c.gamma * c.trace_lambda  # a trace's factor per step
 
     # -- acting -----------------------------------------------------------------------------
     def act(self, state: State) -> int:
@@ -153,10 +155,9 @@ class WoLFPHC:
         if r is None:
             return rng.randrange(self.n_actions)
         u = rng.random()
-        pi = self._pi[r]
         acc = 0.0
-        for a in self._actions:
-            acc += pi[a]
+        for a, p in enumerate(self._pi[r]):
+            acc += p
             if u < acc:
                 return a
         return self.n_actions - 1  # u landed in the rounding gap at the top
@@ -199,7 +200,7 @@ class WoLFPHC:
             rn = self._row.get(next_state)
             target = reward + self._gamma * (max(self._q[rn]) if rn is not None else 0.0)
         trace = self._trace if slot == 0 else self._slot_traces.setdefault(slot, {})
-        if trace or self.config.trace_lambda > 0.0:
+        if trace or self._lambda > 0.0:
             self._traced_q_update(r, action, target, trace)
         else:
             q[action] = self._keep * q[action] + self._alpha * target  # eq. 11
@@ -212,21 +213,22 @@ class WoLFPHC:
         alpha * e * TD error, the current one exactly as eq. 11."""
         q = self._q[r]
         td = target - q[action]
-        for k in [k for k in trace if k[0] == r]:
-            del trace[k]  # replacing traces: the state's other actions are reset
-        decay = self._gamma * self.config.trace_lambda
+        for a in self._actions:  # replacing traces: the state's other actions are reset
+            trace.pop((r, a), None)
+        decay, alpha = self._decay, self._alpha
         dead = []
         qs = self._q
-        for (row, a), e in trace.items():
-            qs[row][a] += self._alpha * e * td
+        for key, e in trace.items():
+            row, a = key
+            qs[row][a] += alpha * e * td
             e *= decay
             if e < _TRACE_FLOOR:
-                dead.append((row, a))
+                dead.append(key)
             else:
-                trace[(row, a)] = e
-        for k in dead:
-            del trace[k]
-        q[action] = self._keep * q[action] + self._alpha * target
+                trace[key] = e
+        for key in dead:
+            del trace[key]
+        q[action] = self._keep * q[action] + alpha * target
         if decay >= _TRACE_FLOOR:
             trace[(r, action)] = decay
 
@@ -237,18 +239,21 @@ class WoLFPHC:
         inv = 1.0 / c
         ev = 0.0
         evbar = 0.0
-        for a in self._actions:
-            pibar[a] += (pi[a] - pibar[a]) * inv  # eq. 12
-            ev += pi[a] * q[a]
-            evbar += pibar[a] * q[a]
+        for a, (p, pb, qa) in enumerate(zip(pi, pibar, q, strict=True)):
+            pb += (p - pb) * inv  # eq. 12
+            pibar[a] = pb
+            ev += p * qa
+            evbar += pb * qa
         step = self._step_win if ev > evbar else self._step_lose  # eq. 15
         qmax = max(q)
-        best = [a for a in self._actions if q[a] == qmax]
-        b = best[0] if len(best) == 1 else best[self._rng.randrange(len(best))]
+        if q.count(qmax) == 1:
+            b = q.index(qmax)
+        else:
+            best = [a for a in self._actions if q[a] == qmax]
+            b = best[self._rng.randrange(len(best))]
         moved = 0.0
-        for a in self._actions:  # eqs. 13-14
+        for a, p in enumerate(pi):  # eqs. 13-14
             if a != b:
-                p = pi[a]
                 d = p if p < step else step
                 pi[a] = p - d
                 moved += d

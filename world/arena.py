@@ -106,6 +106,8 @@ _CAT_WALL, _CAT_OBSTACLE, _CAT_ROBOT, _CAT_BOX = 1, 2, 4, 8
 _SENSED = _CAT_WALL | _CAT_OBSTACLE | _CAT_ROBOT
 _BIG = 1e9  # joint force/torque bounds: the control bodies are obeyed exactly
 _WALL_THICKNESS = 200.0
+_ZERO = (0.0, 0.0)
+_new = tuple.__new__  # builds a named tuple without its argument parsing (every step)
 
 Rect = tuple[float, float, float, float]  # x0, x1, y0, y1
 
@@ -223,12 +225,28 @@ class _Queries:
     result structs allocated once: pymunk's public ``segment_query_first``, ``point_query``
     and ``Body.position`` build a result object (and look the shape up) on every call,
     which costs as much as the query itself.  Same functions, same numbers (a test compares
-    them with the public API)."""
+    them with the public API).  Also the C handles of one built space that every step uses:
+    ``robots``, ``controls`` and ``box`` (bodies), ``box_shape``, ``filters`` (each robot's
+    sensor filter as a C struct: cffi converts a Python tuple on every call)."""
 
-    def __init__(self, space: pymunk.Space) -> None:
+    def __init__(
+        self,
+        space: pymunk.Space,
+        box: pymunk.Body | None = None,
+        box_shape: pymunk.Shape | None = None,
+        robots: Sequence[pymunk.Body] = (),
+        controls: Sequence[pymunk.Body] = (),
+        filters: Sequence[pymunk.ShapeFilter] = (),
+    ) -> None:
         self._space = space._space
         self._ray = ffi.new("cpSegmentQueryInfo *")
         self._point = ffi.new("cpPointQueryInfo *")
+        self.box = None if box is None else box._body
+        self.box_shape = None if box_shape is None else box_shape._shape
+        self.robots = tuple(b._body for b in robots)
+        self.controls = tuple(b._body for b in controls)
+        self._filter_structs = [ffi.new("cpShapeFilter *", tuple(f)) for f in filters]
+        self.filters = tuple(f[0] for f in self._filter_structs)  # kept alive by the above
 
     def ray(self, start, end, shape_filter) -> float | None:
         """``alpha`` (0..1 along the segment) of the first shape hit, or None."""
@@ -410,8 +428,9 @@ class Arena(World):
         space.on_collision(_BOX, _WALL, begin=self._on_box_crash)
         space.on_collision(_BOX, _OBSTACLE, begin=self._on_box_crash)
         self._space, self._box, self._box_shape = space, box, box_shape
-        self._fast = _Queries(space)
+        self._fast = _Queries(space, box, box_shape, robots, controls, self._filters)
         self._robots, self._controls, self._robot_of = robots, controls, shapes
+        self._added = True  # the next physics step is pymunk's own (see step)
         self._held = [False] * self.n_agents
         self._carrying = False
         self._crashed = False
@@ -438,6 +457,7 @@ class Arena(World):
         for j in (pivot, gear):
             j.collide_bodies = False
         self._space.add(pivot, gear)
+        self._added = True
         self._held[i] = True
 
     def _place(self, start: Start) -> None:
@@ -531,12 +551,20 @@ class Arena(World):
         rewards = [0.0] * n
         carrying, held = self._carrying, self._held
         # a holding robot does nothing until every robot holds
-        moving = [carrying or not held[i] for i in range(n)]
-        space, robots = self._space, self._robots
+        moving = [carrying or not h for h in held]
         for i in range(n):
             self._command(i, actions[i] if moving[i] else STAND)
+        fast = self._fast
+        cp_step, cp_space = lib.cpSpaceStep, fast._space
         for _ in range(self.substeps):
-            space.step(DT)
+            # pymunk's Space.step is chipmunk's plus Python bookkeeping (checking new
+            # bodies, adding and removing what callbacks scheduled) that has nothing to do
+            # here but after a build or a grasp: our callbacks only set flags
+            if self._added:
+                self._space.step(DT)
+                self._added = False
+            else:
+                cp_step(cp_space, DT)
             if self._crashed:
                 break
             if self._touched:
@@ -548,9 +576,10 @@ class Arena(World):
                 self._touched = []
                 if all(held):
                     self._carrying = True
-        drive = self._fast.drive
-        for body in (*robots, self._box):  # every action ends at rest (the control bodies
-            drive(body, (0.0, 0.0), 0.0)  # get their next command before anything moves)
+        set_v, set_w = lib.cpBodySetVelocity, lib.cpBodySetAngularVelocity
+        for body in (*fast.robots, fast.box):  # every action ends at rest (the control bodies
+            set_v(body, _ZERO)  # get their next command before anything moves)
+            set_w(body, 0.0)
         self._t += 1
         if self._crashed:
             self._outcome = COLLISION
@@ -566,28 +595,32 @@ class Arena(World):
             self._outcome = STEP_LIMIT
         self._done = terminated or truncated
         self._sense()
-        return StepResult(self._joint, tuple(rewards), terminated, truncated, self._obs)
+        return _new(StepResult, (self._joint, tuple(rewards), terminated, truncated, self._obs))
 
     def _command(self, i: int, action: int) -> None:
         """Robot ``i`` moves as ``action`` says for the rest of the step (a forward move keeps
         the heading it starts with: nothing turns it meanwhile).  A free robot starts at the
         commanded velocity (its motors have no lag at this time scale), so ``substeps``
         physics steps move it exactly 50 mm or 25 degrees in free space."""
-        control, body = self._controls[i], self._robots[i]
+        fast = self._fast
+        control, body = fast.controls[i], fast.robots[i]
         if action == FORWARD:
-            th = body.angle
+            th = lib.cpBodyGetAngle(body)
             v = (self._speed * math.cos(th), self._speed * math.sin(th))
             w = 0.0
         else:
-            v = (0.0, 0.0)
+            v = _ZERO
             w = -self._omega if action == TURN_CW else (self._omega if action == TURN_CCW else 0.0)
-        drive = self._fast.drive
-        drive(control, v, w)
+        set_v, set_w = lib.cpBodySetVelocity, lib.cpBodySetAngularVelocity
+        set_v(control, v)
+        set_w(control, w)
         if not self._held[i]:  # a holder moves with the box: the joints carry it
-            drive(body, v, w)
+            set_v(body, v)
+            set_w(body, w)
 
     def _box_in_goal(self) -> bool:
-        x, y = self._box.position
+        p = lib.cpBodyGetPosition(self._fast.box)
+        x, y = p.x, p.y
         x0, x1, y0, y1 = self.layout.goal
         return x0 <= x <= x1 and y0 <= y <= y1
 
@@ -596,36 +629,43 @@ class Arena(World):
         """Every robot's 8 values; the joint and per-agent observations."""
         fast, rays, r, n = self._fast, self._rays, ROBOT_RADIUS, self.n_agents
         query, cp_space, info = lib.cpSpaceSegmentQueryFirst, fast._space, fast._ray
-        reach = r + FAR_MM
+        position, angle, cos, sin = lib.cpBodyGetPosition, lib.cpBodyGetAngle, math.cos, math.sin
+        reach, inf = r + FAR_MM, math.inf
         noise, bnoise = self.sensor_noise, self.bearing_noise
         z = self._rng.normal(size=(n, 7)).tolist() if noise or bnoise else None
-        bx, by = fast.position(self._box)
+        p = position(fast.box)
+        bx, by = p.x, p.y
         gx, gy = self.layout.goal_centre
         held = self._held
-        values: list[int] = []
+        rows: list[list[int]] = []
         ranges: list[list[float]] = []
         dists: list[float] = []
         for i in range(n):
-            body = self._robots[i]
-            px, py = fast.position(body)
-            th = fast.angle(body)
-            flt = self._filters[i]
+            body = fast.robots[i]
+            p = position(body)
+            px, py = p.x, p.y
+            th = angle(body)
+            flt = fast.filters[i]
             seen = []
+            row = []
             for a in rays:  # the ray casts of _Queries.ray, inline: 5 a robot every step
-                c, s = math.cos(th + a), math.sin(th + a)
-                start, end = (px + r * c, py + r * s), (px + reach * c, py + reach * s)
-                hit = query(cp_space, start, end, 0.0, flt, info)
-                seen.append(info.alpha * FAR_MM if hit else math.inf)
-            if z is None:
-                row = [0 if mm < NEAR_MM else (1 if mm < FAR_MM else 2) for mm in seen]
-            else:
+                c, s = cos(th + a), sin(th + a)
+                if query(cp_space, (px + r * c, py + r * s), (px + reach * c, py + reach * s),
+                         0.0, flt, info):  # fmt: skip
+                    mm = info.alpha * FAR_MM
+                    seen.append(mm)
+                    row.append(0 if mm < NEAR_MM else (1 if mm < FAR_MM else 2))
+                else:
+                    seen.append(inf)
+                    row.append(2)
+            if z is not None:
                 zi = z[i]
                 row = [range_reading(mm + noise * zi[k]) for k, mm in enumerate(seen)]
             if held[i]:
                 dist = self._goal_distance(bx, by)
                 tx, ty = gx, gy
             else:
-                dist = fast.gap(self._box_shape, px, py) - r
+                dist = lib.cpShapePointQuery(fast.box_shape, (px, py), fast._point) - r
                 tx, ty = bx, by
             bearing = math.degrees(math.atan2(ty - py, tx - px) - th)
             dists.append(dist)
@@ -635,20 +675,28 @@ class Arena(World):
             row.append(bisect.bisect_right(DISTANCE_EDGES, dist))
             row.append(bearing_bin(bearing))
             row.append(1 if held[i] else 0)
-            values += row
+            rows.append(row)
             ranges.append(seen)
         self._ranges = ranges
         self._dists = dists
-        joint = tuple(values)
-        self._joint = joint
-        if self.observation_mode == "joint":
-            self._obs = (joint,) * n
+        if n == 2:  # the usual team: no loops over the rows
+            row0, row1 = rows
+            joint = (*row0, *row1)
+            if self.observation_mode == "joint":
+                self._obs = (joint, joint)
+            else:
+                self._obs = ((*row0, row1[7]), (*row1, row0[7]))
         else:
-            flags = [values[8 * i + 7] for i in range(n)]
-            self._obs = tuple(
-                joint[8 * i : 8 * i + 8] + tuple(f for j, f in enumerate(flags) if j != i)
-                for i in range(n)
-            )
+            joint = tuple(v for row in rows for v in row)
+            if self.observation_mode == "joint":
+                self._obs = (joint,) * n
+            else:
+                flags = [row[7] for row in rows]
+                self._obs = tuple(
+                    (*row, *(f for j, f in enumerate(flags) if j != i))
+                    for i, row in enumerate(rows)
+                )
+        self._joint = joint
 
     def _goal_distance(self, x: float, y: float) -> float:
         x0, x1, y0, y1 = self.layout.goal
@@ -660,7 +708,7 @@ class Arena(World):
         """Each robot's shaping potential (:func:`world.shaping.arena_potential`, ours, not
         the paper's) from the true distances of the current state: its rim's gap to the box,
         or, while it holds, the box's distance to the goal region."""
-        return tuple(arena_potential(h, d) for h, d in zip(self._held, self._dists, strict=True))
+        return tuple(map(arena_potential, self._held, self._dists))
 
     # -- views --------------------------------------------------------------------------------
     @property

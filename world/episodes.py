@@ -244,18 +244,25 @@ class Lockstep:
         if self.finished:
             raise RuntimeError("the run is finished")
         self.tick += 1
-        if (
-            self.lanes == 1
-            and self.shaping is None
-            and not (self._episode[0] is None or self._terminated[0] or self._truncated[0])
+        if self.lanes == 1 and not (
+            self._episode[0] is None or self._terminated[0] or self._truncated[0]
         ):  # the plain run's step (every tick but an episode's last): no lane loop
-            res = self.envs[0].step(list(map(_first, actions)))  # type: ignore[misc]
+            env = self.envs[0]
+            res = env.step(list(map(_first, actions)))  # type: ignore[misc]
             self._joint[0] = res.observation
             self._obs[0] = res.observations
-            self._rewards[0] = rewards = res.rewards
+            rewards = res.rewards
             ret = self._returns[0]
             for i, x in enumerate(rewards):
                 ret[i] += x
+            if self.shaping is not None:
+                phi = env.potentials()
+                rewards = self.shaping.rewards(rewards, self._phi[0], phi, res.terminated)
+                self._phi[0] = phi
+                got = self._shaped[0]
+                for i, x in enumerate(rewards):
+                    got[i] += x
+            self._rewards[0] = rewards
             self._terminated[0] = res.terminated
             self._truncated[0] = res.truncated
             return []  # nothing ended: done (< episodes) is unchanged

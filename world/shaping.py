@@ -71,8 +71,10 @@ class PotentialShaping:
         """Every agent's shaped reward for one step."""
         g, k = self.gamma, self.scale
         return tuple(
-            shaped_reward(r, p, q, g, k, terminal)
-            for r, p, q in zip(rewards, phi, phi_next, strict=True)
+            [
+                shaped_reward(r, p, q, g, k, terminal)
+                for r, p, q in zip(rewards, phi, phi_next, strict=True)
+            ]
         )
 
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+KNOWN_INDICES = 1 << 17  # per space: observations whose index is remembered (a dict lookup)
+
 
 @dataclass(frozen=True)
 class MultiDiscrete:
@@ -27,6 +29,7 @@ class MultiDiscrete:
             raise ValueError(f"empty range in space: low={self.low} high={self.high}")
         radix = tuple(h - lo + 1 for lo, h in zip(self.low, self.high, strict=True))
         object.__setattr__(self, "_radix", radix)
+        object.__setattr__(self, "_known", {})  # observation tuple -> index
 
     @property
     def nvec(self) -> tuple[int, ...]:
@@ -42,13 +45,23 @@ class MultiDiscrete:
         return n
 
     def index(self, obs: Sequence[int]) -> int:
-        """Bijective state index of ``obs`` in ``[0, size)``; ValueError if out of the space."""
+        """Bijective state index of ``obs`` in ``[0, size)``; ValueError if out of the space.
+        The first :data:`KNOWN_INDICES` tuples indexed are remembered (every tick indexes
+        every robot's observation, and they repeat)."""
+        known = self._known  # type: ignore[attr-defined]
+        is_tuple = obs.__class__ is tuple
+        if is_tuple:
+            i = known.get(obs)
+            if i is not None:
+                return i
         i = 0
         for o, lo, r in zip(obs, self.low, self._radix, strict=True):  # type: ignore[attr-defined]
             d = o - lo
             if not 0 <= d < r:
                 raise ValueError(f"observation {tuple(obs)} outside space {self.low}..{self.high}")
             i = i * r + d
+        if is_tuple and len(known) < KNOWN_INDICES:
+            known[obs] = i
         return i
 
     def unindex(self, index: int) -> tuple[int, ...]:
