@@ -155,9 +155,10 @@ class WoLFPHC:
         if r is None:
             return rng.randrange(self.n_actions)
         u = rng.random()
+        pi = self._pi[r]
         acc = 0.0
-        for a, p in enumerate(self._pi[r]):
-            acc += p
+        for a in self._actions:
+            acc += pi[a]
             if u < acc:
                 return a
         return self.n_actions - 1  # u landed in the rounding gap at the top
@@ -218,16 +219,15 @@ class WoLFPHC:
         decay, alpha = self._decay, self._alpha
         dead = []
         qs = self._q
-        for key, e in trace.items():
-            row, a = key
+        for (row, a), e in trace.items():
             qs[row][a] += alpha * e * td
             e *= decay
             if e < _TRACE_FLOOR:
-                dead.append(key)
+                dead.append((row, a))
             else:
-                trace[key] = e
-        for key in dead:
-            del trace[key]
+                trace[(row, a)] = e
+        for k in dead:
+            del trace[k]
         q[action] = self._keep * q[action] + alpha * target
         if decay >= _TRACE_FLOOR:
             trace[(r, action)] = decay
@@ -239,11 +239,10 @@ class WoLFPHC:
         inv = 1.0 / c
         ev = 0.0
         evbar = 0.0
-        for a, (p, pb, qa) in enumerate(zip(pi, pibar, q, strict=True)):
-            pb += (p - pb) * inv  # eq. 12
-            pibar[a] = pb
-            ev += p * qa
-            evbar += pb * qa
+        for a in self._actions:
+            pibar[a] += (pi[a] - pibar[a]) * inv  # eq. 12
+            ev += pi[a] * q[a]
+            evbar += pibar[a] * q[a]
         step = self._step_win if ev > evbar else self._step_lose  # eq. 15
         qmax = max(q)
         if q.count(qmax) == 1:
@@ -252,8 +251,9 @@ class WoLFPHC:
             best = [a for a in self._actions if q[a] == qmax]
             b = best[self._rng.randrange(len(best))]
         moved = 0.0
-        for a, p in enumerate(pi):  # eqs. 13-14
+        for a in self._actions:  # eqs. 13-14
             if a != b:
+                p = pi[a]
                 d = p if p < step else step
                 pi[a] = p - d
                 moved += d
