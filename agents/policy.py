@@ -43,9 +43,10 @@ by reason."""
 def lane_states(robot: Robot, views: LaneViews) -> list[int | None]:
     """The tabular state of every lane (None where idle); ValueError, before anything is
     decided, if an observation lies outside the robot's observation space."""
-    index = robot.space.index
-    return [None if e is None else index(o) for e, o in zip(views.episode, views.observation,
-                                                            strict=True)]  # fmt: skip
+    index, episode, observation = robot.space.index, views.episode, views.observation
+    if len(episode) == 1 == len(observation):  # one lane (a plain run): no lane loop
+        return [None if episode[0] is None else index(observation[0])]
+    return [None if e is None else index(o) for e, o in zip(episode, observation, strict=True)]
 
 
 def nil_lanes(views: LaneViews) -> list[bool]:

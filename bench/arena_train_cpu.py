@@ -77,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
             x = one_run(checkout, args.spec, args.seed, args.episodes)
             res[which].append(x)
             print(f"round {r} {which}: {x['cpu_s']:.1f} s CPU, {x['ms_per_episode']:.2f} ms an "
-                  f"episode, {x['us_per_step']:.1f} us a step ({x['steps']:,} steps)", flush=True)  # fmt: skip
+                  f"episode, {x['us_per_step']:.1f} us a step ({x['steps']:,} steps)",
+                  flush=True)  # fmt: skip
     m1 = machine_info()
     digests = {(x["snapshots"], x["records"]) for v in res.values() for x in v}
     ratios = [b["cpu_s"] / t["cpu_s"] for b, t in zip(res["baseline"], res["this"], strict=True)]

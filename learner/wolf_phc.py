@@ -219,15 +219,16 @@ class WoLFPHC:
         decay, alpha = self._decay, self._alpha
         dead = []
         qs = self._q
-        for (row, a), e in trace.items():
+        for key, e in trace.items():
+            row, a = key
             qs[row][a] += alpha * e * td
             e *= decay
             if e < _TRACE_FLOOR:
-                dead.append((row, a))
+                dead.append(key)
             else:
-                trace[(row, a)] = e
-        for k in dead:
-            del trace[k]
+                trace[key] = e
+        for key in dead:
+            del trace[key]
         q[action] = self._keep * q[action] + alpha * target
         if decay >= _TRACE_FLOOR:
             trace[(r, action)] = decay

@@ -346,6 +346,7 @@ class Arena(World):
         self._speed = FORWARD_MM / (substeps * DT)
         self._omega = math.radians(TURN_DEG) / (substeps * DT)
         self._rays = tuple(math.radians(a) for a in SENSOR_ANGLES)
+        self._goal_centre = layout.goal_centre
         self._filters = tuple(
             pymunk.ShapeFilter(group=i + 1, categories=_CAT_ROBOT, mask=_SENSED)
             for i in range(n_agents)
@@ -630,12 +631,13 @@ class Arena(World):
         fast, rays, r, n = self._fast, self._rays, ROBOT_RADIUS, self.n_agents
         query, cp_space, info = lib.cpSpaceSegmentQueryFirst, fast._space, fast._ray
         position, angle, cos, sin = lib.cpBodyGetPosition, lib.cpBodyGetAngle, math.cos, math.sin
+        atan2, degrees, bisect_right = math.atan2, math.degrees, bisect.bisect_right
         reach, inf = r + FAR_MM, math.inf
         noise, bnoise = self.sensor_noise, self.bearing_noise
         z = self._rng.normal(size=(n, 7)).tolist() if noise or bnoise else None
         p = position(fast.box)
         bx, by = p.x, p.y
-        gx, gy = self.layout.goal_centre
+        gx, gy = self._goal_centre
         held = self._held
         rows: list[list[int]] = []
         ranges: list[list[float]] = []
@@ -649,7 +651,8 @@ class Arena(World):
             seen = []
             row = []
             for a in rays:  # the ray casts of _Queries.ray, inline: 5 a robot every step
-                c, s = cos(th + a), sin(th + a)
+                t = th + a
+                c, s = cos(t), sin(t)
                 if query(cp_space, (px + r * c, py + r * s), (px + reach * c, py + reach * s),
                          0.0, flt, info):  # fmt: skip
                     mm = info.alpha * FAR_MM
@@ -667,12 +670,12 @@ class Arena(World):
             else:
                 dist = lib.cpShapePointQuery(fast.box_shape, (px, py), fast._point) - r
                 tx, ty = bx, by
-            bearing = math.degrees(math.atan2(ty - py, tx - px) - th)
+            bearing = degrees(atan2(ty - py, tx - px) - th)
             dists.append(dist)
             if z is not None:
                 dist += noise * z[i][5]
                 bearing += bnoise * z[i][6]
-            row.append(bisect.bisect_right(DISTANCE_EDGES, dist))
+            row.append(bisect_right(DISTANCE_EDGES, dist))
             row.append(bearing_bin(bearing))
             row.append(1 if held[i] else 0)
             rows.append(row)

@@ -249,22 +249,22 @@ class Lockstep:
         ):  # the plain run's step (every tick but an episode's last): no lane loop
             env = self.envs[0]
             res = env.step(list(map(_first, actions)))  # type: ignore[misc]
-            self._joint[0] = res.observation
-            self._obs[0] = res.observations
-            rewards = res.rewards
+            joint, rewards, terminated, truncated, obs = res
+            self._joint[0] = joint
+            self._obs[0] = obs
             ret = self._returns[0]
             for i, x in enumerate(rewards):
                 ret[i] += x
             if self.shaping is not None:
                 phi = env.potentials()
-                rewards = self.shaping.rewards(rewards, self._phi[0], phi, res.terminated)
+                rewards = self.shaping.rewards(rewards, self._phi[0], phi, terminated)
                 self._phi[0] = phi
                 got = self._shaped[0]
                 for i, x in enumerate(rewards):
                     got[i] += x
             self._rewards[0] = rewards
-            self._terminated[0] = res.terminated
-            self._truncated[0] = res.truncated
+            self._terminated[0] = terminated
+            self._truncated[0] = truncated
             return []  # nothing ended: done (< episodes) is unchanged
         ended = []
         lane_of = (lambda r: r) if self.lanes > 1 else (lambda r: None)

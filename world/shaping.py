@@ -71,8 +71,8 @@ class PotentialShaping:
         """Every agent's shaped reward for one step."""
         g, k = self.gamma, self.scale
         return tuple(
-            [
-                shaped_reward(r, p, q, g, k, terminal)
+            [  # shaped_reward, inline (every training step)
+                r + k * (g * (0.0 if terminal else q) - p)
                 for r, p, q in zip(rewards, phi, phi_next, strict=True)
             ]
         )
