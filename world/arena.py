@@ -106,7 +106,8 @@ _CAT_WALL, _CAT_OBSTACLE, _CAT_ROBOT, _CAT_BOX = 1, 2, 4, 8
 _SENSED = _CAT_WALL | _CAT_OBSTACLE | _CAT_ROBOT
 _BIG = 1e9  # joint force/torque bounds: the control bodies are obeyed exactly
 _WALL_THICKNESS = 200.0
-_ZERO = (0.0, 0.0)
+_ZERO_VECT = ffi.new("cpVect *")  # (0, 0), a C struct: cffi converts a tuple on every call
+_ZERO = _ZERO_VECT[0]
 _new = tuple.__new__  # builds a named tuple without its argument parsing (every step)
 
 Rect = tuple[float, float, float, float]  # x0, x1, y0, y1
