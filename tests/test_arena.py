@@ -553,6 +553,30 @@ def test_the_fast_queries_agree_with_pymunks_public_api():
             assert fast.angle(body) == body.angle
 
 
+class _PymunkStepped(Arena):
+    """Every physics step through pymunk's ``Space.step`` (the arena calls chipmunk's
+    ``cpSpaceStep`` itself once pymunk has nothing to check or schedule)."""
+
+    _added = property(lambda self: True, lambda self, value: None)
+
+
+def test_stepping_chipmunk_directly_changes_no_bit():
+    rng = random.Random(5)
+    fast, slow = (cls(load_arena("paper"), 2, seed=4, observation="local", starts="mix",
+                      start_clearance=40.0) for cls in (Arena, _PymunkStepped))  # fmt: skip
+    grasps = 0
+    for e in range(40):
+        assert fast.reset(episode=e) == slow.reset(episode=e)
+        while not fast.done:
+            acts = [rng.choice((0, 0, 0, 1, 2, 3)) for _ in range(2)]
+            a, b = fast.step(acts), slow.step(acts)
+            assert a == b and fast.frame() == slow.frame()
+            assert fast.potentials() == slow.potentials()
+            grasps += sum(1 for r in a.rewards if r >= 1.0)
+        assert slow.done and fast.outcome == slow.outcome
+    assert grasps  # the episodes include grasps (joints added during an episode)
+
+
 def test_wolfpack_eval_runs_table_2s_tests_with_every_method(tmp_path):
     common = ["--runs-dir", str(tmp_path), "--run", "ev"]
     r = run_wolfpack("train", "--local", "--spec", "arena-paper", "--episodes", "6",

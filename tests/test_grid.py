@@ -71,6 +71,31 @@ def test_state_index_is_a_bijection_on_samples():
         space.index((9, 1, 0, 1, 1, 0))
 
 
+def test_remembered_indices_are_the_computed_ones():
+    """``MultiDiscrete.index`` remembers the indices of the first observation tuples it sees
+    (a dict lookup every tick instead of the mixed-radix loop): the same numbers for tuples,
+    lists and remembered tuples, the same refusal outside the space, and no more than
+    ``KNOWN_INDICES`` remembered."""
+    from world import spaces
+
+    space = spaces.MultiDiscrete((0, 1), (9, 5))
+    fresh = spaces.MultiDiscrete((0, 1), (9, 5))
+    for obs in [(a, b) for a in range(10) for b in range(1, 6)] * 2:
+        assert space.index(obs) == space.index(list(obs)) == 5 * obs[0] + obs[1] - 1
+    assert space == fresh and space._known and not fresh._known  # not part of the value
+    for bad in ((10, 1), (0, 0), (0, 1, 2)):
+        with pytest.raises(ValueError):
+            space.index(bad)
+    assert (10, 1) not in space._known
+    small = spaces.MultiDiscrete((0,), (99,))
+    old, spaces.KNOWN_INDICES = spaces.KNOWN_INDICES, 10
+    try:
+        assert [small.index((v,)) for v in range(100)] == list(range(100))
+    finally:
+        spaces.KNOWN_INDICES = old
+    assert len(small._known) == 10
+
+
 def test_four_agents_have_five_grasp_values():
     env = GridTransport(OPEN, 4)
     assert env.observation_space.size == (8 * 7 * 5) ** 4

@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-KNOWN_INDICES = 1 << 17  # per space: observations whose index is remembered (a dict lookup)
+KNOWN_INDICES = 1 << 16  # per space: observations whose index is remembered (some 15 MB at most)
 
 
 @dataclass(frozen=True)
