@@ -246,6 +246,7 @@ class _Queries:
         self.box_shape = None if box_shape is None else box_shape._shape
         self.robots = tuple(b._body for b in robots)
         self.controls = tuple(b._body for b in controls)
+        self.bodies = (*self.robots, self.box)  # what comes to rest after every action
         self._filter_structs = [ffi.new("cpShapeFilter *", tuple(f)) for f in filters]
         self.filters = tuple(f[0] for f in self._filter_structs)  # kept alive by the above
 
@@ -579,7 +580,7 @@ class Arena(World):
                 if all(held):
                     self._carrying = True
         set_v, set_w = lib.cpBodySetVelocity, lib.cpBodySetAngularVelocity
-        for body in (*fast.robots, fast.box):  # every action ends at rest (the control bodies
+        for body in fast.bodies:  # every action ends at rest (the control bodies
             set_v(body, _ZERO)  # get their next command before anything moves)
             set_w(body, 0.0)
         self._t += 1
