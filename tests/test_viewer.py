@@ -9,6 +9,7 @@ import os
 import signal
 import threading
 import time
+from contextlib import contextmanager
 
 import msgpack
 import numpy as np
@@ -239,28 +240,33 @@ def _viewer(procs, name, run, endpoint, tmp_path, *extra):
     )  # fmt: skip
 
 
-def _flood(endpoint: str, run: str) -> None:
-    """Garbage on every key the viewer reads, from a foreign client."""
+GARBAGE = {  # what one burst of garbage makes a viewer drop, by kind: (what)/(reason)
+    **{f"{what}/{reason}": n for what in ("state", "history", "snapshot", "answer")
+       for reason, n in (("malformed", 2), ("version", 1))},
+    "state/range": 1,
+    "state/frame": 1,
+}  # fmt: skip
+
+
+def _burst(z: zenoh.Session, run: str) -> None:
+    """Garbage on every key the viewer reads, from a foreign client (``GARBAGE`` counts it)."""
     root = f"wolfpack/{run}"
     frame = {"cells": [[2, 1], [7, 1]], "grasps": [0, 0], "target": [4, 4]}
     good_state = WorldState(1, 0, 0, "grid", (2, 1, 0, 7, 1, 0), (0.0, 0.0), False, False, frame)
-    with client_session(endpoint) as z:
-        for key in ("world/states", "world/history", "agent/0/snapshot", "approximator/answers"):
-            for payload in (b"\xc1", msgpack.packb({"v": 9, "kind": "state"}), b"x" * 70_000):
-                z.put(f"{root}/{key}", payload, congestion_control=BLOCK)  # a burst, not lost
-        bad = msgpack.unpackb(good_state.encode())
-        bad["observation"] = [99, 1, 0, 7, 1, 0]  # outside the grid
-        off = msgpack.unpackb(good_state.encode())
-        off["frame"]["cells"] = [[2, 1], [9, 1]]  # a frame off the grid
-        batch = StateBatch.pack([msgpack.packb(bad), msgpack.packb(off)])
-        z.put(f"{root}/world/states", batch, congestion_control=BLOCK)
-        time.sleep(1.0)  # closing the session at once could drop what is still queued
+    for key in ("world/states", "world/history", "agent/0/snapshot", "approximator/answers"):
+        for payload in (b"\xc1", msgpack.packb({"v": 9, "kind": "state"}), b"x" * 70_000):
+            z.put(f"{root}/{key}", payload, congestion_control=BLOCK)  # a burst, not lost
+    bad = msgpack.unpackb(good_state.encode())
+    bad["observation"] = [99, 1, 0, 7, 1, 0]  # outside the grid
+    off = msgpack.unpackb(good_state.encode())
+    off["frame"]["cells"] = [[2, 1], [9, 1]]  # a frame off the grid
+    batch = StateBatch.pack([msgpack.packb(bad), msgpack.packb(off)])
+    z.put(f"{root}/world/states", batch, congestion_control=BLOCK)
 
 
 def slow_spec(tmp_path):
     """The paper's grid with epsilon kept at 0.7: episodes stay long (about 350 steps), so a
-    100-episode run lasts long enough (about 17 s here; 50 episodes were once too few at load
-    8, the late viewer starting slowly) to attach, stop and kill viewers."""
+    100-episode run lasts long enough (about 17 s here) to stop and kill viewers."""
     text = PAPER.read_text().replace("epsilon_decay = 0.5", "epsilon_decay = 1.0")
     text = text.replace("every = 10 ", "every = 5 ")
     assert "epsilon_decay = 1.0" in text and "every = 5 " in text
@@ -269,11 +275,46 @@ def slow_spec(tmp_path):
     return path
 
 
+def long_lease(tmp_path):
+    """A Zenoh config for agents this test holds (SIGSTOP) longer than Zenoh's 10 s lease:
+    the router keeps a silent agent's link, and its liveliness token, for 300 s.  Otherwise
+    what the flags give without a file: peer, no multicast scouting, no shared memory."""
+    path = tmp_path / "agent-zenoh.json5"
+    conf = {
+        "mode": "peer",
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"shared_memory": {"enabled": False}, "link": {"tx": {"lease": 300_000}}},
+    }
+    path.write_text(json.dumps(conf))
+    return path
+
+
+@contextmanager
+def held(agent):
+    """The run held where it is: ``agent`` stopped, the lockstep waits for its action (the
+    world resends the observation and answers queries meanwhile); resumed on exit."""
+    os.kill(agent.pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        os.kill(agent.pid, signal.SIGCONT)
+
+
 def wait_token(z, key: str, timeout: float = 30) -> None:
     deadline = time.monotonic() + timeout
     while not any(r.ok is not None for r in z.liveliness().get(key, timeout=1.0)):
         assert time.monotonic() < deadline, f"no {key}"
         time.sleep(0.1)
+
+
+def wait_logged(procs, name: str, texts, timeout: float) -> bool:
+    """Whether process ``name``'s log shows every one of ``texts`` within ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while not all(t in procs.log(name) for t in texts):
+        if time.monotonic() > deadline or dict(procs.procs)[name].poll() is not None:
+            return False
+        time.sleep(0.1)
+    return True
 
 
 @pytest.mark.multiprocess
@@ -286,10 +327,10 @@ def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs,
     with client_session(router) as z:  # both subscribed before the first tick
         for name in ("stopped", "killed"):
             wait_token(z, f"wolfpack/{run}/alive/viewer/{name}")
-    procs.start("world", "world", "--spec", spec, "--seed", str(seed), "--episodes",
-                str(episodes), *common)  # fmt: skip
-    for i in (0, 1):
-        procs.start(f"agent-{i}", "agent", "--id", str(i), *common)
+    world = procs.start("world", "world", "--spec", spec, "--seed", str(seed), "--episodes",
+                        str(episodes), *common)  # fmt: skip
+    lease = ["--zenoh-config", str(long_lease(tmp_path))]
+    agents = [procs.start(f"agent-{i}", "agent", "--id", str(i), *common, *lease) for i in (0, 1)]
     seen: list[int] = []
     progressed = threading.Condition()
 
@@ -309,19 +350,40 @@ def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs,
         os.kill(stopped.pid, signal.SIGSTOP)  # hung: its socket is never read again
         wait_episode(5)
         os.kill(killed.pid, signal.SIGKILL)
-        wait_episode(6)  # (a viewer loads what it draws with before it is alive: start it early)
+        wait_episode(6)
         _viewer(procs, "late", run, router, tmp_path, "--exit-at-end")
-        wait_token(z, f"wolfpack/{run}/alive/viewer/late")
-        # a client of any language can ask for the history (the README's contract)
-        replies = list(z.get(f"wolfpack/{run}/world/history?since=2", timeout=5.0))
-        page = msgpack.unpackb(replies[0].ok.payload.to_bytes())
-        assert page["kind"] == "history" and page["first"] == 2 and page["finished"] >= 7
-        assert [e["episode"] for e in page["records"]][:3] == [2, 3, 4]
-        assert page["agents"] == [0, 1] and page["episodes"] == episodes
-        time.sleep(1.0)  # the late viewer has the world's info and draws
-        for _ in range(3):  # bursts apart: at load 10 a viewer's link may miss a lease briefly
-            _flood(router, run)
-        assert seen[-1] < episodes - 5, "the run ended before the checks; make it longer"
+        # The run held while the late viewer loads and attaches: on a loaded machine a viewer
+        # needs seconds of CPU to start while the lockstep hardly slows (at load 14 the run
+        # ended first, 4 times in 5).  It draws once it has logged what it found.
+        with held(agents[1]):
+            assert wait_logged(procs, "late", ["viewer late: grid world"], 120), procs.log("late")
+            # a client of any language can ask for the history (the README's contract)
+            replies = list(z.get(f"wolfpack/{run}/world/history?since=2", timeout=5.0))
+            assert replies, "no reply on world/history"
+            page = msgpack.unpackb(replies[0].ok.payload.to_bytes())
+            assert page["kind"] == "history" and page["first"] == 2 and page["finished"] >= 7
+            assert [e["episode"] for e in page["records"]][:5] == [2, 3, 4, 5, 6]
+            attached_after = page["records"][4]["tick"]  # episode 6 ended: it subscribed later
+            assert page["agents"] == [0, 1] and page["episodes"] == episodes
+        bursts = 0
+        for _ in range(3):  # among the run's own traffic, apart (a link may miss a lease)
+            _burst(z, run)
+            bursts += 1
+            time.sleep(0.3)
+        assert world.poll() is None and seen[-1] < episodes - 1, "the run ended before the checks"
+        # Among the run's traffic a burst may never reach the viewer: its ring channels keep
+        # the newest samples, and a viewer starved for a few seconds finds the run's newer
+        # states and snapshots there instead (seen at load 13).  What it never read it cannot
+        # count, nor draw.  With the run held, only garbage comes on those keys: burst until
+        # the viewer has logged a drop of every kind (a kind's first drops are always logged).
+        with held(agents[1]):
+            logged = [f"[{kind} #" for kind in GARBAGE]
+            while True:
+                _burst(z, run)
+                bursts += 1
+                if wait_logged(procs, "late", logged, 3.0):
+                    break
+                assert bursts < 20, [t for t in logged if t not in procs.log("late")]
         codes = {n: procs.wait(n, 120) for n in ("world", "agent-0", "agent-1")}
         assert codes == {"world": 0, "agent-0": 0, "agent-1": 0}, procs.log("world")
         assert procs.wait("late", 30) == 0, procs.log("late")
@@ -338,16 +400,18 @@ def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs,
     assert_same_snapshots(RunDir(tmp_path / run), RunDir(tmp_path / "alone"))
 
     stats = json.loads((tmp_path / run / "viewer-late.stats.json").read_text())
-    assert stats["episodes"] == episodes and stats["first_tick"] > 0
-    for key in ("state/malformed", "state/version", "state/range", "state/frame",
-                "history/malformed", "history/version", "snapshot/malformed", "snapshot/version",
-                "answer/malformed", "answer/version"):  # fmt: skip
-        assert stats["drops"].get(key, 0) >= 1, (key, stats["drops"])
+    assert stats["episodes"] == episodes and stats["first_tick"] > attached_after
+    # every kind of garbage dropped with its reason, at most once per message sent, and
+    # nothing else: none of the run's own messages
+    drops = stats["drops"]
+    assert sorted(drops) == sorted(GARBAGE), drops
+    for kind, n in GARBAGE.items():
+        assert 1 <= drops[kind] <= n * bursts, (kind, drops, bursts)
     got = rrd.read(tmp_path / "late.rrd")
     # the whole episode history, although it attached after episode 6 ...
     assert got["/episode/steps"].rows == episodes + 1
     assert got["/episode/steps"].column("episode") == list(range(episodes))
-    # ... and the world from its first tick on
+    # ... and the world from its first tick on (rows sorted by tick: no garbage state, tick 1)
     assert got["/world/agents"].column("tick")[0] == stats["first_tick"]
     for name in ("late", "stopped"):
         assert rrd.verify(tmp_path / f"{name}.rrd").returncode == 0, name
