@@ -9,7 +9,6 @@ import os
 import signal
 import threading
 import time
-from contextlib import contextmanager
 
 import msgpack
 import numpy as np
@@ -275,29 +274,36 @@ def slow_spec(tmp_path):
     return path
 
 
-def long_lease(tmp_path):
-    """A Zenoh config for agents this test holds (SIGSTOP) longer than Zenoh's 10 s lease:
-    the router keeps a silent agent's link, and its liveliness token, for 300 s.  Otherwise
-    what the flags give without a file: peer, no multicast scouting, no shared memory."""
-    path = tmp_path / "agent-zenoh.json5"
-    conf = {
-        "mode": "peer",
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {"shared_memory": {"enabled": False}, "link": {"tx": {"lease": 300_000}}},
-    }
-    path.write_text(json.dumps(conf))
-    return path
+STOP_AT_MOST = 3.0
+"""Seconds a held agent stays stopped at a time: a stop near Zenoh's 10 s lease (the router's,
+by which the agent's side judges the link once resumed) makes the agent drop its link and
+rejoin, and the run roll back (measured: after 15 s stopped, at once on SIGCONT)."""
 
 
-@contextmanager
-def held(agent):
-    """The run held where it is: ``agent`` stopped, the lockstep waits for its action (the
-    world resends the observation and answers queries meanwhile); resumed on exit."""
-    os.kill(agent.pid, signal.SIGSTOP)
-    try:
-        yield
-    finally:
-        os.kill(agent.pid, signal.SIGCONT)
+def hold_until(agent, moved: threading.Event, done, timeout: float, on_stop=None) -> bool:
+    """Hold the run until ``done()`` (True) or ``timeout`` s (False): ``agent`` stopped, so the
+    lockstep waits for its action (the world resends the observation and answers queries),
+    for at most STOP_AT_MOST s at a time, then let go until the world has moved on (``moved``:
+    a newer world/states batch); ``on_stop()`` each time it has just been stopped."""
+    deadline = time.monotonic() + timeout
+    while True:
+        os.kill(agent.pid, signal.SIGSTOP)
+        try:
+            if on_stop is not None:
+                on_stop()
+            until = min(deadline, time.monotonic() + STOP_AT_MOST)
+            while not done():
+                if time.monotonic() > until:
+                    break
+                time.sleep(0.1)
+            else:
+                return True
+        finally:
+            moved.clear()
+            os.kill(agent.pid, signal.SIGCONT)
+        if time.monotonic() > deadline:
+            return False
+        moved.wait(10.0)
 
 
 def wait_token(z, key: str, timeout: float = 30) -> None:
@@ -307,14 +313,11 @@ def wait_token(z, key: str, timeout: float = 30) -> None:
         time.sleep(0.1)
 
 
-def wait_logged(procs, name: str, texts, timeout: float) -> bool:
-    """Whether process ``name``'s log shows every one of ``texts`` within ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    while not all(t in procs.log(name) for t in texts):
-        if time.monotonic() > deadline or dict(procs.procs)[name].poll() is not None:
-            return False
-        time.sleep(0.1)
-    return True
+def logged(procs, name: str, texts) -> bool:
+    """Whether process ``name``'s log shows every one of ``texts``; it must be running."""
+    log = procs.log(name)
+    assert dict(procs.procs)[name].poll() is None, f"{name} exited:\n{log}"
+    return all(t in log for t in texts)
 
 
 @pytest.mark.multiprocess
@@ -329,10 +332,10 @@ def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs,
             wait_token(z, f"wolfpack/{run}/alive/viewer/{name}")
     world = procs.start("world", "world", "--spec", spec, "--seed", str(seed), "--episodes",
                         str(episodes), *common)  # fmt: skip
-    lease = ["--zenoh-config", str(long_lease(tmp_path))]
-    agents = [procs.start(f"agent-{i}", "agent", "--id", str(i), *common, *lease) for i in (0, 1)]
+    agents = [procs.start(f"agent-{i}", "agent", "--id", str(i), *common) for i in (0, 1)]
     seen: list[int] = []
     progressed = threading.Condition()
+    moved = threading.Event()
 
     def on_episode(sample):
         with progressed:
@@ -346,6 +349,8 @@ def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs,
 
     with client_session(router) as z:
         z.declare_subscriber(f"wolfpack/{run}/world/episode", on_episode)
+        world_states, remote = f"wolfpack/{run}/world/states", zenoh.Locality.REMOTE
+        z.declare_subscriber(world_states, lambda _: moved.set(), allowed_origin=remote)
         wait_episode(2)
         os.kill(stopped.pid, signal.SIGSTOP)  # hung: its socket is never read again
         wait_episode(5)
@@ -355,35 +360,35 @@ def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs,
         # The run held while the late viewer loads and attaches: on a loaded machine a viewer
         # needs seconds of CPU to start while the lockstep hardly slows (at load 14 the run
         # ended first, 4 times in 5).  It draws once it has logged what it found.
-        with held(agents[1]):
-            assert wait_logged(procs, "late", ["viewer late: grid world"], 120), procs.log("late")
-            # a client of any language can ask for the history (the README's contract)
-            replies = list(z.get(f"wolfpack/{run}/world/history?since=2", timeout=5.0))
-            assert replies, "no reply on world/history"
-            page = msgpack.unpackb(replies[0].ok.payload.to_bytes())
-            assert page["kind"] == "history" and page["first"] == 2 and page["finished"] >= 7
-            assert [e["episode"] for e in page["records"]][:5] == [2, 3, 4, 5, 6]
-            attached_after = page["records"][4]["tick"]  # episode 6 ended: it subscribed later
-            assert page["agents"] == [0, 1] and page["episodes"] == episodes
+        started = ["viewer late: grid world"]
+        assert hold_until(agents[1], moved, lambda: logged(procs, "late", started), 120)
+        # a client of any language can ask for the history (the README's contract)
+        replies = list(z.get(f"wolfpack/{run}/world/history?since=2", timeout=5.0))
+        assert replies, "no reply on world/history"
+        page = msgpack.unpackb(replies[0].ok.payload.to_bytes())
+        assert page["kind"] == "history" and page["first"] == 2 and page["finished"] >= 7
+        assert [e["episode"] for e in page["records"]][:5] == [2, 3, 4, 5, 6]
+        attached_after = page["records"][4]["tick"]  # episode 6 ended: it subscribed later
+        assert page["agents"] == [0, 1] and page["episodes"] == episodes
         bursts = 0
-        for _ in range(3):  # among the run's own traffic, apart (a link may miss a lease)
+
+        def burst() -> None:
+            nonlocal bursts
             _burst(z, run)
             bursts += 1
+
+        for _ in range(3):  # among the run's own traffic, apart (a link may miss a lease)
+            burst()
             time.sleep(0.3)
         assert world.poll() is None and seen[-1] < episodes - 1, "the run ended before the checks"
         # Among the run's traffic a burst may never reach the viewer: its ring channels keep
         # the newest samples, and a viewer starved for a few seconds finds the run's newer
-        # states and snapshots there instead (seen at load 13).  What it never read it cannot
-        # count, nor draw.  With the run held, only garbage comes on those keys: burst until
-        # the viewer has logged a drop of every kind (a kind's first drops are always logged).
-        with held(agents[1]):
-            logged = [f"[{kind} #" for kind in GARBAGE]
-            while True:
-                _burst(z, run)
-                bursts += 1
-                if wait_logged(procs, "late", logged, 3.0):
-                    break
-                assert bursts < 20, [t for t in logged if t not in procs.log("late")]
+        # states and snapshots there instead (seen at load 13).  What it never read it can
+        # neither count nor draw.  With the run held, only garbage comes on those keys: burst
+        # until the viewer has logged a drop of every kind (a kind's first drops are logged).
+        warned = [f"[{kind} #" for kind in GARBAGE]
+        ok = hold_until(agents[1], moved, lambda: logged(procs, "late", warned), 60, burst)
+        assert ok, [t for t in warned if t not in procs.log("late")]
         codes = {n: procs.wait(n, 120) for n in ("world", "agent-0", "agent-1")}
         assert codes == {"world": 0, "agent-0": 0, "agent-1": 0}, procs.log("world")
         assert procs.wait("late", 30) == 0, procs.log("late")
