@@ -7,8 +7,12 @@ It never slows or changes training.  What it takes from the bus, and how:
   and ``approximator/answers`` are subscribed to: all are published with congestion control
   DROP (a full queue toward this viewer drops them; it never blocks the world, an agent or
   the service).  They land in bounded ring channels (``zenoh.handlers.RingChannel``), so a
-  viewer that draws slowly loses the oldest messages (counted) instead of queueing without
-  bound or holding up Zenoh's receive thread.
+  viewer that draws slowly loses the oldest messages instead of queueing without bound or
+  holding up Zenoh's receive thread.  What it reads and cannot use is dropped and counted by
+  reason (``stats.drops``); what it never read it cannot count (a ring channel does not say
+  what it overwrote, nor a router what it dropped on the way): lost states show as missed
+  ticks, a lost history page is asked for again, and only each agent's newest snapshot is
+  drawn anyway.
 * ``world/episode`` and the lockstep's ``agent/*/obs|act`` are **not** subscribed to: they
   are published with BLOCK, and a stopped viewer (SIGSTOP) on their path would back-pressure
   the world through Zenoh's queues.  Episode summaries come on ``world/history`` instead;
