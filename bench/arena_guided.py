@@ -12,9 +12,9 @@ Run from the project root, in the project's virtualenv::
     python bench/arena_guided.py --seeds 10 --episodes 3000 --check 1000 --jobs 1
 
 Per seed, the first phase is ``bench/arena_second_phase.py``'s (``arena-learn`` with
-``starts = "tests"``, ``--first`` episodes), trained once and kept in ``bench/out/`` (a
-pickle of the learners, random generators included, so every variant continues from the
-very same state).  The second phase is ``arena-learn`` with ``starts = "random"`` (40 mm
+``starts = "tests"``, ``--first`` episodes), trained once and kept in ``bench/out/`` (the
+learners' snapshots, random generators included, so every variant continues from the very
+same state).  The second phase is ``arena-learn`` with ``starts = "random"`` (40 mm
 clearance, shaping, ours as in the spec): the same start sequence (drawn from the seed and
 the episode number) for every variant.  Plain and guided continue the first phase's learners
 (epsilon has decayed to 0 there: they explore through pi and, in unvisited states, a random
@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import pickle
 import statistics
 import sys
 import time
@@ -44,7 +43,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
-from _children import run_child
+from _children import run_child, write_rows
 from _machine import machine_info, machine_line
 from arena_second_phase import first_phase_spec, rollout
 
@@ -68,25 +67,30 @@ def second_phase_spec(seed: int, episodes: int):
 
 
 def first_phase(seed: int, first: int) -> tuple[list, dict]:
-    """The first phase's learners (trained once per seed and episodes, then read back)."""
+    """The first phase's learners, trained once per seed and budget and kept as the
+    learners' own snapshots (everything to resume exactly, the generators included)."""
     from deploy.local import make_robots, run_episodes
+    from learner.wolf_phc import WoLFPHC
 
     episodes = first
-    path = CACHE / f"first-{seed}-{episodes}.pkl"
-    if path.exists():
-        kept = pickle.loads(path.read_bytes())
-        return kept["learners"], kept["info"]
+    stem = CACHE / f"first-{seed}-{episodes}"
+    info_path = stem.with_suffix(".json")
+    if info_path.exists():
+        info = json.loads(info_path.read_text())
+        snaps = [Path(f"{stem}-agent{i}.snapshot").read_bytes() for i in range(info["agents"])]
+        return [WoLFPHC.from_snapshot(b) for b in snaps], info
     spec = first_phase_spec(seed, episodes)
     env = spec.world.build(spec.world_seed())
     robots = make_robots(spec, env.n_actions, env.observation_space)
     cpu = time.process_time()
     run_episodes(env, robots, episodes, shaping=spec.shaping())
     info = {"episodes": episodes, "cpu_seconds": round(time.process_time() - cpu, 1),
-            "states": [r.learner.n_states for r in robots]}  # fmt: skip
-    learners = [r.learner for r in robots]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(pickle.dumps({"learners": learners, "info": info}))
-    return learners, info
+            "states": [r.learner.n_states for r in robots], "agents": len(robots)}  # fmt: skip
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    for i, r in enumerate(robots):
+        Path(f"{stem}-agent{i}.snapshot").write_bytes(r.snapshot())
+    info_path.write_text(json.dumps(info))
+    return [r.learner for r in robots], info
 
 
 def fit_kernel(robots, space):
@@ -411,11 +415,7 @@ def main() -> int:
                 for s in seeds for v in variants]  # fmt: skip
         rows = list(pool.map(child, jobs))
     wall = time.perf_counter() - t0
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({
-        "command": " ".join(["python", "bench/arena_guided.py", *sys.argv[1:]]),
-        "wall_seconds": round(wall, 1), "machine_before": before,
-        "machine_after": machine_info(), "rows": rows}, indent=1))  # fmt: skip
+    write_rows(args.out, __file__, wall, before, rows)
     print(f"{len(rows)} runs in {wall:.0f} s wall; {machine_line(before)}")
     print(summary(rows) + "\n\n" + table(rows, args.episodes))
     if args.png:

@@ -36,7 +36,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
-from _children import run_child
+from _children import run_child, write_rows
 from _machine import machine_info, machine_line
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -208,11 +208,7 @@ def main() -> int:
         jobs = [{"seed": s, "episodes": args.episodes, "sets": sets} for s in seeds]
         rows = list(pool.map(child, jobs))
     wall = time.perf_counter() - t0
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({
-        "command": " ".join(["python", "bench/arena_second_phase.py", *sys.argv[1:]]),
-        "wall_seconds": round(wall, 1), "machine_before": before,
-        "machine_after": machine_info(), "rows": rows}, indent=1))  # fmt: skip
+    write_rows(args.out, __file__, wall, before, rows)
     print(f"{len(seeds)} seeds in {wall:.0f} s wall; {machine_line(before)}")
     print(table(rows, sets))
     return 0
