@@ -132,10 +132,8 @@ class Guide:
     def wrap(self, robot) -> None:
         """Replace ``robot.learner.act`` (WoLF-PHC's behaviour policy, eq. 10's text) in
         unvisited states; visited states act as before."""
-        learner, col = robot.learner, robot.agent_id
+        learner, col, loops = robot.learner, robot.agent_id, self.loops
         plain_act = learner.act
-
-        loops = self.loops
 
         def act(state):
             if self.model is None or (
@@ -239,7 +237,7 @@ def run_variant(seed: int, variant: str, first: int, episodes: int, check_every:
         curve.append(point)
         print(f"[seed {seed} {variant}] {done} episodes: {point['delivered']}/{len(starts)}",
               file=sys.stderr, flush=True)  # fmt: skip
-        if reached is None and point["delivered"] >= TARGET * len(starts):
+        if point["delivered"] >= TARGET * len(starts):  # the first check to reach it
             reached = done
             break
         if done >= episodes:
