@@ -1,10 +1,11 @@
 """What a robot does with a tick: its *policy*, the one thing (with the world's schedule)
 that tells training from evaluation.
 
-A tick shows each robot a :class:`world.episodes.LaneViews` (every lane's observation);
-:func:`lane_states` turns it into tabular states (the only check of the observations on
-the robot's side), the policy answers one action per lane, and :meth:`after` does what can
-wait until the answer is on its way.
+A tick shows each robot its :class:`world.lanes.TickViews` (every lane's observation: the
+schedule's own views in one process, the ``obs`` over the bus); :func:`lane_states` turns
+them into tabular states (the only check of the observations on the robot's side), the
+policy answers one action per lane, and :meth:`after` does what can wait until the answer
+is on its way.
 
 * :class:`Learning`: training, the modified WoLF-PHC of eqs. 10-15 in every lane
   (:meth:`agents.robot.Robot.decide`), learning after the answer (:meth:`Robot.learn`).
@@ -22,14 +23,9 @@ from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 
 from agents.robot import Robot
-from bus.errors import ReasonError
+from bus.errors import AskFailed
 from world.base import Observation
-from world.episodes import LaneViews
-
-
-class AskFailed(ReasonError):
-    """The approximator did not answer (``reason``: timeout, or its error reply's reason)."""
-
+from world.lanes import TickViews, nil_lanes
 
 Ask = Callable[[Sequence[Observation]], Sequence[int]]
 """Asks the approximator: this robot's action for each observation (one batch, in order),
@@ -40,20 +36,13 @@ Decision = tuple[list[int | None], int, dict[str, int]]
 by reason."""
 
 
-def lane_states(robot: Robot, views: LaneViews) -> list[int | None]:
+def lane_states(robot: Robot, views: TickViews) -> list[int | None]:
     """The tabular state of every lane (None where idle); ValueError, before anything is
     decided, if an observation lies outside the robot's observation space."""
-    index, episode, observation = robot.space.index, views.episode, views.observation
-    if len(episode) == 1 == len(observation):  # one lane (a plain run): no lane loop
-        return [None if episode[0] is None else index(observation[0])]
-    return [None if e is None else index(o) for e, o in zip(episode, observation, strict=True)]
-
-
-def nil_lanes(views: LaneViews) -> list[bool]:
-    """Lanes answered None this tick: idle, or their episode ended here."""
+    index = robot.space.index
     return [
-        e is None or t or u
-        for e, t, u in zip(views.episode, views.terminated, views.truncated, strict=True)
+        None if e is None else index(o)
+        for e, o in zip(views.episode, views.observation, strict=True)
     ]
 
 
@@ -63,7 +52,7 @@ class Learning:
     def __init__(self, robot: Robot) -> None:
         self.robot = robot
 
-    def decide(self, views: LaneViews, states: Sequence[int | None]) -> Decision:
+    def decide(self, views: TickViews, states: Sequence[int | None]) -> Decision:
         actions = self.robot.decide(states, views.reward, views.terminated, views.truncated)
         return actions, 0, {}
 
@@ -101,10 +90,10 @@ class Greedy:
         self.asks = dict(asks or {})
         self._escapes: dict[int, LoopEscape] = {}  # per lane
 
-    def decide(self, views: LaneViews, states: Sequence[int | None]) -> Decision:
+    def decide(self, views: TickViews, states: Sequence[int | None]) -> Decision:
         robot = self.robot
         learner = robot.learner
-        nil = nil_lanes(views)
+        nil = nil_lanes(views.episode, views.terminated, views.truncated)
         observation = views.observation
         ask = self.asks.get(views.method) if views.method is not None else None
         need: dict[Observation, None] = {}  # states to ask for, in lane order

@@ -23,13 +23,15 @@ boundary from the injected ``restore``, expects the checkpoint's tick next and r
 Evaluation (``evaluation``: ``world/info`` announces one): after its last training episode
 the agent stays.  The world's ``evaluate`` query on ``agent/<id>/control`` is answered
 ``evaluating`` once the final snapshot is on disk and published (the approximator fits on
-it); from then on every ``eval_obs`` is answered with an ``eval_act``: the greedy action of
-eq. 26 in every lane (:class:`agents.policy.Greedy`, learning nothing), where the
-table does not know the state the answer of ``approximator/act`` (through the injected
-``make_ask``, one query a tick, at most the ``evaluate``'s timeout), the table's own where
-that query fails, counted by reason in the stats.  Evaluation ticks are handled on the main
-thread (a query may wait), not in the subscriber's callback.  The agent leaves on
-``world/evaluation``.
+it); from then on every ``obs`` of the evaluation (``method`` set: the pass) is answered
+with an ``act``: the greedy action of eq. 26 in every lane (:class:`agents.policy.Greedy`,
+learning nothing), where the table does not know the state the answer of
+``approximator/act`` (through the injected ``make_ask``, one query a tick, at most the
+``evaluate``'s timeout), the table's own where that query fails, counted by reason in the
+stats.  Training and evaluation ticks, of one lane or many, take the same path: the policy
+(:class:`agents.policy.Learning` in training) answers every lane.  Evaluation ticks are
+handled on the main thread (a query may wait), not in the subscriber's callback.  The agent
+leaves on ``world/evaluation``.
 """
 
 from __future__ import annotations
@@ -139,13 +141,14 @@ class AgentProcess:
             self._fatal = exc
             self._finished.set()
 
-    def _answered_again(self, tick: int, payload: bytes) -> bool:
-        """For a tick already answered (under the lock): the world's resend of the same bytes
+    def _answered_again(self, payload: bytes) -> bool:
+        """For the tick answered last (under the lock): the world's resend of the same bytes
         gets the same reply again, a different observation is dropped ("conflict"); True if
         the observation was dealt with here."""
-        if tick != self._last_tick or self._last_reply is None:
+        if self._last_reply is None:
             return False
         if payload != self._last_obs:
+            tick = self._last_tick
             self.drops.drop("obs", "conflict", f"a different observation for tick {tick}")
             return True
         self.duplicates += 1
@@ -160,9 +163,6 @@ class AgentProcess:
             self.drops.drop("obs", exc.reason, exc)
             return
         ev = self._eval_msg
-        if ev is None and msg.method is None and self.replicas == 1 == len(msg.episode):
-            self._train_one_lane(msg, payload)  # a plain run's tick
-            return
         if (ev is not None) != (msg.method is not None):
             why = "a training tick during the evaluation" if ev else "an evaluation tick"
             self.drops.drop("obs", "phase", f"tick {msg.tick}: {why}")
@@ -179,7 +179,7 @@ class AgentProcess:
             return
         policy = self._policy
         with self._lock:
-            if self._answered_again(msg.tick, payload):
+            if msg.tick == self._last_tick and self._answered_again(payload):
                 return
             if msg.tick != self._expected_tick:
                 why = "stale-tick" if msg.tick < self._expected_tick else "unexpected-tick"
@@ -211,42 +211,6 @@ class AgentProcess:
             st["ticks"] += 1
             st["answered"] += answered
             st["fallbacks"].update(failures)
-
-    def _train_one_lane(self, msg: Obs, payload: bytes) -> None:
-        """:meth:`_handle` for a training tick of one lane (a plain run), without the lane
-        loops: the same checks, drops, decisions and reply."""
-        robot = self.robot
-        state = None
-        if msg.episode[0] is not None:
-            try:
-                state = self._space.index(msg.observation[0])
-            except ValueError as exc:
-                self.drops.drop("obs", "range", exc)
-                return
-        tick = msg.tick
-        with self._lock:
-            if tick == self._last_tick and self._answered_again(tick, payload):
-                return
-            if tick != self._expected_tick:
-                why = "stale-tick" if tick < self._expected_tick else "unexpected-tick"
-                self.drops.drop("obs", why, f"tick {tick}, expected tick {self._expected_tick}")
-                return
-            self._expected_tick = tick + 1
-            # the learner's state is the lock's; Learning.decide is Robot.decide, of one lane
-            terminated, truncated = msg.terminated[0], msg.truncated[0]
-            actions = [robot.decide_one(state, msg.reward[0], terminated, truncated)]
-            if terminated or truncated:  # an idle lane never ends
-                robot.learn()  # a snapshot may be due: the tick's updates come first
-                self._count_episode()
-            if not self._final_acked:
-                reply = Act.pack(tick, actions, self._saved)
-                self._last_tick, self._last_reply, self._last_obs = tick, reply, payload
-                self._act_pub.put(reply)
-                robot.learn()  # after the answer is on its way (see Robot.decide)
-                return
-        self._writer.flush()  # the run's last answer, once the final snapshot is on disk
-        with self._lock:
-            self._reply(tick, actions, payload)
 
     def _reply(self, tick: int, actions, payload: bytes, answered=0, failures=None) -> None:
         """Send (and keep, for resends) the answer to ``tick`` (caller holds the lock).  Its

@@ -12,7 +12,7 @@ import zenoh
 
 from bus.approximation import ActRequest, ActResult, ErrorReply, FitRequest, FitResult
 from bus.codec import MessageError
-from bus.errors import ReasonError
+from bus.errors import AskFailed, ReasonError
 from bus.keys import Keys
 from bus.session import payload_bytes
 
@@ -103,7 +103,6 @@ def bus_ask(client: ApproximatorClient, agent_id: int, method: str, *, timeout: 
     """``agents.policy.Greedy``'s ask over the bus: one ``approximator/act`` query for
     a batch of states, waiting at most ``timeout``; this agent's column of the answer, or
     ``AskFailed`` with the reason (``timeout``, or the service's error reply's)."""
-    from agents.policy import AskFailed
 
     def ask(observations: Sequence[Sequence[int]]) -> list[int]:
         try:

@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from approximator.base import (
+    Approximator,
     FitReport,
     ModelError,
     pack_array,
@@ -35,7 +36,6 @@ from approximator.base import (
     unpack_array,
 )
 from approximator.data import FEATURES, TrainingData, features
-from approximator.kernel import NearestDistance
 from world.spaces import MultiDiscrete
 
 PAPER_HIDDEN = {6: (50, 20, 10), 16: (40, 25, 15, 10)}  # Table 2 (grid), Table 5 (arena)
@@ -85,7 +85,7 @@ def build_network(n_in: int, hidden: tuple[int, ...], n_out: int, activation: st
     return nn.Sequential(*layers).double()
 
 
-class MLPApproximator:
+class MLPApproximator(Approximator):
     """Eq. 22 on the visited states: ``paper`` or ``ours`` (see the module docstring)."""
 
     method = "mlp"
@@ -133,12 +133,8 @@ class MLPApproximator:
             "features": feats,
             "seed": int(seed),
         }
-        self.space: MultiDiscrete | None = None
         self.net: nn.Sequential | None = None
-        self._n_agents = 0
-        self._n_actions = 0
         self._hidden: tuple[int, ...] = ()
-        self._train_obs: np.ndarray | None = None
         self.epochs_run = 0
 
     # -- shape ----------------------------------------------------------------------------
@@ -169,8 +165,7 @@ class MLPApproximator:
                 self._fit_paper(x, acts, mask, gen)
             else:
                 self._fit_ours(x, acts, mask, gen)
-        self._train_obs = data.observations.astype(np.float64)
-        self._near = NearestDistance(self._train_obs)
+        self._fitted_on(data.observations)
         seconds = time.perf_counter() - t0
         return FitReport(
             data.n_samples, training_accuracy(self, data), seconds, {"epochs": self.epochs_run}
@@ -258,24 +253,14 @@ class MLPApproximator:
 
     def to_bytes(self) -> bytes:
         body = {
-            "options": self.options,
-            "space": self.space.to_dict(),
-            "n_agents": self._n_agents,
-            "n_actions": self._n_actions,
-            "hidden": list(self._hidden),
-            "epochs_run": self.epochs_run,
-            "train_obs": pack_array(self._train_obs),
+            **self._body(hidden=list(self._hidden), epochs_run=self.epochs_run),
             "weights": {k: pack_array(v) for k, v in self.weights().items()},
         }
         return pack_model(self.method, body)
 
     @classmethod
     def from_body(cls, body: dict) -> MLPApproximator:
-        m = cls(**body["options"])
-        m.space = MultiDiscrete.from_dict(body["space"])
-        m._n_agents, m._n_actions = int(body["n_agents"]), int(body["n_actions"])
-        m._train_obs = unpack_array(body["train_obs"])
-        m._near = NearestDistance(m._train_obs)
+        m = cls._from_common(body)
         m.options["hidden"] = list(body["hidden"])
         m.net = m._make_net(len(m.space.low))
         m.options["hidden"] = body["options"]["hidden"]

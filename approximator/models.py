@@ -20,6 +20,7 @@ from approximator import actions
 from approximator.base import (
     FORMAT,
     VERSION,
+    Approximator,
     FitReport,
     ModelError,
     pack_array,
@@ -28,14 +29,14 @@ from approximator.base import (
     unpack_array,
 )
 from approximator.data import FEATURES, TrainingData, agent_groups, features, informed
-from approximator.kernel import NadarayaWatson, NearestDistance
+from approximator.kernel import NadarayaWatson
 from world.spaces import MultiDiscrete
 
 METHODS = ("kernel", "mlp")
 SAMPLES = ("visited", "informed")
 
 
-class KernelApproximator:
+class KernelApproximator(Approximator):
     """Nadaraya-Watson on the visited states, one regression per group of agents that
     visited the same states, decoded with an action mode (:mod:`approximator.actions`)."""
 
@@ -80,11 +81,7 @@ class KernelApproximator:
         except ValueError as exc:
             raise ModelError(str(exc)) from exc
         self.mode = mode
-        self.space: MultiDiscrete | None = None
         self._groups: list[tuple[list[int], np.ndarray, NadarayaWatson]] = []
-        self._n_agents = 0
-        self._n_actions = 0
-        self._train_obs: np.ndarray | None = None
 
     def _weights(self, col: int, d: int) -> np.ndarray:
         """Feature weights of agent ``col``: the observation is read as equal per-agent
@@ -127,8 +124,7 @@ class KernelApproximator:
             y = actions.targets(data, self.mode, cols)[rows]
             nw = NadarayaWatson(o["bandwidth"], estimator=o["estimator"], seed=o["seed"])
             self._groups.append((cols, w, nw.fit(x, y)))
-        self._train_obs = data.observations.astype(np.float64)
-        self._near = NearestDistance(self._train_obs)
+        self._fitted_on(data.observations)
         seconds = time.perf_counter() - t0
         return FitReport(
             data.n_samples,
@@ -168,11 +164,7 @@ class KernelApproximator:
     # -- persistence ----------------------------------------------------------------------
     def to_bytes(self) -> bytes:
         body = {
-            "options": self.options,
-            "space": self.space.to_dict() if self.space else None,
-            "n_agents": self._n_agents,
-            "n_actions": self._n_actions,
-            "train_obs": pack_array(self._train_obs),
+            **self._body(),
             "groups": [
                 {
                     "cols": cols,
@@ -188,11 +180,7 @@ class KernelApproximator:
 
     @classmethod
     def from_body(cls, body: dict) -> KernelApproximator:
-        m = cls(**body["options"])
-        m.space = MultiDiscrete.from_dict(body["space"])
-        m._n_agents, m._n_actions = int(body["n_agents"]), int(body["n_actions"])
-        m._train_obs = unpack_array(body["train_obs"])
-        m._near = NearestDistance(m._train_obs)
+        m = cls._from_common(body)
         for g in body["groups"]:
             nw = NadarayaWatson(float(g["bandwidth_"]), estimator=m.options["estimator"])
             nw.fit(unpack_array(g["X"]), unpack_array(g["Y"]))

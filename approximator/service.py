@@ -35,7 +35,6 @@ from operator import itemgetter
 
 import numpy as np
 import zenoh
-from msgpack import packb
 from zenoh.handlers import Callback
 
 from approximator.base import ModelError
@@ -69,9 +68,9 @@ def act_result_bytes(
     distance: tuple[float, ...],
     agent: int | None = None,
 ) -> bytes:
-    """``ActResult(...).encode()`` without building the message (the act path): every
-    agent's actions, or ``agent``'s column alone (RequestError if it is not one of
-    ``agents``)."""
+    """The act reply's bytes (:meth:`bus.approximation.ActResult.pack`): every agent's
+    actions, or ``agent``'s column alone (RequestError if it is not one of ``agents``;
+    MessageError if the reply would be oversized)."""
     if agent is not None:
         try:
             col = agents.index(agent)
@@ -81,12 +80,7 @@ def act_result_bytes(
             ) from None
         agents = (agent,)
         rows = tuple([(r[col],) for r in rows])
-    body = {"v": 1, "kind": "act_result", "method": method, "version": version,
-            "agents": agents, "actions": rows, "distance": distance}  # fmt: skip
-    data = packb(body)
-    if len(data) > ActResult.max_bytes:
-        raise RequestError("oversized", f"a reply of {len(data)} bytes > {ActResult.max_bytes}")
-    return data
+    return ActResult.pack(method, version, agents, rows, distance)
 
 
 class ApproximatorService:
@@ -117,7 +111,7 @@ class ApproximatorService:
         self._info: WorldInfo | None = store.load_info()
         self._models: dict[str, tuple[object, dict]] = store.load_models()
         for model, _ in self._models.values():  # warm up before the first query
-            model.act(model._train_obs[:1])
+            model.act(model.train_observations[:1])
         self._answers = None
         self._act_key: zenoh.KeyExpr | None = None
         self._answers_watched = False
@@ -300,8 +294,8 @@ class ApproximatorService:
             self._answers.put(Answer(req.method, version, req.states, rows, latency).encode())
 
     def act(self, states, method: str, agent: int | None = None) -> ActResult:
-        """Actions for ``states`` (every agent's, or ``agent``'s alone); RequestError says
-        why not."""
+        """Actions for ``states`` (every agent's, or ``agent``'s alone); RequestError (or
+        MessageError, for an oversized reply) says why not."""
         version, agents, rows, distance = self.answer(tuple(map(tuple, states)), method)
         return ActResult.decode(act_result_bytes(method, version, agents, rows, distance, agent))
 

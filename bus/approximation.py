@@ -28,6 +28,7 @@ from bus.codec import (
     string,
     uint,
 )
+from bus.codec import _packb as packb
 from bus.run import agent_ids
 from bus.ticks import APPROX_METHODS
 
@@ -154,6 +155,26 @@ class ActResult(Message):
     distance: tuple[float, ...] = field_of(
         numbers, "per state, distance to the nearest training state"
     )
+
+    @classmethod
+    def pack(
+        cls,
+        method: str,
+        version: int,
+        agents: tuple[int, ...],
+        actions: tuple[tuple[int, ...], ...],
+        distance: tuple[float, ...],
+    ) -> bytes:
+        """``ActResult(...).encode()`` without building the message (the service's act path):
+        the same bytes, for values the service itself produced (no validation); an oversized
+        reply is refused as encode refuses it."""
+        body = {"v": cls.schema_version, "kind": cls.kind, "method": method, "version": version,
+                "agents": agents, "actions": actions, "distance": distance}  # fmt: skip
+        data = packb(body, use_bin_type=True)
+        if len(data) > cls.max_bytes:
+            raise MessageError("oversized", f"{cls.kind} message of {len(data)} bytes > "
+                               f"{cls.max_bytes}")  # fmt: skip
+        return data
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> ActResult:

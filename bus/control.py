@@ -79,10 +79,10 @@ class RolledBack(Message):
 class Evaluate(Message):
     """world -> agent (the payload of a query on ``agent/<id>/control``): the run's training
     is over and its evaluation begins.  The agent acts greedily (eq. 26) from its final
-    learner, learns nothing, expects ``tick`` next (``eval_obs``) and replies ``evaluating``;
-    it asks ``approximator/act`` (each query waiting at most ``timeout``) for the states its
-    table does not know (``ask``).  Sent again, with a new generation, when the world
-    restarts a pass (an agent rejoined)."""
+    learner, learns nothing, expects ``tick`` next (an ``obs`` with ``method`` set) and
+    replies ``evaluating``; it asks ``approximator/act`` (each query waiting at most
+    ``timeout``) for the states its table does not know (``ask``).  Sent again, with a new
+    generation, when the world restarts a pass (an agent rejoined)."""
 
     kind: ClassVar[str] = "evaluate"
     max_bytes: ClassVar[int] = 4096
@@ -90,7 +90,10 @@ class Evaluate(Message):
     tick: int = field_of(uint, "the first evaluation tick the agent will be sent")
     starts: str = field_of(string, "the start set's name (the world's evaluation_starts)")
     n_starts: int = field_of(uint, "starts in the set: each is played once per method")
-    lanes: int = field_of(lanes, f"starts played at once (entries of each eval_obs), 1-{MAX_LANES}")
+    lanes: int = field_of(
+        lanes,
+        f"starts played at once (the lanes of each evaluation obs), 1-{MAX_LANES}",
+    )
     methods: tuple[str, ...] = field_of(_eval_methods, "the passes, in order: qtable, kernel, mlp")
     ask: str = field_of(_ask_mode, "when to ask the approximator: unvisited or uninformed states")
     escape: bool = field_of(boolean, "loop escape (not eq. 26): see `wolfpack eval --escape`")

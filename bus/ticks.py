@@ -46,14 +46,14 @@ APPROX_METHODS = ("kernel", "mlp")
 EVAL_METHODS = ("qtable", *APPROX_METHODS)
 """An evaluation's passes: the Q-tables alone, then with each approximator."""
 
-_RETIRED_OBS = (
-    "carried {what}; since obs version 3 every obs carries a list per lane (one entry for a "
-    "plain run) and `method` (absent in training), for training and evaluation alike"
-)
-_RETIRED_ACT = (
-    "answered {what}; since act version 3 every act carries one action per lane, `saved`, "
-    "and in an evaluation `answered` and `fallbacks`"
-)
+
+def _retired(what: str) -> dict[int, str]:
+    """The refusals of a tick message's versions 1 (one world) and 2 (replicas): ``what``
+    names what the old version carried (at ``{}``) and what version 3 carries instead."""
+    return {
+        1: what.format("one world"),
+        2: what.format("the replicas of a replicated run"),
+    }
 
 
 def _optional_method(name: str, v: Any) -> str | None:
@@ -67,12 +67,27 @@ def _optional_counts(name: str, v: Any) -> dict | None:
 _LISTS = ("episode", "step", "observation", "reward", "terminated", "truncated")
 
 
-def _ints_ok(o: list) -> bool:
-    """A non-empty list of 32-bit ints (bools excluded)."""
-    for x in o:
-        if x.__class__ is not int:
+def _lane_ok(e: Any, s: Any, o: Any, r: Any, t: Any, u: Any) -> bool:
+    """One lane of an obs (episode, step, observation, reward, terminated, truncated) as the
+    validators accept it, inline (:meth:`Obs.decode`, every tick)."""
+    if not (
+        (e is None or (e.__class__ is int and 0 <= e < I63))
+        and s.__class__ is int
+        and 0 <= s < I63
+        and o.__class__ is list
+        and len(o) <= MAX_VECTOR
+        and (r.__class__ is float or r.__class__ is int)
+        and math.isfinite(r)
+        and t.__class__ is bool
+        and u.__class__ is bool
+        and (e is None) == (not o)  # an idle lane has no observation and does not end
+        and (e is not None or not (t or u))
+    ):
+        return False
+    for x in o:  # noqa: SIM110 (a loop: faster than all() of a generator)
+        if x.__class__ is not int or not -I31 <= x < I31:
             return False
-    return min(o) >= -I31 and max(o) < I31
+    return True
 
 
 def _actions_ok(action: list) -> bool:
@@ -92,10 +107,10 @@ class Obs(Message):
     kind: ClassVar[str] = "obs"
     max_bytes: ClassVar[int] = 256 * 1024  # 1,024 lanes of the arena's joint observation: ~100 KiB
     schema_version: ClassVar[int] = 3
-    retired: ClassVar[dict[int, str]] = {
-        1: _RETIRED_OBS.format(what="one world"),
-        2: _RETIRED_OBS.format(what="the replicas of a replicated run"),
-    }
+    retired: ClassVar[dict[int, str]] = _retired(
+        "carried {}; since obs version 3 every obs carries a list per lane (one entry for a "
+        "plain run) and `method` (absent in training), for training and evaluation alike"
+    )
     retired_kinds: ClassVar[dict[str, str]] = {
         "eval_obs": "an evaluation tick is an obs (version 3) with `method` set"
     }
@@ -157,50 +172,6 @@ class Obs(Message):
         method = get("method")
         # the validators' checks, inline (one pass over the lanes): this arrives every tick
         if (
-            episode.__class__ is list
-            and len(episode) == 1  # one lane (a plain run): no per-lane loop
-            and tick.__class__ is int
-            and 0 <= tick < I63
-            and step.__class__ is list
-            and obs.__class__ is list
-            and reward.__class__ is list
-            and terminated.__class__ is list
-            and truncated.__class__ is list
-            and len(step) == len(obs) == len(reward) == len(terminated) == len(truncated) == 1
-            and (method is None or method in EVAL_METHODS)
-        ):
-            e, s, o, r = episode[0], step[0], obs[0], reward[0]
-            t, u = terminated[0], truncated[0]
-            if (
-                e.__class__ is int
-                and 0 <= e < I63
-                and s.__class__ is int
-                and 0 <= s < I63
-                and o.__class__ is list
-                and 0 < len(o) <= MAX_VECTOR
-                and (r.__class__ is float or r.__class__ is int)
-                and math.isfinite(r)
-                and t.__class__ is bool
-                and u.__class__ is bool
-            ):
-                for x in o:
-                    if x.__class__ is not int or not -I31 <= x < I31:
-                        break
-                else:
-                    return cls._fill(
-                        {
-                            "tick": tick,
-                            "episode": (e,),
-                            "step": (s,),
-                            "observation": (tuple(o),),
-                            "reward": (float(r),),
-                            "terminated": (t,),
-                            "truncated": (u,),
-                            "method": method,
-                        }
-                    )
-            return cls._from_body(body)  # raises with the precise reason (or: an idle lane)
-        if (
             tick.__class__ is int
             and 0 <= tick < I63
             and episode.__class__ is list
@@ -212,43 +183,20 @@ class Obs(Message):
             and truncated.__class__ is list
             and len(step) == n == len(obs) == len(reward) == len(terminated) == len(truncated)
             and (method is None or method in EVAL_METHODS)
+            and all(map(_lane_ok, episode, step, obs, reward, terminated, truncated))
         ):
-            for e, s, o, r, t, u in zip(
-                episode, step, obs, reward, terminated, truncated, strict=False
-            ):
-                if not (
-                    (e is None or (e.__class__ is int and 0 <= e < I63))
-                    and s.__class__ is int
-                    and 0 <= s < I63
-                    and o.__class__ is list
-                    and len(o) <= MAX_VECTOR
-                    and (r.__class__ is float or r.__class__ is int)
-                    and math.isfinite(r)
-                    and t.__class__ is bool
-                    and u.__class__ is bool
-                    and (e is None) == (not o)
-                    and (e is not None or not (t or u))
-                ):
-                    break
-                for x in o:
-                    if x.__class__ is not int or not -I31 <= x < I31:
-                        break
-                else:
-                    continue
-                break
-            else:
-                return cls._fill(
-                    {
-                        "tick": tick,
-                        "episode": tuple(episode),
-                        "step": tuple(step),
-                        "observation": tuple(map(tuple, obs)),
-                        "reward": tuple(map(float, reward)),
-                        "terminated": tuple(terminated),
-                        "truncated": tuple(truncated),
-                        "method": method,
-                    }
-                )
+            return cls._fill(
+                {
+                    "tick": tick,
+                    "episode": tuple(episode),
+                    "step": tuple(step),
+                    "observation": tuple(map(tuple, obs)),
+                    "reward": tuple(map(float, reward)),
+                    "terminated": tuple(terminated),
+                    "truncated": tuple(truncated),
+                    "method": method,
+                }
+            )
         return cls._from_body(body)  # raises with the precise reason
 
     @classmethod
@@ -274,10 +222,10 @@ class Act(Message):
     kind: ClassVar[str] = "act"
     max_bytes: ClassVar[int] = 64 * 1024
     schema_version: ClassVar[int] = 3
-    retired: ClassVar[dict[int, str]] = {
-        1: _RETIRED_ACT.format(what="one world"),
-        2: _RETIRED_ACT.format(what="the replicas of a replicated run"),
-    }
+    retired: ClassVar[dict[int, str]] = _retired(
+        "answered {}; since act version 3 every act carries one action per lane, `saved`, "
+        "and in an evaluation `answered` and `fallbacks`"
+    )
     retired_kinds: ClassVar[dict[str, str]] = {
         "eval_act": "an evaluation tick is answered by an act (version 3)"
     }
@@ -331,11 +279,7 @@ class Act(Message):
             and (saved is None or (saved.__class__ is int and 0 <= saved < I63))
             and (answered is None or (answered.__class__ is int and 0 <= answered < I63))
             and fallbacks is None
-            and (
-                (a := action[0]) is None or (a.__class__ is int and 0 <= a < 65536)
-                if len(action) == 1  # one lane: no loop
-                else _actions_ok(action)
-            )
+            and _actions_ok(action)
         ):
             return cls._fill(
                 {
@@ -352,11 +296,7 @@ class Act(Message):
     def decode_for(cls, payload: bytes, n_actions: int, lanes: int) -> Act:
         """Decode and check against the world's action space and the tick's lanes."""
         msg = cls.decode(payload)
-        action = msg.action
-        one = lanes == 1 and len(action) == 1  # a plain run's answer: no loop
-        if one and (action[0] is None or action[0] < n_actions):
-            return msg
-        check_actions(action, n_actions, lanes)
+        check_actions(msg.action, n_actions, lanes)
         return msg
 
     @property

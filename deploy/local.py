@@ -24,6 +24,7 @@ from learner.wolf_phc import WoLFPHC
 from storage.rundir import RunDir
 from world.base import World
 from world.episodes import EpisodeSummary, Lockstep
+from world.lanes import Schedule
 from world.spaces import MultiDiscrete
 
 log = logging.getLogger("wolfpack.train")
@@ -48,13 +49,14 @@ def make_robots(spec: RunSpec, n_actions: int, space: MultiDiscrete) -> list[Rob
 
 
 def play(
-    schedule,
+    schedule: Schedule,
     robots: Sequence[Robot],
     policies: Sequence,
     on_ended: Callable[[list], None] | None = None,
 ) -> None:
-    """The lockstep with the robots called directly, for any schedule (training's
-    ``world.episodes.Lockstep``, the evaluation's ``world.evaluation.EvaluationLoop``): what
+    """The lockstep with the robots called directly, for any schedule
+    (:class:`world.lanes.Schedule`: training's ``world.episodes.Lockstep``, the
+    evaluation's ``world.evaluation.EvaluationLoop``): what
     the world server and the agent processes do together over the bus, each robot answering
     every lane of a tick with its policy (``agents.policy``) and then doing what can wait.
     ``on_ended`` gets what ended at each tick (episode summaries, evaluation episodes)."""

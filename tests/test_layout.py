@@ -4,8 +4,8 @@ inside a function is an arrow all the same, only a later one).
 
 * no import cycles between the project's modules;
 * the pure core never imports Zenoh, not even through another project module;
-* no arrows up: ``storage/`` and ``learner/`` import nothing above them, ``bus/`` nothing of
-  the packages built on it.
+* no arrows up: every package stands on a floor of the house (:data:`FLOORS`) and imports
+  only packages of the floors below its own.
 
 A module's edges go to the project modules it names; importing ``a.b.c`` also runs the
 packages ``a`` and ``a.b`` first, which is not counted (a package's ``__init__`` may import
@@ -29,12 +29,17 @@ PURE_CORE_EXCEPT = {"world.server", "approximator.service", "approximator.client
 PURE_CORE_PACKAGES = ("world", "learner", "approximator", "storage")
 PURE_CORE_MODULES = {"agents.robot", "agents.evaluate"}
 
-# package -> the packages it must not import
-NOT_ABOVE = {
-    "storage": {"world", "agents", "approximator", "bus", "viewer", "deploy"},
-    "learner": {"world", "agents", "approximator", "bus", "viewer", "deploy", "storage"},
-    "bus": {"world", "agents", "approximator", "viewer", "deploy"},
-}
+# The house, floor by floor from the ground: a package imports only packages of lower floors
+# (none of its own floor, none above).
+FLOORS: tuple[tuple[str, ...], ...] = (
+    ("learner",),  # WoLF-PHC and its snapshots: plain Python and numpy
+    ("storage",),  # the run directory (reads snapshots)
+    ("bus",),  # the wire contract (and the errors both sides of it raise)
+    ("world",),  # the worlds and their lockstep; world.server wraps them in the bus
+    ("agents", "approximator", "viewer"),  # the robot, the approximators, the drawings
+    ("deploy",),  # the entry points: everything below
+)
+FLOOR = {pkg: level for level, pkgs in enumerate(FLOORS) for pkg in pkgs}
 
 
 def _modules() -> dict[str, Path]:
@@ -203,11 +208,29 @@ def test_the_pure_core_never_imports_zenoh():
     assert not bad, "\n".join(bad)
 
 
-def test_no_arrows_up():
-    bad = [
-        f"{m} imports {t}"
-        for m in sorted(EDGES)
-        for t in sorted(EDGES[m])
-        if _within(t, NOT_ABOVE.get(m.split(".")[0], ()))
+def _arrows_up(edges: dict[str, set[str]]) -> list[str]:
+    """Every import of a package of the importer's own floor or above (within a package
+    anything goes)."""
+    bad = []
+    for m in sorted(edges):
+        pkg = m.split(".")[0]
+        for t in sorted(edges[m]):
+            target = t.split(".")[0]
+            if target != pkg and FLOOR[target] >= FLOOR[pkg]:
+                bad.append(f"{m} imports {t} (floor {FLOOR[pkg]} -> {FLOOR[target]})")
+    return bad
+
+
+def test_every_package_has_a_floor_and_an_arrow_up_is_caught():
+    assert sorted(FLOOR) == sorted(PACKAGES)
+    # the arrow issue 21 found: an import inside a function of approximator/client.py
+    toy = {"approximator.client": {"agents.policy", "bus.errors"}, "bus.errors": set()}
+    assert _arrows_up(toy) == ["approximator.client imports agents.policy (floor 4 -> 4)"]
+    assert _arrows_up({"bus.ticks": {"world.lanes"}, "world.lanes": {"world.base"}}) == [
+        "bus.ticks imports world.lanes (floor 2 -> 3)"
     ]
+
+
+def test_no_arrows_up():
+    bad = _arrows_up(EDGES)
     assert not bad, "\n".join(bad)

@@ -11,10 +11,10 @@ r + L, r + 2L, ... one after the other, so a pass of n starts takes about n / L 
 worth of ticks.  Greedy episodes learn nothing and each starts from its own start, so the
 results do not depend on the number of lanes or on the order the starts are played in.
 
-It is a *schedule* like :class:`world.episodes.Lockstep` (the same ``tick``, ``finished``,
-``lanes``, ``views``, ``expected_nil`` and ``advance``) and knows nothing of agents: each
-tick every agent is shown a :class:`world.episodes.LaneViews` (``episode``: the index of the
-lane's start; ``method``: the pass) and answers one action per lane (None where the lane is
+It is a *schedule* (:class:`world.lanes.Schedule`) like :class:`world.episodes.Lockstep`,
+with the same lanes (:class:`world.lanes.Lanes`), and knows nothing of agents: each tick
+every agent is shown a :class:`world.lanes.LaneViews` (``episode``: the index of the lane's
+start; ``method``: the pass) and answers one action per lane (None where the lane is
 idle or its episode ended at that tick).  A pass begins as soon as the one before it ends,
 at the next tick.  The in-process evaluation (``deploy.local.play``) and the world server's
 tick driver drive the same loop.
@@ -31,7 +31,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from world.base import DELIVERED, Observation, Start, World
-from world.episodes import LaneViews
+from world.lanes import Lanes
 
 EPISODE_BASE = 1 << 32
 """Evaluation episodes are numbered from here (``World.reset(episode=...)``), apart from
@@ -85,9 +85,11 @@ class EvalEpisode:
     frames: tuple[dict, ...] = ()  # World.frame() after the reset and each step, if kept
 
 
-class EvaluationLoop:
+class EvaluationLoop(Lanes):
     """Every start of ``starts`` played once per method of ``methods`` in ``len(envs)``
     lanes, one tick at a time (see the module docstring)."""
+
+    _over = "the evaluation is over"
 
     def __init__(
         self,
@@ -102,25 +104,15 @@ class EvaluationLoop:
             raise ValueError(f"1..{len(starts)} lanes for {len(starts)} starts, not {len(envs)}")
         if not methods:
             raise ValueError("an evaluation needs at least one method")
-        self.envs = list(envs)
-        self.lanes = len(self.envs)
-        self.n_agents = self.envs[0].n_agents
+        super().__init__(envs, start_tick)
         self.starts = list(starts)
         self.methods = list(methods)
         self.keep_frames = frames
-        self.tick = start_tick
-        self.finished = False
         self.results: dict[str, list[EvalEpisode | None]] = {}
         self.answered: dict[str, int] = {}  # per method: agent-steps the approximator answered
         self.failures: dict[str, Counter] = {}  # per method: failed queries by reason
-        n = self.lanes
-        self._start: list[int | None] = [None] * n
-        self._path: list[list[Observation]] = [[] for _ in range(n)]
-        self._frames: list[list[dict]] = [[] for _ in range(n)]
-        self._obs: list[tuple[Observation, ...]] = [()] * n
-        self._rewards: list[tuple[float, ...]] = [(0.0,) * self.n_agents] * n
-        self._terminated = [False] * n
-        self._truncated = [False] * n
+        self._path: list[list[Observation]] = [[] for _ in range(self.lanes)]
+        self._frames: list[list[dict]] = [[] for _ in range(self.lanes)]
         self._pass = -1
         self._next_pass()
 
@@ -142,49 +134,16 @@ class EvaluationLoop:
         for r in range(self.lanes):
             self._begin_episode(r, r)
 
-    def _begin_episode(self, lane: int, start: int | None) -> None:
-        self._terminated[lane] = self._truncated[lane] = False
-        self._rewards[lane] = (0.0,) * self.n_agents
-        if start is None or start >= len(self.starts):
-            self._start[lane] = None
-            self._obs[lane] = ()
+    def _begin_episode(self, lane: int, start: int) -> None:
+        """Lane ``lane`` plays start ``start`` next (is idle once the pass has none left)."""
+        if start >= len(self.starts):
+            self._idle(lane)
             return
         env = self.envs[lane]
         joint = env.reset(self.starts[start], episode=EPISODE_BASE + start)
-        self._start[lane] = start
-        self._obs[lane] = env.observations()
+        self._begin(lane, start, env.observations())
         self._path[lane] = [joint]
         self._frames[lane] = [env.frame()] if self.keep_frames else []
-
-    # -- ticks -------------------------------------------------------------------------------
-    def views(self) -> list[LaneViews]:
-        """What each agent observes at the current tick, in every lane."""
-        if self.finished:
-            raise RuntimeError("the evaluation is over")
-        start = tuple(self._start)
-        step = tuple(0 if s is None else e.steps for s, e in zip(start, self.envs, strict=True))
-        term, trunc = tuple(self._terminated), tuple(self._truncated)
-        method = self.methods[self._pass]
-        return [
-            LaneViews(
-                self.tick,
-                start,
-                step,
-                tuple(() if s is None else o[i] for s, o in zip(start, self._obs, strict=True)),
-                tuple(r[i] for r in self._rewards),
-                term,
-                trunc,
-                method,
-            )
-            for i in range(self.n_agents)
-        ]
-
-    def expected_nil(self) -> tuple[bool, ...]:
-        """Per lane: agents answer None there this tick (idle, or its episode ended)."""
-        return tuple(
-            s is None or t or u
-            for s, t, u in zip(self._start, self._terminated, self._truncated, strict=True)
-        )
 
     def advance(
         self,
@@ -197,38 +156,35 @@ class EvaluationLoop:
         returns the episodes that ended at this tick.  When the last lane of a pass is
         done the next pass begins (or the evaluation is finished)."""
         if self.finished:
-            raise RuntimeError("the evaluation is over")
+            raise RuntimeError(self._over)
         method = self.methods[self._pass]
         self.answered[method] += answered
         if failures:
             self.failures[method].update(failures)
-        self.tick += 1
-        ended = []
+        ended = self._advance_lanes(actions)
         results = self.results[method]
-        for r in range(self.lanes):
-            start = self._start[r]
-            if start is None:
-                continue
-            env = self.envs[r]
-            if self._terminated[r] or self._truncated[r]:
-                outcome = env.outcome
-                ep = EvalEpisode(start, env.steps, outcome == DELIVERED, outcome,
-                                 tuple(self._path[r]), tuple(self._frames[r]))  # fmt: skip
-                results[start] = ep
-                ended.append(ep)
-                self._begin_episode(r, start + self.lanes)
-                continue
-            res = env.step([a[r] for a in actions])  # type: ignore[misc]
-            self._obs[r] = res.observations
-            self._rewards[r] = res.rewards
-            self._path[r].append(res.observation)
-            if self.keep_frames:
-                self._frames[r].append(env.frame())
-            self._terminated[r] = res.terminated
-            self._truncated[r] = res.truncated
-        if all(s is None for s in self._start):
+        for ep in ended:
+            results[ep.start] = ep
+        if self._episode.count(None) == self.lanes:  # the pass is done
             self._next_pass()
         return ended
+
+    def _advance_lane(self, r: int, joint: Sequence[int | None]) -> EvalEpisode | None:
+        """One lane's tick: its episode if it ended at the last tick (the lane takes its
+        next start), else its world stepped with ``joint`` (None)."""
+        env = self.envs[r]
+        start = self._episode[r]
+        if self._terminated[r] or self._truncated[r]:
+            outcome = env.outcome
+            ep = EvalEpisode(start, env.steps, outcome == DELIVERED, outcome,
+                             tuple(self._path[r]), tuple(self._frames[r]))  # fmt: skip
+            self._begin_episode(r, start + self.lanes)
+            return ep
+        res = self._step_lane(r, joint)
+        self._path[r].append(res.observation)
+        if self.keep_frames:
+            self._frames[r].append(env.frame())
+        return None
 
     def episodes(self, method: str) -> list[EvalEpisode]:
         """The episodes of a finished pass, in the order of the starts."""

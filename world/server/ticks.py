@@ -1,7 +1,7 @@
 """The lockstep over the bus, for any schedule (training's ``world.episodes.Lockstep`` or
 the evaluation's ``world.evaluation.EvaluationLoop``).
 
-One tick: each agent's ``obs`` (every lane of its :class:`world.episodes.LaneViews`) goes
+One tick: each agent's ``obs`` (every lane of its :class:`world.lanes.TickViews`) goes
 out on ``agent/<id>/obs``, every agent's ``act`` for that tick comes back, the schedule
 advances.  The callback that receives a tick's last answer advances the schedule and
 publishes the next tick itself, so a tick costs no thread hand-off inside the world
@@ -20,10 +20,13 @@ from array import array
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
+from operator import is_
 
 from bus.codec import MessageError
 from bus.drops import DropCounter
 from bus.ticks import Act, Obs
+from world.lanes import Schedule
 
 log = logging.getLogger("wolfpack.world")
 
@@ -69,6 +72,8 @@ class WorldStats:
         }
 
 
+_is_nil = partial(is_, None)
+
 Advanced = Callable[[list], None]
 """Called (under the lock) with what ended at a tick the schedule just advanced."""
 
@@ -88,13 +93,12 @@ class TickDriver:
     ) -> None:
         self.obs_pubs, self.agent_ids, self.n_actions = obs_pubs, list(agent_ids), n_actions
         self.lock, self.drops, self.stats = lock, drops, stats
-        self.schedule = None
+        self.schedule: Schedule | None = None
         self.tick = -1
         self.paused = False
         self.done = threading.Event()
         self.fatal: BaseException | None = None
         self._nil: tuple[bool, ...] = ()
-        self._nil_list: list[bool] = []
         self._pending: set[int] = set()
         self._actions: dict[int, tuple] = {}
         self._reports: dict[int, tuple[int, dict]] = {}
@@ -107,7 +111,7 @@ class TickDriver:
 
     def begin(
         self,
-        schedule,
+        schedule: Schedule,
         on_advanced: Advanced,
         *,
         on_published: Callable[[object, list], None] | None = None,
@@ -141,17 +145,17 @@ class TickDriver:
         views = sched.views()
         self.tick = sched.tick
         self._nil = sched.expected_nil()
-        self._nil_list = list(self._nil)
         self._pending = set(self.agent_ids)
         self._actions = {}
         self._reports = {}
         payloads, by_view = {}, {}
         pack = Obs.pack
         for i, v in zip(self.agent_ids, views, strict=True):
-            key = (v[3], v[4])  # (observation, reward)
+            key = (v.observation, v.reward)
             p = by_view.get(key)
             if p is None:
-                p = by_view[key] = pack(*v)  # LaneViews has pack's arguments, in order
+                p = by_view[key] = pack(v.tick, v.episode, v.step, v.observation, v.reward,
+                                        v.terminated, v.truncated, v.method)  # fmt: skip
             payloads[i] = p
         self._payloads = payloads
         self._t_tick = time.perf_counter()
@@ -193,11 +197,7 @@ class TickDriver:
                 self.drops.drop("act", why, f"agent {aid} tick {msg.tick}, world at {self.tick}")
             elif aid not in self._pending:
                 self.stats.duplicates += 1
-            elif (
-                (msg.action[0] is None) != self._nil[0]
-                if lanes == 1 == len(msg.action)
-                else [a is None for a in msg.action] != self._nil_list
-            ):
+            elif tuple(map(_is_nil, msg.action)) != self._nil:
                 nil = [r for r, d in enumerate(self._nil) if d]
                 self.drops.drop(
                     "act", "protocol", f"agent {aid} tick {msg.tick}: expected nil exactly at "
