@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
+from types import MappingProxyType
 
 from agents.robot import Robot
 from bus.errors import AskFailed
@@ -31,19 +32,20 @@ Ask = Callable[[Sequence[Observation]], Sequence[int]]
 """Asks the approximator: this robot's action for each observation (one batch, in order),
 or raises :class:`AskFailed`."""
 
-Decision = tuple[list[int | None], int, dict[str, int]]
+Decision = tuple[list[int | None], int, Mapping[str, int]]
 """One action per lane (None: idle or ended), lanes the approximator answered, failed lanes
 by reason."""
+_NO_FAILURES: Mapping[str, int] = MappingProxyType({})
 
 
 def lane_states(robot: Robot, views: TickViews) -> list[int | None]:
     """The tabular state of every lane (None where idle); ValueError, before anything is
     decided, if an observation lies outside the robot's observation space."""
     index = robot.space.index
-    return [
-        None if e is None else index(o)
-        for e, o in zip(views.episode, views.observation, strict=True)
-    ]
+    states = []
+    for e, o in zip(views.episode, views.observation):  # noqa: B905 (one per lane: validated)
+        states.append(None if e is None else index(o))
+    return states
 
 
 class Learning:
@@ -51,13 +53,11 @@ class Learning:
 
     def __init__(self, robot: Robot) -> None:
         self.robot = robot
+        self.after = robot.learn  # the updates decide left for after the answer
 
     def decide(self, views: TickViews, states: Sequence[int | None]) -> Decision:
         actions = self.robot.decide(states, views.reward, views.terminated, views.truncated)
-        return actions, 0, {}
-
-    def after(self) -> None:
-        self.robot.learn()
+        return actions, 0, _NO_FAILURES
 
 
 class LoopEscape:

@@ -168,7 +168,7 @@ class AgentProcess:
             self.drops.drop("obs", "phase", f"tick {msg.tick}: {why}")
             return
         lanes = self.replicas if ev is None else ev.lanes
-        if msg.lanes != lanes or (ev is not None and msg.method not in ev.methods):
+        if len(msg.episode) != lanes or (ev is not None and msg.method not in ev.methods):
             what = f"{ev.lanes} lanes of {list(ev.methods)}" if ev else f"{lanes} lanes"
             self.drops.drop("obs", "field", f"{msg.lanes} lanes of {msg.method}: expected {what}")
             return

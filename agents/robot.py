@@ -87,34 +87,34 @@ class Robot:
         In-process and distributed runs both call decide then learn, so the learner draws
         its random numbers in the same order in both.
         """
-        if len(self._prevs) != len(states):
-            if any(p is not None for p in self._prevs):
-                raise ValueError(f"{len(states)} lanes, this robot plays {len(self._prevs)}")
-            self._prevs = [None] * len(states)
-        lanes = range(len(states))
-        return list(map(self._decide_lane, lanes, states, rewards, terminated, truncated))
-
-    def _decide_lane(
-        self, r: int, state: int | None, reward: float, terminated: bool, truncated: bool
-    ) -> int | None:
-        """Lane r's part of :meth:`decide`."""
-        if state is None:
-            return None
+        prevs = self._prevs
+        if len(prevs) != len(states):
+            if any(p is not None for p in prevs):
+                raise ValueError(f"{len(states)} lanes, this robot plays {len(prevs)}")
+            prevs = self._prevs = [None] * len(states)
         learner = self.learner
-        prev = self._prevs[r]
-        if prev is not None:
-            s, a = prev
-            if terminated or truncated or s == state:
-                learner.update(s, a, reward, state, terminated, r)
-            else:
-                self._deferred.append((s, a, reward, state, r))
-        if terminated or truncated:
-            self._prevs[r] = None
-            learner.end_episode(r)
-            return None
-        action = learner.act(state)
-        self._prevs[r] = (state, action)
-        return action
+        actions: list[int | None] = []
+        for r, state in enumerate(states):  # lane r
+            if state is None:
+                actions.append(None)
+                continue
+            term, trunc = terminated[r], truncated[r]
+            prev = prevs[r]
+            if prev is not None:
+                s, a = prev
+                if term or trunc or s == state:
+                    learner.update(s, a, rewards[r], state, term, r)
+                else:
+                    self._deferred.append((s, a, rewards[r], state, r))
+            if term or trunc:
+                prevs[r] = None
+                learner.end_episode(r)
+                actions.append(None)
+                continue
+            action = learner.act(state)
+            prevs[r] = (state, action)
+            actions.append(action)
+        return actions
 
     def learn(self) -> None:
         """Apply the updates :meth:`decide` left for later, if any (in lane order)."""

@@ -67,29 +67,6 @@ def _optional_counts(name: str, v: Any) -> dict | None:
 _LISTS = ("episode", "step", "observation", "reward", "terminated", "truncated")
 
 
-def _lane_ok(e: Any, s: Any, o: Any, r: Any, t: Any, u: Any) -> bool:
-    """One lane of an obs (episode, step, observation, reward, terminated, truncated) as the
-    validators accept it, inline (:meth:`Obs.decode`, every tick)."""
-    if not (
-        (e is None or (e.__class__ is int and 0 <= e < I63))
-        and s.__class__ is int
-        and 0 <= s < I63
-        and o.__class__ is list
-        and len(o) <= MAX_VECTOR
-        and (r.__class__ is float or r.__class__ is int)
-        and math.isfinite(r)
-        and t.__class__ is bool
-        and u.__class__ is bool
-        and (e is None) == (not o)  # an idle lane has no observation and does not end
-        and (e is not None or not (t or u))
-    ):
-        return False
-    for x in o:  # noqa: SIM110 (a loop: faster than all() of a generator)
-        if x.__class__ is not int or not -I31 <= x < I31:
-            return False
-    return True
-
-
 def _actions_ok(action: list) -> bool:
     for a in action:
         if a is not None and (a.__class__ is not int or not 0 <= a < 65536):
@@ -183,20 +160,41 @@ class Obs(Message):
             and truncated.__class__ is list
             and len(step) == n == len(obs) == len(reward) == len(terminated) == len(truncated)
             and (method is None or method in EVAL_METHODS)
-            and all(map(_lane_ok, episode, step, obs, reward, terminated, truncated))
         ):
-            return cls._fill(
-                {
-                    "tick": tick,
-                    "episode": tuple(episode),
-                    "step": tuple(step),
-                    "observation": tuple(map(tuple, obs)),
-                    "reward": tuple(map(float, reward)),
-                    "terminated": tuple(terminated),
-                    "truncated": tuple(truncated),
-                    "method": method,
-                }
-            )
+            for e, s, o, r, t, u in zip(episode, step, obs, reward, terminated, truncated):  # noqa: B905 (lengths checked)
+                if not (
+                    (e is None or (e.__class__ is int and 0 <= e < I63))
+                    and s.__class__ is int
+                    and 0 <= s < I63
+                    and o.__class__ is list
+                    and len(o) <= MAX_VECTOR
+                    and (r.__class__ is float or r.__class__ is int)
+                    and math.isfinite(r)
+                    and t.__class__ is bool
+                    and u.__class__ is bool
+                    and (e is None) == (not o)  # an idle lane has no observation, does not end
+                    and (e is not None or not (t or u))
+                ):
+                    break
+                for x in o:
+                    if x.__class__ is not int or not -I31 <= x < I31:
+                        break
+                else:
+                    continue
+                break
+            else:  # every lane passed
+                return cls._fill(
+                    {
+                        "tick": tick,
+                        "episode": tuple(episode),
+                        "step": tuple(step),
+                        "observation": tuple(map(tuple, obs)),
+                        "reward": tuple(map(float, reward)),
+                        "terminated": tuple(terminated),
+                        "truncated": tuple(truncated),
+                        "method": method,
+                    }
+                )
         return cls._from_body(body)  # raises with the precise reason
 
     @classmethod

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from operator import add
 
 from world.base import DELIVERED, Observation, World
 from world.lanes import Lanes
@@ -112,8 +111,8 @@ class Lockstep(Lanes):
         self.done = start_episode  # episodes finished
         n = self.lanes
         self._joint: list[Observation] = [()] * n
-        self._returns: list[tuple[float, ...]] = [self._unrewarded] * n
-        self._shaped: list[tuple[float, ...]] = [self._unrewarded] * n
+        self._returns: list[list[float]] = [[0.0] * self.n_agents for _ in range(n)]
+        self._shaped: list[list[float]] = [[0.0] * self.n_agents for _ in range(n)]
         self._phi: list[tuple[float, ...]] = [()] * n  # with shaping: Phi of each lane's state
         self._start_free()
 
@@ -132,7 +131,8 @@ class Lockstep(Lanes):
                 env = self.envs[r]
                 self._joint[r] = env.reset(episode=ep)
                 self._begin(r, ep, env.observations())
-                self._returns[r] = self._shaped[r] = self._unrewarded
+                self._returns[r] = [0.0] * self.n_agents
+                self._shaped[r] = [0.0] * self.n_agents
                 if self.shaping is not None:
                     self._phi[r] = env.potentials()
 
@@ -158,39 +158,45 @@ class Lockstep(Lanes):
         that ended at this tick, in lane order."""
         if self.finished:
             raise RuntimeError(self._over)
-        ended = self._advance_lanes(actions)
+        self.tick += 1
+        ended = []
+        for r, joint in enumerate(zip(*actions)):  # noqa: B905 (lane r: every agent's action)
+            ep = self._episode[r]
+            if ep is None:
+                continue
+            env = self.envs[r]
+            if self._terminated[r] or self._truncated[r]:  # its episode ended at the last tick
+                outcome = env.outcome
+                ended.append(
+                    EpisodeSummary(
+                        ep,
+                        env.steps,
+                        tuple(self._returns[r]),
+                        outcome == DELIVERED,
+                        outcome,
+                        r if self.lanes > 1 else None,
+                        None if self.shaping is None else tuple(self._shaped[r]),
+                    )
+                )
+                self._idle(r)
+                self.done += 1
+                continue
+            res = self._step_lane(r, joint)
+            self._joint[r] = res.observation
+            ret = self._returns[r]
+            for i, x in enumerate(res.rewards):
+                ret[i] += x
+            if self.shaping is not None:
+                phi = env.potentials()
+                shaped = self.shaping.rewards(res.rewards, self._phi[r], phi, res.terminated)
+                self._phi[r] = phi
+                self._rewards[r] = shaped  # what the agents are shown
+                got = self._shaped[r]
+                for i, x in enumerate(shaped):
+                    got[i] += x
         if ended:
             if self.done == self.episodes:
                 self.finished = True
             else:
                 self._start_free()
         return ended
-
-    def _advance_lane(self, r: int, joint: Sequence[int | None]) -> EpisodeSummary | None:
-        """One lane's tick: its episode's summary if it ended at the last tick (the lane goes
-        idle), else its world stepped with ``joint`` (None)."""
-        env = self.envs[r]
-        if self._terminated[r] or self._truncated[r]:
-            outcome = env.outcome
-            summary = EpisodeSummary(
-                self._episode[r],
-                env.steps,
-                self._returns[r],
-                outcome == DELIVERED,
-                outcome,
-                r if self.lanes > 1 else None,
-                None if self.shaping is None else self._shaped[r],
-            )
-            self._idle(r)
-            self.done += 1
-            return summary
-        res = self._step_lane(r, joint)
-        self._joint[r] = res.observation
-        self._returns[r] = tuple(map(add, self._returns[r], res.rewards))
-        if self.shaping is not None:
-            phi = env.potentials()
-            shaped = self.shaping.rewards(res.rewards, self._phi[r], phi, res.terminated)
-            self._phi[r] = phi
-            self._rewards[r] = shaped  # what the agents are shown
-            self._shaped[r] = tuple(map(add, self._shaped[r], shaped))
-        return None

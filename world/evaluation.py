@@ -161,30 +161,29 @@ class EvaluationLoop(Lanes):
         self.answered[method] += answered
         if failures:
             self.failures[method].update(failures)
-        ended = self._advance_lanes(actions)
+        self.tick += 1
+        ended = []
         results = self.results[method]
-        for ep in ended:
-            results[ep.start] = ep
+        for r, joint in enumerate(zip(*actions)):  # noqa: B905 (lane r: every agent's action)
+            start = self._episode[r]
+            if start is None:
+                continue
+            env = self.envs[r]
+            if self._terminated[r] or self._truncated[r]:  # its episode ended at the last tick
+                outcome = env.outcome
+                ep = EvalEpisode(start, env.steps, outcome == DELIVERED, outcome,
+                                 tuple(self._path[r]), tuple(self._frames[r]))  # fmt: skip
+                results[start] = ep
+                ended.append(ep)
+                self._begin_episode(r, start + self.lanes)
+                continue
+            res = self._step_lane(r, joint)
+            self._path[r].append(res.observation)
+            if self.keep_frames:
+                self._frames[r].append(env.frame())
         if self._episode.count(None) == self.lanes:  # the pass is done
             self._next_pass()
         return ended
-
-    def _advance_lane(self, r: int, joint: Sequence[int | None]) -> EvalEpisode | None:
-        """One lane's tick: its episode if it ended at the last tick (the lane takes its
-        next start), else its world stepped with ``joint`` (None)."""
-        env = self.envs[r]
-        start = self._episode[r]
-        if self._terminated[r] or self._truncated[r]:
-            outcome = env.outcome
-            ep = EvalEpisode(start, env.steps, outcome == DELIVERED, outcome,
-                             tuple(self._path[r]), tuple(self._frames[r]))  # fmt: skip
-            self._begin_episode(r, start + self.lanes)
-            return ep
-        res = self._step_lane(r, joint)
-        self._path[r].append(res.observation)
-        if self.keep_frames:
-            self._frames[r].append(env.frame())
-        return None
 
     def episodes(self, method: str) -> list[EvalEpisode]:
         """The episodes of a finished pass, in the order of the starts."""

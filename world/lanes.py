@@ -98,7 +98,10 @@ class Lanes:
     """The lanes of a schedule, one world each: per lane the episode it plays (None: idle),
     its step, every agent's observation and reward for the step into it, and whether the
     episode ended there.  A schedule starts (:meth:`_begin`), steps (:meth:`_step_lane`) and
-    idles (:meth:`_idle`) one lane at a time; :meth:`views` shows every lane at once."""
+    idles (:meth:`_idle`) one lane at a time; :meth:`views` shows every lane at once.
+
+    What changes only when an episode begins or ends (the lanes' episodes, where they ended,
+    :func:`nil_lanes`) is kept as tuples between those ticks: a tick only reads them."""
 
     method: str | None = None  # the evaluation's pass
     _over = "the run is finished"  # what views() of a finished schedule says
@@ -117,42 +120,33 @@ class Lanes:
         self._rewards = [self._unrewarded] * n  # per lane, every agent's reward
         self._terminated = [False] * n
         self._truncated = [False] * n
+        self._ends: tuple[tuple, ...] | None = None  # (episode, terminated, truncated, nil)
+
+    def _episode_ends(self) -> tuple[tuple, ...]:
+        """(episode, terminated, truncated, nil) of every lane, as tuples."""
+        ends = self._ends
+        if ends is None:
+            e, t, u = tuple(self._episode), tuple(self._terminated), tuple(self._truncated)
+            ends = self._ends = (e, t, u, nil_lanes(e, t, u))
+        return ends
 
     def views(self) -> list[LaneViews]:
         """What each agent observes at the current tick, in every lane (entry i: agent i)."""
         if self.finished:
             raise RuntimeError(self._over)
-        tick, method = self.tick, self.method
-        episode, step = tuple(self._episode), tuple(self._step)
-        term, trunc = tuple(self._terminated), tuple(self._truncated)
-        # per lane -> per agent: zip(*); tuple.__new__ skips the named tuple's argument parsing
-        observations = zip(*self._obs, strict=True)
-        rewards = zip(*self._rewards, strict=True)
+        tick, method, step = self.tick, self.method, tuple(self._step)
+        episode, term, trunc, _ = self._ends or self._episode_ends()
+        # per lane -> per agent: zip(*) (every lane holds n_agents of each; zip's strict=
+        # costs a keyword parse a call, every tick); tuple.__new__ skips the named tuple's
+        # argument parsing
+        per_agent = zip(zip(*self._obs), zip(*self._rewards))  # noqa: B905
         return [
-            _new(LaneViews, (tick, episode, step, o, r, term, trunc, method))
-            for o, r in zip(observations, rewards, strict=True)
+            _new(LaneViews, (tick, episode, step, o, r, term, trunc, method)) for o, r in per_agent
         ]
 
     def expected_nil(self) -> tuple[bool, ...]:
         """Per lane: agents answer None there this tick (idle, or its episode ended)."""
-        return nil_lanes(self._episode, self._terminated, self._truncated)
-
-    def _advance_lanes(self, actions: Sequence[Sequence[int | None]]) -> list:
-        """The next tick: every playing lane's turn (the schedule's ``_advance_lane(r,
-        joint)``, with every agent's action in lane r), in lane order; what ended."""
-        self.tick += 1
-        ended = []
-        advance = self._advance_lane
-        for r, joint in enumerate(zip(*actions, strict=True)):  # actions[agent][lane]
-            if self._episode[r] is not None:
-                out = advance(r, joint)
-                if out is not None:
-                    ended.append(out)
-        return ended
-
-    def _advance_lane(self, r: int, joint: Sequence[int | None]) -> object | None:
-        """Lane r's turn: what ended there (None: nothing)."""
-        raise NotImplementedError
+        return (self._ends or self._episode_ends())[3]
 
     def _begin(self, r: int, episode: int | None, observations: tuple[Observation, ...]) -> None:
         """Lane r plays ``episode`` from its world's fresh ``observations`` (None: nothing)."""
@@ -161,6 +155,7 @@ class Lanes:
         self._obs[r] = observations
         self._rewards[r] = self._unrewarded
         self._terminated[r] = self._truncated[r] = False
+        self._ends = None
 
     def _idle(self, r: int) -> None:
         """Lane r plays nothing until it begins again."""
@@ -173,6 +168,7 @@ class Lanes:
         self._step[r] = env.steps
         self._obs[r] = res.observations
         self._rewards[r] = res.rewards
-        self._terminated[r] = res.terminated
-        self._truncated[r] = res.truncated
+        if res.terminated or res.truncated:
+            self._terminated[r], self._truncated[r] = res.terminated, res.truncated
+            self._ends = None
         return res

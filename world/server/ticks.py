@@ -99,6 +99,7 @@ class TickDriver:
         self.done = threading.Event()
         self.fatal: BaseException | None = None
         self._nil: tuple[bool, ...] = ()
+        self._nils = 0
         self._pending: set[int] = set()
         self._actions: dict[int, tuple] = {}
         self._reports: dict[int, tuple[int, dict]] = {}
@@ -145,6 +146,7 @@ class TickDriver:
         views = sched.views()
         self.tick = sched.tick
         self._nil = sched.expected_nil()
+        self._nils = self._nil.count(True)  # lanes expected nil (most ticks: none)
         self._pending = set(self.agent_ids)
         self._actions = {}
         self._reports = {}
@@ -197,7 +199,9 @@ class TickDriver:
                 self.drops.drop("act", why, f"agent {aid} tick {msg.tick}, world at {self.tick}")
             elif aid not in self._pending:
                 self.stats.duplicates += 1
-            elif tuple(map(_is_nil, msg.action)) != self._nil:
+            elif msg.action.count(None) != self._nils or (
+                self._nils and tuple(map(_is_nil, msg.action)) != self._nil
+            ):
                 nil = [r for r, d in enumerate(self._nil) if d]
                 self.drops.drop(
                     "act", "protocol", f"agent {aid} tick {msg.tick}: expected nil exactly at "
