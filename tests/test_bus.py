@@ -448,3 +448,31 @@ def test_an_act_query_names_its_agent_optionally():
         with pytest.raises(MessageError) as exc:
             ActRequest.decode(msgpack.packb(body))
         assert exc.value.reason == reason and "agent" in str(exc.value)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.sampled_from(["kernel", "mlp"]),
+    st.integers(0, 2**63 - 1),
+    st.lists(st.integers(0, 2**31 - 1), min_size=1, max_size=4, unique=True),
+    st.lists(st.integers(0, 70000), max_size=5),
+    st.floats(0, 1e6),
+)
+def test_the_act_reply_packer_gives_the_bytes_of_encode(method, version, agents, actions, d):
+    rows = tuple((a,) * len(agents) for a in actions)  # per state, one action per agent
+    distance = (d,) * len(rows)
+    msg = ActResult(method, version, tuple(agents), rows, distance)
+    packed = ActResult.pack(method, version, tuple(agents), rows, distance)
+    assert packed == msg.encode() and ActResult.decode(packed) == msg
+
+
+def test_the_act_reply_packer_refuses_an_oversized_reply_as_encode_does():
+    rows = ((70000,) * 4096,) * 64  # 5 bytes an action: about 1.3 MiB
+    args = ("kernel", 1, (0,), rows, (1.5,) * 64)
+    with pytest.raises(MessageError) as packed:
+        ActResult.pack(*args)
+    with pytest.raises(MessageError) as encoded:
+        ActResult(*args).encode()
+    assert packed.value.reason == encoded.value.reason == "oversized"
+    assert str(packed.value) == str(encoded.value)
+    assert len(ActResult.pack("kernel", 1, (0,), rows[:48], (1.5,) * 48)) < ActResult.max_bytes
