@@ -48,7 +48,7 @@ import zenoh
 from agents.policy import Ask, Greedy, Learning, lane_states
 from agents.robot import Robot
 from bus.background import Background
-from bus.codec import MessageError
+from bus.codec import M, MessageError
 from bus.control import Evaluate, Evaluating, Rollback, RolledBack
 from bus.drops import DropCounter
 from bus.keys import Keys
@@ -348,23 +348,25 @@ class AgentProcess:
             reply = Evaluating(self.agent_id, msg.generation, learner.episodes, learner.n_states)
         query.reply(self.keys.control(self.agent_id), reply.encode())
 
-    def _on_evaluation(self, sample: zenoh.Sample) -> None:
+    def _decoded(self, cls: type[M], sample: zenoh.Sample) -> M | None:
+        """The message ``sample`` carries, or None (dropped and counted under its kind)."""
         try:
-            msg = EvaluationResult.decode(payload_bytes(sample))
+            return cls.decode(payload_bytes(sample))
         except MessageError as exc:
-            self.drops.drop("evaluation", exc.reason, exc)
+            self.drops.drop(cls.kind, exc.reason, exc)
+            return None
+
+    def _on_evaluation(self, sample: zenoh.Sample) -> None:
+        msg = self._decoded(EvaluationResult, sample)
+        if msg is None:
             return
         if msg.error:
             log.warning("agent %d: the evaluation failed: %s", self.agent_id, msg.error)
         self._finished.set()  # the run is over (an agent that joined after training, too)
 
     def _on_episode(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = EpisodeEnd.decode(payload_bytes(sample))
-        except MessageError as exc:
-            self.drops.drop("episode", exc.reason, exc)
-            return
-        if msg.final and self._final_acked and not self._stay:
+        msg = self._decoded(EpisodeEnd, sample)
+        if msg is not None and msg.final and self._final_acked and not self._stay:
             self._finished.set()
 
     def _on_world_alive(self, sample: zenoh.Sample) -> None:

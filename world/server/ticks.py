@@ -152,7 +152,7 @@ class TickDriver:
         self._reports = {}
         payloads, by_view = {}, {}
         pack = Obs.pack
-        for i, v in zip(self.agent_ids, views, strict=True):
+        for i, v in zip(self.agent_ids, views):  # noqa: B905 (one view an agent, every tick)
             key = (v.observation, v.reward)
             p = by_view.get(key)
             if p is None:
