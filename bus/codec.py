@@ -158,6 +158,9 @@ class Message:
     siblings: ClassVar[dict[int, str]] = {}
     # kinds this build no longer speaks that this kind replaced, and what changed
     retired_kinds: ClassVar[dict[str, str]] = {}
+    # msgpack arrays decode as tuples (the hot messages, whose fields are tuples): the same
+    # maps are accepted, only the copy of every list into a tuple is saved
+    arrays_as_tuples: ClassVar[bool] = False
 
     def encode(self) -> bytes:
         # the instance dict holds exactly the fields, in order; msgpack packs tuples as arrays
@@ -186,6 +189,7 @@ class Message:
         try:
             body = msgpack.unpackb(
                 payload,
+                use_list=not cls.arrays_as_tuples,
                 raw=False,
                 strict_map_key=True,
                 max_str_len=cls.max_bytes,
@@ -240,8 +244,10 @@ MAX_LANES = 1024
 """Lanes of one tick (replicas of a training run, or starts an evaluation plays at once)."""
 
 
-def lane_list(name: str, v: Any) -> list:
-    if v.__class__ is not list or not 1 <= len(v) <= MAX_LANES:
+def lane_list(name: str, v: Any) -> list | tuple:
+    """A msgpack array of 1 to MAX_LANES entries (a tuple where the message decodes arrays as
+    tuples)."""
+    if (v.__class__ is not list and v.__class__ is not tuple) or not 1 <= len(v) <= MAX_LANES:
         raise MessageError("field", f"{name} must be a list of 1-{MAX_LANES} entries")
     return v
 

@@ -56,6 +56,9 @@ def _retired(what: str) -> dict[int, str]:
     }
 
 
+_isfinite = math.isfinite
+
+
 def _optional_method(name: str, v: Any) -> str | None:
     return None if v is None else one_of(name, v, EVAL_METHODS)
 
@@ -91,6 +94,7 @@ class Obs(Message):
     retired_kinds: ClassVar[dict[str, str]] = {
         "eval_obs": "an evaluation tick is an obs (version 3) with `method` set"
     }
+    arrays_as_tuples: ClassVar[bool] = True
     tick: int = field_of(uint, "lockstep tick of the run, from 0, +1 per tick")
     episode: tuple[int | None, ...] = field_of(
         lanes_of(optional_uint),
@@ -147,33 +151,35 @@ class Obs(Message):
         tick, episode, step, obs = get("tick"), get("episode"), get("step"), get("observation")
         reward, terminated, truncated = get("reward"), get("terminated"), get("truncated")
         method = get("method")
-        # the validators' checks, inline (one pass over the lanes): this arrives every tick
+        # the validators' checks, inline (one pass over the lanes): this arrives every tick;
+        # msgpack's arrays arrive as tuples (arrays_as_tuples), the fields' own type
         if (
             tick.__class__ is int
             and 0 <= tick < I63
-            and episode.__class__ is list
+            and episode.__class__ is tuple
             and 0 < (n := len(episode)) <= MAX_LANES
-            and step.__class__ is list
-            and obs.__class__ is list
-            and reward.__class__ is list
-            and terminated.__class__ is list
-            and truncated.__class__ is list
+            and step.__class__ is tuple
+            and obs.__class__ is tuple
+            and reward.__class__ is tuple
+            and terminated.__class__ is tuple
+            and truncated.__class__ is tuple
             and len(step) == n == len(obs) == len(reward) == len(terminated) == len(truncated)
             and (method is None or method in EVAL_METHODS)
         ):
             for e, s, o, r, t, u in zip(episode, step, obs, reward, terminated, truncated):  # noqa: B905 (lengths checked)
                 if not (
-                    (e is None or (e.__class__ is int and 0 <= e < I63))
-                    and s.__class__ is int
+                    s.__class__ is int
                     and 0 <= s < I63
-                    and o.__class__ is list
-                    and len(o) <= MAX_VECTOR
+                    and o.__class__ is tuple
                     and (r.__class__ is float or r.__class__ is int)
-                    and math.isfinite(r)
+                    and _isfinite(r)
                     and t.__class__ is bool
                     and u.__class__ is bool
-                    and (e is None) == (not o)  # an idle lane has no observation, does not end
-                    and (e is not None or not (t or u))
+                    and (
+                        e.__class__ is int and 0 <= e < I63 and 0 < len(o) <= MAX_VECTOR
+                        if e is not None
+                        else not (o or t or u)  # an idle lane: no observation, no end
+                    )
                 ):
                     break
                 for x in o:
@@ -186,12 +192,12 @@ class Obs(Message):
                 return cls._fill(
                     {
                         "tick": tick,
-                        "episode": tuple(episode),
-                        "step": tuple(step),
-                        "observation": tuple(map(tuple, obs)),
+                        "episode": episode,
+                        "step": step,
+                        "observation": obs,
                         "reward": tuple(map(float, reward)),
-                        "terminated": tuple(terminated),
-                        "truncated": tuple(truncated),
+                        "terminated": terminated,
+                        "truncated": truncated,
                         "method": method,
                     }
                 )
@@ -227,6 +233,7 @@ class Act(Message):
     retired_kinds: ClassVar[dict[str, str]] = {
         "eval_act": "an evaluation tick is answered by an act (version 3)"
     }
+    arrays_as_tuples: ClassVar[bool] = True
     tick: int = field_of(uint, "the tick of the obs this answers")
     action: tuple[int | None, ...] = field_of(
         lanes_of(optional_action), "per lane: action index, or nil"
@@ -272,7 +279,7 @@ class Act(Message):
         if (
             tick.__class__ is int
             and 0 <= tick < I63
-            and action.__class__ is list
+            and action.__class__ is tuple
             and 0 < len(action) <= MAX_LANES
             and (saved is None or (saved.__class__ is int and 0 <= saved < I63))
             and (answered is None or (answered.__class__ is int and 0 <= answered < I63))
@@ -282,7 +289,7 @@ class Act(Message):
             return cls._fill(
                 {
                     "tick": tick,
-                    "action": tuple(action),
+                    "action": action,
                     "saved": saved,
                     "answered": answered,
                     "fallbacks": None,
