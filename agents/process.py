@@ -98,7 +98,6 @@ class AgentProcess:
         self.keys = keys
         self.robot = robot
         self.agent_id = robot.agent_id
-        self._space = robot.space
         self.save_snapshot = save_snapshot
         self.restore = restore
         self.rollbacks = 0

@@ -70,7 +70,7 @@ def _optional_counts(name: str, v: Any) -> dict | None:
 _LISTS = ("episode", "step", "observation", "reward", "terminated", "truncated")
 
 
-def _actions_ok(action: list) -> bool:
+def _actions_ok(action: tuple) -> bool:
     for a in action:
         if a is not None and (a.__class__ is not int or not 0 <= a < 65536):
             return False
