@@ -56,28 +56,21 @@ def number(name: str, v: Any) -> float:
     raise MessageError("field", f"{name} must be a number, got {type(v).__name__}")
 
 
-def boolean(name: str, v: Any) -> bool:
-    if v.__class__ is not bool:
-        raise MessageError("field", f"{name} must be a bool, got {type(v).__name__}")
-    return v
+def _instance_of(kind: type, what: str):
+    """The validator of a field holding a ``kind`` (``what`` names it in the error)."""
+
+    def check(name: str, v: Any):
+        if not isinstance(v, kind):
+            raise MessageError("field", f"{name} must be {what}, got {type(v).__name__}")
+        return v
+
+    return check
 
 
-def string(name: str, v: Any) -> str:
-    if not isinstance(v, str):
-        raise MessageError("field", f"{name} must be a string, got {type(v).__name__}")
-    return v
-
-
-def blob(name: str, v: Any) -> bytes:
-    if not isinstance(v, bytes):
-        raise MessageError("field", f"{name} must be bytes, got {type(v).__name__}")
-    return v
-
-
-def mapping(name: str, v: Any) -> dict:
-    if not isinstance(v, dict):
-        raise MessageError("field", f"{name} must be a map, got {type(v).__name__}")
-    return v
+boolean = _instance_of(bool, "a bool")  # bool has no subclasses: ints are refused
+string = _instance_of(str, "a string")
+blob = _instance_of(bytes, "bytes")
+mapping = _instance_of(dict, "a map")
 
 
 def ints(name: str, v: Any) -> tuple[int, ...]:
