@@ -19,7 +19,7 @@ with another *schedule* (which start a lane plays next, no learning): both are a
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from world.base import DELIVERED, Observation, World
@@ -152,10 +152,14 @@ class Lockstep(Lanes):
         return self._rewards[0]
 
     def advance(
-        self, actions: Sequence[Sequence[int | None]], *_reports: object
+        self,
+        actions: Sequence[Sequence[int | None]],
+        answered: int = 0,
+        failures: Mapping[str, int] | None = None,
     ) -> list[EpisodeSummary]:
-        """Apply this tick's actions (``actions[agent][lane]``); the summaries of the episodes
-        that ended at this tick, in lane order."""
+        """Apply this tick's actions (``actions[agent][lane]``; training asks no approximator:
+        ``answered`` and ``failures`` are 0 and none); the summaries of the episodes that
+        ended at this tick, in lane order."""
         if self.finished:
             raise RuntimeError(self._over)
         self.tick += 1
