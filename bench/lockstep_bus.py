@@ -484,13 +484,21 @@ def check_targets(summary: dict) -> dict:
 def round_plan(
     rnd: int, rng: random.Random, client: bool, baseline: bool = False
 ) -> list[tuple[str, int]]:
-    """The runs of one round, in a shuffled order (a paired sample of the machine's state)."""
+    """The runs of one round, in a shuffled order (a paired sample of the machine's state).
+    With a baseline, ``real`` runs before ``base`` in even rounds and after it in odd ones
+    (the two swap places if the shuffle put them the other way): a shuffle alone can leave
+    the pair in one order in every round, and the order biases the pair (in one run of 5
+    rounds here, at load 13-24, the first of the two was the faster in 8 of 10 pairs)."""
     plan = []
     for n in AGENTS:
         rows = ["probe-fast", "probe-same", "real"] + (["base"] if baseline else [])
         if client and n == 2:
             rows += ["probe-client", "real-client"]
         rng.shuffle(rows)
+        if baseline:
+            i, j = rows.index("real"), rows.index("base")
+            if (i < j) != (rnd % 2 == 0):
+                rows[i], rows[j] = rows[j], rows[i]
         plan += [(row, n) for row in rows]
     return plan
 
