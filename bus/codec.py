@@ -56,28 +56,21 @@ def number(name: str, v: Any) -> float:
     raise MessageError("field", f"{name} must be a number, got {type(v).__name__}")
 
 
-def boolean(name: str, v: Any) -> bool:
-    if v.__class__ is not bool:
-        raise MessageError("field", f"{name} must be a bool, got {type(v).__name__}")
-    return v
+def _instance_of(kind: type, what: str):
+    """The validator of a field holding a ``kind`` (``what`` names it in the error)."""
+
+    def check(name: str, v: Any):
+        if not isinstance(v, kind):
+            raise MessageError("field", f"{name} must be {what}, got {type(v).__name__}")
+        return v
+
+    return check
 
 
-def string(name: str, v: Any) -> str:
-    if not isinstance(v, str):
-        raise MessageError("field", f"{name} must be a string, got {type(v).__name__}")
-    return v
-
-
-def blob(name: str, v: Any) -> bytes:
-    if not isinstance(v, bytes):
-        raise MessageError("field", f"{name} must be bytes, got {type(v).__name__}")
-    return v
-
-
-def mapping(name: str, v: Any) -> dict:
-    if not isinstance(v, dict):
-        raise MessageError("field", f"{name} must be a map, got {type(v).__name__}")
-    return v
+boolean = _instance_of(bool, "a bool")  # bool has no subclasses: ints are refused
+string = _instance_of(str, "a string")
+blob = _instance_of(bytes, "bytes")
+mapping = _instance_of(dict, "a map")
 
 
 def ints(name: str, v: Any) -> tuple[int, ...]:
@@ -158,6 +151,9 @@ class Message:
     siblings: ClassVar[dict[int, str]] = {}
     # kinds this build no longer speaks that this kind replaced, and what changed
     retired_kinds: ClassVar[dict[str, str]] = {}
+    # msgpack arrays decode as tuples (the hot messages, whose fields are tuples): the same
+    # maps are accepted, only the copy of every list into a tuple is saved
+    arrays_as_tuples: ClassVar[bool] = False
 
     def encode(self) -> bytes:
         # the instance dict holds exactly the fields, in order; msgpack packs tuples as arrays
@@ -186,6 +182,7 @@ class Message:
         try:
             body = msgpack.unpackb(
                 payload,
+                use_list=not cls.arrays_as_tuples,
                 raw=False,
                 strict_map_key=True,
                 max_str_len=cls.max_bytes,
@@ -240,8 +237,10 @@ MAX_LANES = 1024
 """Lanes of one tick (replicas of a training run, or starts an evaluation plays at once)."""
 
 
-def lane_list(name: str, v: Any) -> list:
-    if v.__class__ is not list or not 1 <= len(v) <= MAX_LANES:
+def lane_list(name: str, v: Any) -> list | tuple:
+    """A msgpack array of 1 to MAX_LANES entries (a tuple where the message decodes arrays as
+    tuples)."""
+    if (v.__class__ is not list and v.__class__ is not tuple) or not 1 <= len(v) <= MAX_LANES:
         raise MessageError("field", f"{name} must be a list of 1-{MAX_LANES} entries")
     return v
 
