@@ -50,232 +50,99 @@ x runs right, y up, the origin is the room's bottom-left corner.  Rules, as impl
 Deterministic: the physics space is built afresh at every reset and stepped single-threaded,
 and all randomness comes from a generator seeded from (seed, episode), so the same seed,
 episode and actions give bit-identical states in any process.
+
+The rules are here; the vocabulary and the room's file are :mod:`world.arena_types`, the
+pymunk space :mod:`world.arena_physics`, eq. 25's readings :mod:`world.arena_sensing` (pure:
+the bins from distances and angles), the text picture :mod:`world.arena_render`.  Their
+public names are also importable from here (``from world.arena import Arena, load_arena,
+distance_bin, ...``).
 """
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pymunk
-from pymunk._chipmunk import ffi, lib
+from pymunk._chipmunk import lib
 
 from world import arena_sets
+from world.arena_physics import (
+    ZERO,
+    ChipmunkQueries,
+    build_room,
+    clear_of_solids,
+    place,
+    sensor_filters,
+    starts_space,
+    weld,
+)
+from world.arena_render import draw_room
+from world.arena_sensing import (
+    BEARING_BIN_DEG,
+    DISTANCE_EDGES,
+    FAR_MM,
+    NEAR_MM,
+    SENSOR_ANGLES,
+    bearing_bin,
+    bearing_deg,
+    distance_bin,
+    goal_distance,
+    observation_spaces,
+    range_reading,
+    robot_values,
+    team_observations,
+)
+from world.arena_types import (
+    ACTION_NAMES,
+    BOX_MASS,
+    COLLISION,
+    DELIVERY_REWARD,
+    DT,
+    FORWARD,
+    FORWARD_MM,
+    GRASP_REWARD,
+    MAX_AGENTS,
+    MIX_TESTS_SHARE,
+    N_ACTIONS,
+    OBSERVATIONS,
+    ROBOT_DIAMETER,
+    ROBOT_MASS,
+    ROBOT_RADIUS,
+    STAND,
+    START_CLEARANCE,
+    START_MODES,
+    START_SEPARATION,
+    SUBSTEPS,
+    TURN_CCW,
+    TURN_CW,
+    TURN_DEG,
+    ArenaLayout,
+    Rect,
+    builtin_arenas,
+    load_arena,
+)
 from world.base import DELIVERED, STEP_LIMIT, Observation, Start, StepResult, World
-from world.layout_files import builtin_names, read_layout_toml
 from world.shaping import arena_potential
-from world.spaces import MultiDiscrete
 
-FORWARD, TURN_CW, TURN_CCW, STAND = range(4)
-ACTION_NAMES = ("forward", "turn-cw", "turn-ccw", "stand")
-N_ACTIONS = 4
-FORWARD_MM = 50.0
-TURN_DEG = 25.0
+__all__ = [  # the rules, and the public names of the modules the arena is made of
+    "ACTION_NAMES", "BEARING_BIN_DEG", "BOX_MASS", "COLLISION", "DELIVERY_REWARD",
+    "DISTANCE_EDGES", "DT", "FAR_MM", "FORWARD", "FORWARD_MM", "GRASP_REWARD", "MAX_AGENTS",
+    "MIX_TESTS_SHARE", "NEAR_MM", "N_ACTIONS", "OBSERVATIONS", "ROBOT_DIAMETER", "ROBOT_MASS",
+    "ROBOT_RADIUS", "SEED_LIMIT", "SENSOR_ANGLES", "STAND", "START_CLEARANCE", "START_MODES",
+    "START_SEPARATION", "SUBSTEPS", "TURN_CCW", "TURN_CW", "TURN_DEG", "Arena", "ArenaLayout",
+    "Rect", "bearing_bin", "bearing_deg", "builtin_arenas", "distance_bin", "goal_distance",
+    "load_arena", "range_reading", "robot_values", "team_observations",
+]  # fmt: skip
 
-ROBOT_DIAMETER = 130.0  # Khepera III (five ultrasonic sensors, Figure 9)
-ROBOT_RADIUS = ROBOT_DIAMETER / 2
-ROBOT_MASS = 0.69  # kg, Khepera III
-BOX_MASS = 2.0  # kg
-SENSOR_ANGLES = (90.0, 45.0, 0.0, -45.0, -90.0)  # degrees from the heading, left to right
-NEAR_MM, FAR_MM = 100.0, 300.0  # range readings: 0 below NEAR, 1 below FAR, 2 beyond
-DISTANCE_EDGES = (50.0, 100.0, 200.0, 350.0, 500.0, 750.0, 1000.0, 1500.0)  # d bins, mm
-BEARING_BIN_DEG = 40.0  # p bins: nine of 40 degrees, 4 straight ahead
-# random starts: rims this far from walls, obstacles and the box, and from each other, so that
-# no start is within four moves (50 mm each, robots closing at 100 mm a step) of a collision
-START_CLEARANCE = 210.0
-START_SEPARATION = 410.0
-DT = 0.04  # seconds per physics step
-SUBSTEPS = 5  # physics steps per action
+# Seeds and episode numbers are below 2**64, so that a training generator's entropy,
+# [seed] or [seed, episode], is at most four 32-bit words: it can never be the entropy of a
+# held-out set's generator (world.arena_sets.held_out_rng: five words, a spawn key last).
+SEED_LIMIT = 1 << 64
 
-GRASP_REWARD = 1.0
-DELIVERY_REWARD = 10.0
-COLLISION = "collision"
-MAX_AGENTS = 8
-OBSERVATIONS = ("joint", "local")
-START_MODES = ("random", "tests", "mix")  # and every named start of the layout
-MIX_TESTS_SHARE = 0.25  # starts = "mix": the default share of episodes from the tests
-
-# collision types, and shape-filter categories for the range sensors
-_ROBOT, _WALL, _OBSTACLE, _BOX = 1, 2, 3, 4
-_CAT_WALL, _CAT_OBSTACLE, _CAT_ROBOT, _CAT_BOX = 1, 2, 4, 8
-_SENSED = _CAT_WALL | _CAT_OBSTACLE | _CAT_ROBOT
-_BIG = 1e9  # joint force/torque bounds: the control bodies are obeyed exactly
-_WALL_THICKNESS = 200.0
-_ZERO_VECT = ffi.new("cpVect *")  # (0, 0), a C struct: cffi converts a tuple on every call
-_ZERO = _ZERO_VECT[0]
 _new = tuple.__new__  # builds a named tuple without its argument parsing (every step)
-
-Rect = tuple[float, float, float, float]  # x0, x1, y0, y1
-
-
-@dataclass(frozen=True)
-class ArenaLayout:
-    """A room: size, the box's footprint, the goal region, obstacles, named start sets."""
-
-    name: str
-    target: Rect
-    goal: Rect
-    obstacles: tuple[tuple[tuple[float, float], ...], ...] = ()
-    starts: dict[str, Start] = field(default_factory=dict)
-    width: float = 1800.0
-    height: float = 3000.0
-
-    def __post_init__(self) -> None:
-        w, h = self.width, self.height
-        if not (500 <= w <= 100_000 and 500 <= h <= 100_000):
-            raise ValueError(f"arena {self.name!r}: size {w} x {h} mm outside 500..100,000")
-        for what, (x0, x1, y0, y1) in (("target", self.target), ("goal", self.goal)):
-            if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
-                raise ValueError(f"arena {self.name!r}: {what} {[x0, x1, y0, y1]} not in the room")
-        for k, poly in enumerate(self.obstacles):
-            if len(poly) < 3:
-                raise ValueError(f"arena {self.name!r}: obstacles[{k}] needs at least 3 points")
-            for x, y in poly:
-                if not (0 <= x <= w and 0 <= y <= h):
-                    raise ValueError(f"arena {self.name!r}: obstacles[{k}] point {[x, y]} outside")
-        for name, start in self.starts.items():
-            for pose in start:
-                if len(pose) != 3 or not (0 < pose[0] < w and 0 < pose[1] < h):
-                    raise ValueError(
-                        f"arena {self.name!r}: starts.{name} pose {list(pose)} is not "
-                        "[x, y, heading] inside the room"
-                    )
-
-    @property
-    def target_centre(self) -> tuple[float, float]:
-        x0, x1, y0, y1 = self.target
-        return (x0 + x1) / 2, (y0 + y1) / 2
-
-    @property
-    def goal_centre(self) -> tuple[float, float]:
-        x0, x1, y0, y1 = self.goal
-        return (x0 + x1) / 2, (y0 + y1) / 2
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "width": self.width,
-            "height": self.height,
-            "target": list(self.target),
-            "goal": list(self.goal),
-            "obstacles": [[list(p) for p in poly] for poly in self.obstacles],
-            "starts": {k: [list(p) for p in v] for k, v in self.starts.items()},
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict) -> ArenaLayout:
-        try:
-            return cls(
-                name=str(d.get("name", "custom")),
-                width=float(d.get("width", 1800.0)),
-                height=float(d.get("height", 3000.0)),
-                target=_rect(d["target"], "target"),
-                goal=_rect(d["goal"], "goal"),
-                obstacles=tuple(
-                    tuple((float(p[0]), float(p[1])) for p in poly)
-                    for poly in d.get("obstacles", [])
-                ),
-                starts={
-                    str(k): tuple(tuple(float(c) for c in pose) for pose in v)
-                    for k, v in d.get("starts", {}).items()
-                },
-            )
-        except (KeyError, TypeError, IndexError) as exc:
-            raise ValueError(f"malformed arena layout: {exc!r}") from exc
-
-
-def _rect(v: Sequence[float], what: str) -> Rect:
-    if len(v) != 4:
-        raise ValueError(f"{what} is [x0, x1, y0, y1], got {v!r}")
-    x0, x1, y0, y1 = (float(c) for c in v)
-    return x0, x1, y0, y1
-
-
-def builtin_arenas() -> list[str]:
-    return builtin_names("arenas")
-
-
-def load_arena(name_or_path: str | Path) -> ArenaLayout:
-    """A built-in arena by name (``paper``) or an arena TOML file by path."""
-    return ArenaLayout.from_dict(read_layout_toml(name_or_path, "arenas", "arena layout"))
-
-
-def distance_bin(mm: float) -> int:
-    """d of eq. 25: 0 below 50 mm ... 8 from 1,500 mm (:data:`DISTANCE_EDGES`)."""
-    return bisect.bisect_right(DISTANCE_EDGES, mm)
-
-
-def bearing_bin(deg: float) -> int:
-    """p of eq. 25 for a signed bearing in degrees (left positive): 4 for -20..20."""
-    b = int(((deg + 180.0) % 360.0) // BEARING_BIN_DEG)
-    return 8 if b > 8 else b
-
-
-def range_reading(mm: float) -> int:
-    """l of eq. 25: 0 near (< 100 mm), 1 medium (< 300 mm), 2 far."""
-    return 0 if mm < NEAR_MM else (1 if mm < FAR_MM else 2)
-
-
-class _Queries:
-    """The queries :meth:`Arena._sense` makes every step, through chipmunk's C functions with
-    result structs allocated once: pymunk's public ``segment_query_first``, ``point_query``
-    and ``Body.position`` build a result object (and look the shape up) on every call,
-    which costs as much as the query itself.  Same functions, same numbers (a test compares
-    them with the public API).  Also the C handles of one built space that every step uses:
-    ``robots``, ``controls`` and ``box`` (bodies), ``box_shape``, ``filters`` (each robot's
-    sensor filter as a C struct: cffi converts a Python tuple on every call)."""
-
-    def __init__(
-        self,
-        space: pymunk.Space,
-        box: pymunk.Body | None = None,
-        box_shape: pymunk.Shape | None = None,
-        robots: Sequence[pymunk.Body] = (),
-        controls: Sequence[pymunk.Body] = (),
-        filters: Sequence[pymunk.ShapeFilter] = (),
-    ) -> None:
-        self._space = space._space
-        self._ray = ffi.new("cpSegmentQueryInfo *")
-        self._point = ffi.new("cpPointQueryInfo *")
-        self.box = None if box is None else box._body
-        self.box_shape = None if box_shape is None else box_shape._shape
-        self.robots = tuple(b._body for b in robots)
-        self.controls = tuple(b._body for b in controls)
-        self.bodies = (*self.robots, self.box)  # what comes to rest after every action
-        self._filter_structs = [ffi.new("cpShapeFilter *", tuple(f)) for f in filters]
-        self.filters = tuple(f[0] for f in self._filter_structs)  # kept alive by the above
-
-    def ray(self, start, end, shape_filter) -> float | None:
-        """``alpha`` (0..1 along the segment) of the first shape hit, or None."""
-        info = self._ray
-        if lib.cpSpaceSegmentQueryFirst(self._space, start, end, 0.0, shape_filter, info):
-            return info.alpha
-        return None
-
-    def gap(self, shape: pymunk.Shape, x: float, y: float) -> float:
-        """Signed distance from (x, y) to ``shape``'s surface (negative inside)."""
-        return lib.cpShapePointQuery(shape._shape, (x, y), self._point)
-
-    @staticmethod
-    def position(body: pymunk.Body) -> tuple[float, float]:
-        p = lib.cpBodyGetPosition(body._body)
-        return p.x, p.y
-
-    @staticmethod
-    def angle(body: pymunk.Body) -> float:
-        return lib.cpBodyGetAngle(body._body)
-
-    @staticmethod
-    def drive(body: pymunk.Body, v: tuple[float, float], w: float) -> None:
-        """``body.velocity = v; body.angular_velocity = w`` (pymunk's setters check types
-        in a Python ``__setattr__`` on every call)."""
-        lib.cpBodySetVelocity(body._body, v)
-        lib.cpBodySetAngularVelocity(body._body, w)
 
 
 class Arena(World):
@@ -336,103 +203,39 @@ class Arena(World):
         self.tests_share = float(tests_share)
         self._tests = tuple(layout.starts[k] for k in tests)
         self._test_names = tuple(tests)
-        per = (2,) * len(SENSOR_ANGLES) + (8, 8, 1)
-        self.state_space = MultiDiscrete((0,) * (8 * n_agents), per * n_agents)
-        if observation == "joint":
-            self.observation_space = self.state_space
-        else:
-            self.observation_space = MultiDiscrete(
-                (0,) * (8 + n_agents - 1), per + (1,) * (n_agents - 1)
-            )
+        self.state_space, self.observation_space = observation_spaces(n_agents, observation)
         # motion per physics step
         self._speed = FORWARD_MM / (substeps * DT)
         self._omega = math.radians(TURN_DEG) / (substeps * DT)
         self._rays = tuple(math.radians(a) for a in SENSOR_ANGLES)
         self._goal_centre = layout.goal_centre
-        self._filters = tuple(
-            pymunk.ShapeFilter(group=i + 1, categories=_CAT_ROBOT, mask=_SENSED)
-            for i in range(n_agents)
-        )
-        self._seed = int(seed)
-        self._rng = np.random.default_rng(self._seed)
-        self._cycle = 0
+        self._filters = sensor_filters(n_agents)
+        self.seed(seed)
         self._eval_starts: dict[str, tuple[Start, ...]] | None = None
-        self._t = 0
-        self._done = True
-        self._outcome: str | None = None
         self._joint: Observation = ()
         self._obs: tuple[Observation, ...] = ()
         self._ranges: list[list[float]] = []
         self._dists: list[float] = []  # per robot: the true distance d bins (no noise)
-        self._starts_space = self._static_space()
+        self._starts_space = starts_space(layout)
         self._build()
 
     # -- physics ------------------------------------------------------------------------------
-    def _static_space(self) -> pymunk.Space:
-        """Walls, obstacles and the box where it starts, as static shapes: where starts are
-        checked for room."""
-        space = pymunk.Space()
-        self._add_room(space)
-        x0, x1, y0, y1 = self.layout.target
-        box = pymunk.Poly(space.static_body, [(x0, y0), (x1, y0), (x1, y1), (x0, y1)])
-        box.filter = pymunk.ShapeFilter(categories=_CAT_BOX)
-        space.add(box)
-        return space
-
-    def _add_room(self, space: pymunk.Space) -> None:
-        lay = self.layout
-        w, h, t = lay.width, lay.height, _WALL_THICKNESS
-        wall_filter = pymunk.ShapeFilter(categories=_CAT_WALL)
-        for x0, x1, y0, y1 in ((-t, 0, -t, h + t), (w, w + t, -t, h + t),
-                               (0, w, -t, 0), (0, w, h, h + t)):  # fmt: skip
-            s = pymunk.Poly(space.static_body, [(x0, y0), (x1, y0), (x1, y1), (x0, y1)])
-            s.collision_type, s.filter = _WALL, wall_filter
-            space.add(s)
-        obstacle_filter = pymunk.ShapeFilter(categories=_CAT_OBSTACLE)
-        for poly in lay.obstacles:
-            s = pymunk.Poly(space.static_body, poly)
-            s.collision_type, s.filter = _OBSTACLE, obstacle_filter
-            space.add(s)
-
     def _build(self) -> None:
-        """A fresh space: walls, obstacles, the box, the robots (placed by :meth:`_place`)."""
-        lay = self.layout
-        space = pymunk.Space()
-        space.gravity = (0.0, 0.0)
-        self._add_room(space)
-        x0, x1, y0, y1 = lay.target
-        bw, bh = x1 - x0, y1 - y0
-        box = pymunk.Body(BOX_MASS, pymunk.moment_for_box(BOX_MASS, (bw, bh)))
-        box.position = lay.target_centre
-        box_shape = pymunk.Poly.create_box(box, (bw, bh))
-        box_shape.collision_type = _BOX
-        box_shape.filter = pymunk.ShapeFilter(categories=_CAT_BOX)
-        space.add(box, box_shape)
-        robots, controls, shapes = [], [], {}
-        moment = pymunk.moment_for_circle(ROBOT_MASS, 0, ROBOT_RADIUS)
-        for i in range(self.n_agents):
-            body = pymunk.Body(ROBOT_MASS, moment)
-            shape = pymunk.Circle(body, ROBOT_RADIUS)
-            shape.collision_type = _ROBOT
-            shape.filter = pymunk.ShapeFilter(group=i + 1, categories=_CAT_ROBOT)
-            control = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
-            pivot = pymunk.PivotJoint(control, body, (0, 0), (0, 0))
-            gear = pymunk.GearJoint(control, body, 0.0, 1.0)
-            for j in (pivot, gear):
-                j.max_bias, j.max_force = 0.0, _BIG
-            space.add(body, shape, control, pivot, gear)
-            robots.append(body)
-            controls.append(control)
-            shapes[shape] = i
-        space.on_collision(_ROBOT, _WALL, begin=self._on_crash)
-        space.on_collision(_ROBOT, _OBSTACLE, begin=self._on_crash)
-        space.on_collision(_ROBOT, _ROBOT, begin=self._on_crash)
-        space.on_collision(_ROBOT, _BOX, begin=self._on_touch_box)
-        space.on_collision(_BOX, _WALL, begin=self._on_box_crash)
-        space.on_collision(_BOX, _OBSTACLE, begin=self._on_box_crash)
-        self._space, self._box, self._box_shape = space, box, box_shape
-        self._fast = _Queries(space, box, box_shape, robots, controls, self._filters)
-        self._robots, self._controls, self._robot_of = robots, controls, shapes
+        """A fresh space (:func:`world.arena_physics.build_room`), its collisions reported to
+        this arena; the robots are placed by :meth:`reset`."""
+        room = build_room(
+            self.layout,
+            self.n_agents,
+            on_crash=self._on_crash,
+            on_box_crash=self._on_box_crash,
+            on_touch_box=self._on_touch_box,
+        )
+        self._room = room
+        self._space, self._box, self._box_shape = room.space, room.box, room.box_shape
+        self._fast = ChipmunkQueries(
+            room.space, room.box, room.box_shape, room.robots, room.controls, self._filters
+        )
+        self._robots, self._controls, self._robot_of = room.robots, room.controls, room.robot_of
         self._added = True  # the next physics step is pymunk's own (see step)
         self._held = [False] * self.n_agents
         self._carrying = False
@@ -454,67 +257,59 @@ class Arena(World):
 
     def _grasp(self, i: int) -> None:
         """Weld robot ``i`` to the box where it touches it."""
-        body, box = self._robots[i], self._box
-        pivot = pymunk.PivotJoint(body, box, body.position)
-        gear = pymunk.GearJoint(body, box, box.angle - body.angle, 1.0)
-        for j in (pivot, gear):
-            j.collide_bodies = False
-        self._space.add(pivot, gear)
+        weld(self._space, self._robots[i], self._box)
         self._added = True
         self._held[i] = True
 
-    def _place(self, start: Start) -> None:
-        if len(start) != self.n_agents:
-            raise ValueError(f"a start needs {self.n_agents} poses, got {len(start)}")
-        for body, control, pose in zip(self._robots, self._controls, start, strict=True):
-            x, y = float(pose[0]), float(pose[1])
-            heading = math.radians(float(pose[2])) if len(pose) > 2 else math.pi / 2
-            body.position = control.position = (x, y)
-            body.angle = control.angle = heading
-        self._space.reindex_shapes_for_body(self._box)
-        for body in self._robots:
-            self._space.reindex_shapes_for_body(body)
-        for shape in self._robot_of:
-            clear = self._space.point_query_nearest(
-                shape.body.position, ROBOT_RADIUS, pymunk.ShapeFilter(group=shape.filter.group)
-            )
-            if clear is not None:
-                raise ValueError(f"start {[list(p) for p in start]}: a robot overlaps something")
-
     # -- episode ----------------------------------------------------------------------------
     def seed(self, seed: int | None) -> None:
+        if seed is not None and not 0 <= seed < SEED_LIMIT:
+            raise ValueError(f"an arena's seed is in 0..2**64 - 1, got {seed}")
         self._seed = 0 if seed is None else int(seed)
-        self._rng = np.random.default_rng(seed)
+        self._rng = np.random.default_rng(None if seed is None else self._seed)
         self._cycle = 0
 
+    def _episode_rng(self, episode: int) -> np.random.Generator:
+        """Episode ``episode``'s generator: seeded from (seed, episode) alone."""
+        if not 0 <= episode < SEED_LIMIT:
+            raise ValueError(f"an episode number is in 0..2**64 - 1, got {episode}")
+        return np.random.default_rng([self._seed, int(episode)])
+
     def reset(self, start: Start | None = None, *, episode: int | None = None) -> Observation:
-        """Start from ``start`` (poses [x, y, heading]; None: as ``starts`` says); with
+        """Start from ``start`` (poses [x, y, heading]; None: :meth:`training_start`); with
         ``episode``, the episode's generator is seeded from (seed, episode)."""
-        if episode is not None:
-            self._rng = np.random.default_rng([self._seed, int(episode)])
         if start is None:
-            mode = self.starts_mode
-            if mode == "mix":  # one draw decides, then the same generator places the robots
-                u = float(self._rng.random())
-                if u < self.tests_share:
-                    start = self._tests[int(self._rng.integers(len(self._tests)))]
-                else:
-                    start = self.random_start(self._rng, self.start_clearance)
-            elif mode == "random":
-                start = self.random_start(self._rng, self.start_clearance)
-            elif mode == "tests":
-                k = episode if episode is not None else self._cycle
-                self._cycle = k + 1
-                start = self._tests[k % len(self._tests)]
-            else:
-                start = self.layout.starts[self.starts_mode]
+            start = self.training_start(episode)
+        elif episode is not None:
+            self._rng = self._episode_rng(episode)
+        if len(start) != self.n_agents:
+            raise ValueError(f"a start needs {self.n_agents} poses, got {len(start)}")
         self._build()
-        self._place(start)
+        place(self._room, start)
         self._t = 0
         self._done = False
         self._outcome = None
         self._sense()
         return self._joint
+
+    def training_start(self, episode: int | None = None) -> Start:
+        """The start :meth:`reset` plays when given none, as ``starts`` says, drawn from the
+        generator (with ``episode``: first seeded from (seed, episode), as reset seeds it).
+        Nothing else changes: a study of training's starts needs no physics."""
+        if episode is not None:
+            self._rng = self._episode_rng(episode)
+        mode = self.starts_mode
+        if mode == "mix":  # one draw decides, then the same generator places the robots
+            if float(self._rng.random()) < self.tests_share:
+                return self._tests[int(self._rng.integers(len(self._tests)))]
+            return self.random_start(self._rng, self.start_clearance)
+        if mode == "random":
+            return self.random_start(self._rng, self.start_clearance)
+        if mode == "tests":
+            k = episode if episode is not None else self._cycle
+            self._cycle = k + 1
+            return self._tests[k % len(self._tests)]
+        return self.layout.starts[mode]
 
     def random_start(self, rng: np.random.Generator, clearance: float = START_CLEARANCE) -> Start:
         """Uniform poses whose rims lie ``clearance`` (default :data:`START_CLEARANCE`, four
@@ -523,14 +318,13 @@ class Arena(World):
         uniform."""
         lay, r, c = self.layout, ROBOT_RADIUS, clearance
         apart = 2 * r + (START_SEPARATION if self.n_agents <= 4 else 110.0)
-        sensed = pymunk.ShapeFilter(mask=_CAT_WALL | _CAT_OBSTACLE | _CAT_BOX)
         for _ in range(1000):
             poses: list[tuple[float, float, float]] = []
             for _ in range(200 * self.n_agents):  # then start over: earlier poses may block
                 x = float(rng.uniform(r + c, lay.width - r - c))
                 y = float(rng.uniform(r + c, lay.height - r - c))
                 heading = float(rng.uniform(0.0, 360.0))
-                if self._starts_space.point_query_nearest((x, y), r + c, sensed) is not None:
+                if not clear_of_solids(self._starts_space, x, y, r + c):
                     continue
                 if any(math.hypot(x - px, y - py) < apart for px, py, _ in poses):
                     continue
@@ -581,7 +375,7 @@ class Arena(World):
                     self._carrying = True
         set_v, set_w = lib.cpBodySetVelocity, lib.cpBodySetAngularVelocity
         for body in fast.bodies:  # every action ends at rest (the control bodies
-            set_v(body, _ZERO)  # get their next command before anything moves)
+            set_v(body, ZERO)  # get their next command before anything moves)
             set_w(body, 0.0)
         self._t += 1
         if self._crashed:
@@ -612,7 +406,7 @@ class Arena(World):
             v = (self._speed * math.cos(th), self._speed * math.sin(th))
             w = 0.0
         else:
-            v = _ZERO
+            v = ZERO
             w = -self._omega if action == TURN_CW else (self._omega if action == TURN_CCW else 0.0)
         set_v, set_w = lib.cpBodySetVelocity, lib.cpBodySetAngularVelocity
         set_v(control, v)
@@ -627,13 +421,13 @@ class Arena(World):
         x0, x1, y0, y1 = self.layout.goal
         return x0 <= x <= x1 and y0 <= y <= y1
 
-    # -- sensing (eq. 25) ---------------------------------------------------------------------
+    # -- sensing (eq. 25, world.arena_sensing) ------------------------------------------------
     def _sense(self) -> None:
-        """Every robot's 8 values; the joint and per-agent observations."""
+        """Every robot's 8 values (:func:`world.arena_sensing.robot_values`, its range
+        readings inline); the joint and per-agent observations."""
         fast, rays, r, n = self._fast, self._rays, ROBOT_RADIUS, self.n_agents
         query, cp_space, info = lib.cpSpaceSegmentQueryFirst, fast._space, fast._ray
         position, angle, cos, sin = lib.cpBodyGetPosition, lib.cpBodyGetAngle, math.cos, math.sin
-        atan2, degrees, bisect_right = math.atan2, math.degrees, bisect.bisect_right
         reach, inf = r + FAR_MM, math.inf
         noise, bnoise = self.sensor_noise, self.bearing_noise
         z = self._rng.normal(size=(n, 7)).tolist() if noise or bnoise else None
@@ -652,14 +446,14 @@ class Arena(World):
             flt = fast.filters[i]
             seen = []
             row = []
-            for a in rays:  # the ray casts of _Queries.ray, inline: 5 a robot every step
+            for a in rays:  # the ray casts of ChipmunkQueries.ray, inline: 5 a robot every step
                 t = th + a
                 c, s = cos(t), sin(t)
                 if query(cp_space, (px + r * c, py + r * s), (px + reach * c, py + reach * s),
                          0.0, flt, info):  # fmt: skip
                     mm = info.alpha * FAR_MM
                     seen.append(mm)
-                    row.append(0 if mm < NEAR_MM else (1 if mm < FAR_MM else 2))
+                    row.append(0 if mm < NEAR_MM else (1 if mm < FAR_MM else 2))  # range_reading
                 else:
                     seen.append(inf)
                     row.append(2)
@@ -667,47 +461,24 @@ class Arena(World):
                 zi = z[i]
                 row = [range_reading(mm + noise * zi[k]) for k, mm in enumerate(seen)]
             if held[i]:
-                dist = self._goal_distance(bx, by)
+                dist = goal_distance(self.layout.goal, bx, by)
                 tx, ty = gx, gy
             else:
                 dist = lib.cpShapePointQuery(fast.box_shape, (px, py), fast._point) - r
                 tx, ty = bx, by
-            bearing = degrees(atan2(ty - py, tx - px) - th)
+            bearing = bearing_deg(px, py, th, tx, ty)
             dists.append(dist)
             if z is not None:
                 dist += noise * z[i][5]
                 bearing += bnoise * z[i][6]
-            row.append(bisect_right(DISTANCE_EDGES, dist))
+            row.append(distance_bin(dist))
             row.append(bearing_bin(bearing))
             row.append(1 if held[i] else 0)
             rows.append(row)
             ranges.append(seen)
         self._ranges = ranges
         self._dists = dists
-        if n == 2:  # the usual team: no loops over the rows
-            row0, row1 = rows
-            joint = (*row0, *row1)
-            if self.observation_mode == "joint":
-                self._obs = (joint, joint)
-            else:
-                self._obs = ((*row0, row1[7]), (*row1, row0[7]))
-        else:
-            joint = tuple(v for row in rows for v in row)
-            if self.observation_mode == "joint":
-                self._obs = (joint,) * n
-            else:
-                flags = [row[7] for row in rows]
-                self._obs = tuple(
-                    (*row, *(f for j, f in enumerate(flags) if j != i))
-                    for i, row in enumerate(rows)
-                )
-        self._joint = joint
-
-    def _goal_distance(self, x: float, y: float) -> float:
-        x0, x1, y0, y1 = self.layout.goal
-        dx = max(x0 - x, 0.0, x - x1)
-        dy = max(y0 - y, 0.0, y - y1)
-        return math.hypot(dx, dy)
+        self._joint, self._obs = team_observations(rows, self.observation_mode)
 
     def potentials(self) -> tuple[float, ...]:
         """Each robot's shaping potential (:func:`world.shaping.arena_potential`, ours, not
@@ -716,18 +487,6 @@ class Arena(World):
         return tuple(map(arena_potential, self._held, self._dists))
 
     # -- views --------------------------------------------------------------------------------
-    @property
-    def steps(self) -> int:
-        return self._t
-
-    @property
-    def done(self) -> bool:
-        return self._done
-
-    @property
-    def outcome(self) -> str | None:
-        return self._outcome
-
     def poses(self) -> tuple[tuple[float, float, float], ...]:
         """Every robot's (x, y, heading in degrees)."""
         return tuple(
@@ -774,14 +533,13 @@ class Arena(World):
         """Whether every robot of ``start`` has its rim ``gap`` mm clear of walls, obstacles,
         the box and the other robots (a start the world accepts, with a margin)."""
         r = ROBOT_RADIUS
-        sensed = pymunk.ShapeFilter(mask=_CAT_WALL | _CAT_OBSTACLE | _CAT_BOX)
         for k, pose in enumerate(start):
             x, y = float(pose[0]), float(pose[1])
             if not (r + gap < x < self.layout.width - r - gap):
                 return False
             if not (r + gap < y < self.layout.height - r - gap):
                 return False
-            if self._starts_space.point_query_nearest((x, y), r + gap, sensed) is not None:
+            if not clear_of_solids(self._starts_space, x, y, r + gap):
                 return False
             for other in start[k + 1 :]:
                 if math.hypot(x - float(other[0]), y - float(other[1])) < 2 * r + gap:
@@ -814,37 +572,6 @@ class Arena(World):
         return dict(arena_sets.NOISY) if name.endswith(arena_sets.NOISY_SUFFIX) else {}
 
     def render_ansi(self, cell: float = 100.0) -> str:
-        """The room as text, top first, ``cell`` mm a character: '#' walls and obstacles,
-        '=' the goal region, 'T' the box, digits the robots (an arrow after the legend)."""
-        lay = self.layout
-        cols, rows = math.ceil(lay.width / cell), math.ceil(lay.height / cell)
-        space = self._space
-        statics = pymunk.ShapeFilter(mask=_CAT_WALL | _CAT_OBSTACLE)
-        box = pymunk.ShapeFilter(mask=_CAT_BOX)
-        where = {}
-        for i, (x, y, _) in enumerate(self.poses()):
-            where[(min(cols - 1, int(x // cell)), min(rows - 1, int(y // cell)))] = str(i + 1)
-        gx0, gx1, gy0, gy1 = lay.goal
-        lines = []
-        for row in range(rows - 1, -1, -1):
-            chars = []
-            for col in range(cols):
-                x, y = col * cell, row * cell
-                bb = pymunk.BB(x + 1.0, y + 1.0, x + cell - 1.0, y + cell - 1.0)
-                if (col, row) in where:
-                    chars.append(where[(col, row)])
-                elif space.bb_query(bb, statics):
-                    chars.append("#")
-                elif space.bb_query(bb, box):
-                    chars.append("T")
-                elif gx0 <= x + cell / 2 <= gx1 and gy0 <= y + cell / 2 <= gy1:
-                    chars.append("=")
-                else:
-                    chars.append(".")
-            lines.append("".join(chars))
-        arrows = "  ".join(
-            f"{i + 1}:{h:.0f}deg{' holds' if g else ''}"
-            for i, ((_, _, h), g) in enumerate(zip(self.poses(), self._held, strict=True))
-        )
-        lines.append(f"step {self._t}  {arrows}")
-        return "\n".join(lines) + "\n"
+        """The room as text, top first, ``cell`` mm a character
+        (:func:`world.arena_render.draw_room`)."""
+        return draw_room(self._space, self.layout, self.poses(), self._held, self._t, cell)

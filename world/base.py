@@ -78,16 +78,26 @@ class World(ABC):
     def step(self, actions: Sequence[int]) -> StepResult:
         """Apply one joint action (one int in ``[0, n_actions)`` per agent)."""
 
-    @property
-    @abstractmethod
-    def steps(self) -> int:
-        """Steps taken in the current episode."""
+    # -- the episode's bookkeeping: a world keeps these three up to date ---------------------
+    _t: int = 0  # steps taken in the current episode
+    _done: bool = True  # no episode running (before the first reset, after its end)
+    _outcome: str | None = None  # how the current episode ended; None while it runs
 
     @property
-    @abstractmethod
+    def steps(self) -> int:
+        """Steps taken in the current episode."""
+        return self._t
+
+    @property
+    def done(self) -> bool:
+        """Whether the current episode has ended (True before the first :meth:`reset`)."""
+        return self._done
+
+    @property
     def outcome(self) -> str | None:
         """How the current episode ended: ``"delivered"``, ``"step-limit"``, or a
         world-specific terminal outcome (the arena's ``"collision"``); None while it runs."""
+        return self._outcome
 
     @abstractmethod
     def frame(self) -> dict[str, Any]:

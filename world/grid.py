@@ -171,7 +171,7 @@ class GridTransport(World):
         self._carrying = False
         self._t = 0
         self._done = True
-        self._delivered = False
+        self._outcome = None
 
     # -- episode ---------------------------------------------------------------------------
     def reset(self, start: Start | None = None, *, episode: int | None = None) -> tuple[int, ...]:
@@ -201,7 +201,7 @@ class GridTransport(World):
         self._t += 1
         truncated = not delivered and self._t >= self.max_steps
         self._done = delivered or truncated
-        self._delivered = delivered
+        self._outcome = DELIVERED if delivered else (STEP_LIMIT if truncated else None)
         obs = self.observation()
         # tuple.__new__ skips the named tuple's argument parsing (this runs every step)
         return _new(StepResult, (obs, rewards, delivered, truncated, (obs,) * n))
@@ -273,20 +273,6 @@ class GridTransport(World):
             out += (xs[p], ys[p], g[i])
         return tuple(out)
 
-    @property
-    def steps(self) -> int:
-        return self._t
-
-    @property
-    def done(self) -> bool:
-        return self._done
-
-    @property
-    def outcome(self) -> str | None:
-        if not self._done:
-            return None
-        return DELIVERED if self._delivered else STEP_LIMIT
-
     def state(self) -> GridState:
         xs, ys = self._x, self._y
         return GridState(
@@ -314,7 +300,7 @@ class GridTransport(World):
         self._carrying = all(self._g)
         self._t = state.steps
         self._done = False
-        self._delivered = False
+        self._outcome = None
 
     # -- for viewers, evaluation and reports (world.base.World) --------------------------------
     def frame(self) -> dict[str, Any]:
