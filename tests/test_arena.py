@@ -351,19 +351,61 @@ def test_the_held_out_evaluation_sets_are_the_committed_file_and_keep_their_rule
     assert tests == tuple(load_arena("paper").starts[t] for t in ("test1", "test2", "test3"))
     for k, start in enumerate(sets["perturbed"]):
         test = tests[k // arena_sets.PERTURBED_PER_TEST]
+        assert start != test
         for (x, y, h), (tx, ty, th) in zip(start, test, strict=True):
-            assert math.hypot(x - tx, y - ty) <= arena_sets.PERTURB_MM + 1e-3
-            assert abs((h - th + 180.0) % 360.0 - 180.0) <= arena_sets.PERTURB_DEG + 1e-3
+            moved, turned = math.hypot(x - tx, y - ty), abs((h - th + 180.0) % 360.0 - 180.0)
+            assert moved <= arena_sets.PERTURB_MM + 1e-3 and turned <= arena_sets.PERTURB_DEG + 1e-3
+            assert moved > 0.0 and turned > 0.0  # every robot of a perturbed test is moved
+        assert env.is_free(start, arena_sets.MIN_GAP_MM - 1e-3)
     assert len(set(sets["perturbed"])) == 30 and len(set(sets["random"])) == 100
     for start in sets["random"]:  # the 210 mm rule (rims from everything, 410 mm apart)
-        assert env.is_free(start[:1], 210.0 - 1e-3) and env.is_free(start[1:], 210.0 - 1e-3)
+        assert min(solid_gap(p, env.layout) for p in start) >= 210.0 - 1e-3
         (x1, y1, _), (x2, y2, _) = start
         assert math.hypot(x1 - x2, y1 - y2) >= 2 * R + 410.0 - 1e-3
     # the noisy variants: the same starts, played with sensor noise (evaluation only)
-    assert sets["random-noisy"] == sets["random"]
-    assert env.evaluation_overrides("perturbed-noisy") == {"sensor_noise": 10.0,
-                                                           "bearing_noise": 5.0}  # fmt: skip
-    assert env.evaluation_overrides("perturbed") == {}
+    for name in arena_sets.HELD_OUT:
+        assert sets[f"{name}-noisy"] == sets[name]
+        assert env.evaluation_overrides(f"{name}-noisy") == {"sensor_noise": 10.0,
+                                                             "bearing_noise": 5.0}  # fmt: skip
+        assert env.evaluation_overrides(name) == {}
+
+
+def _xy(start) -> tuple:
+    """A start's robot positions, to the 0.001 mm the committed sets keep."""
+    return tuple((round(p[0], 3), round(p[1], 3)) for p in start)
+
+
+def test_training_never_draws_a_held_out_start():
+    """30,000 training episodes of the held-out sets' own seeds (numpy reads
+    default_rng([140002, 0]) as default_rng(140002)) and 10,000 of seed 0, drawn as a reset
+    draws them (Arena.training_start, no physics), and a PettingZoo env's resets seeded
+    alike: not one perturbed or random held-out start among them."""
+    from world import arena_sets
+    from world.pettingzoo import khepera_arena
+
+    lay = load_arena("paper")
+    sets = arena_sets.load_sets("paper", 2)
+    held = {_xy(s) for name in ("perturbed", "random") for s in sets[name]}
+    assert len(held) == 130
+    for seed, episodes in ((arena_sets.PERTURB_SEED, 30_000), (arena_sets.RANDOM_SEED, 30_000),
+                           (0, 10_000)):  # fmt: skip
+        env = Arena(lay, 2, seed=seed)  # arena-paper's starts: the random set's own rule
+        drawn = {_xy(env.training_start(e)) for e in range(episodes)}
+        assert len(drawn) == episodes and not drawn & held, seed
+    mix = Arena(lay, 2, seed=arena_sets.RANDOM_SEED, starts="mix", start_clearance=40.0)
+    assert not {_xy(mix.training_start(e)) for e in range(2_000)} & held
+    for seed in (arena_sets.PERTURB_SEED, arena_sets.RANDOM_SEED):
+        penv = khepera_arena.parallel_env()  # resets continue one generator, seeded once
+        penv.reset(seed=seed)
+        drawn = {_xy(penv.world.poses())}
+        for _ in range(150):
+            penv.reset()
+            drawn.add(_xy(penv.world.poses()))
+        assert len(drawn) == 151 and not drawn & held, seed
+    with pytest.raises(ValueError, match="2\\*\\*64"):
+        Arena(lay, 2, seed=1 << 64)
+    with pytest.raises(ValueError, match="episode number"):
+        Arena(lay, 2).reset(episode=1 << 64)
 
 
 def test_a_noisy_evaluation_set_plays_in_noisy_worlds_the_training_world_stays_clean():
@@ -393,43 +435,64 @@ def test_random_starts_are_seeded_by_episode_and_keep_clear():
             assert 0 not in robot_values(a.observations()[0], i)[:5]  # 210 mm clear: none near
 
 
-def _wall_gap(pose, lay):
+def _segment_distance(px, py, a, b) -> float:
+    (ax, ay), (bx, by) = a, b
+    dx, dy = bx - ax, by - ay
+    t = max(0.0, min(1.0, ((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy)))
+    return math.hypot(px - ax - t * dx, py - ay - t * dy)
+
+
+def solid_gap(pose, lay) -> float:
+    """The gap from a robot's rim at ``pose`` to the nearest wall, obstacle or the box, by
+    plane geometry (the robot's centre is outside every obstacle and the box here)."""
     x, y = pose[0], pose[1]
-    return min(x, lay.width - x, y, lay.height - y) - R
+    x0, x1, y0, y1 = lay.target
+    polys = [*lay.obstacles, ((x0, y0), (x1, y0), (x1, y1), (x0, y1))]
+    edges = [(p[k], p[(k + 1) % len(p)]) for p in polys for k in range(len(p))]
+    nearest = min(_segment_distance(x, y, a, b) for a, b in edges)
+    return min(x, lay.width - x, y, lay.height - y, nearest) - R
+
+
+def _key(start) -> tuple:
+    """A start's poses to 1e-6 (mm, degrees in 0..360): what reset drew, read back."""
+    return tuple((round(x, 6), round(y, 6), round(h % 360.0, 6)) for x, y, h in start)
 
 
 def test_training_start_sets_random_with_clearance_tests_and_mix():
     lay = load_arena("paper")
     tests = [lay.starts[t] for t in ("test1", "test2", "test3")]
-    near = Arena(lay, 2, seed=9, start_clearance=40.0)
-    gaps = []
-    for e in range(200):
-        near.reset(episode=e)
-        gaps += [_wall_gap(p, lay) for p in near.poses()]
-    assert min(gaps) >= 40.0 - 1e-9 and min(gaps) < 210.0  # closer than the 210 mm rule
+    for clearance in (40.0, 210.0):  # rims that far from walls, obstacles and the box
+        near = Arena(lay, 2, seed=9, start_clearance=clearance)
+        gaps, apart = [], []
+        for e in range(300):
+            (xa, ya, _), (xb, yb, _) = poses = near.training_start(e)
+            gaps += [solid_gap(p, lay) for p in poses]
+            apart.append(math.hypot(xa - xb, ya - yb) - 2 * R)
+        assert min(gaps) >= clearance - 1e-9 and min(gaps) < clearance + 30.0
+        assert min(apart) >= 410.0 - 1e-9  # and 410 mm from each other
     mix = Arena(lay, 2, seed=9, starts="mix", tests_share=0.25, start_clearance=40.0)
     twin = Arena(lay, 2, seed=9, starts="mix", tests_share=0.25, start_clearance=40.0)
     drawn = []
     for e in range(400):
         mix.reset(episode=e)
-        drawn.append(tuple(tuple(round(c, 9) for c in p) for p in mix.poses()))
+        drawn.append(_key(mix.poses()))
     again = []
-    for e in reversed(range(400)):  # seeded by (seed, episode) alone: any order
-        twin.reset(episode=e)
-        again.append(tuple(tuple(round(c, 9) for c in p) for p in twin.poses()))
+    for e in reversed(range(400)):  # seeded by (seed, episode) alone: any order; the same
+        start = twin.training_start(e)  # start as reset places, without the physics
+        again.append(_key(start))
     assert again[::-1] == drawn
-    as_tests = {tuple(tuple(round(c, 9) for c in p) for p in t) for t in tests}
+    as_tests = {_key(t) for t in tests}
     from_tests = [d in as_tests for d in drawn]
     assert 0.18 < sum(from_tests) / 400 < 0.32  # 25 % expected: 100 +- 3.5 sd
     assert {d for d in drawn if d in as_tests} == as_tests  # every test comes up
     none = Arena(lay, 2, seed=9, starts="mix", tests_share=0.0)
     for e in range(20):
         none.reset(episode=e)
-        assert tuple(tuple(round(c, 9) for c in p) for p in none.poses()) not in as_tests
+        assert _key(none.poses()) not in as_tests
     only = Arena(lay, 2, seed=9, starts="mix", tests_share=1.0)
     for e in range(20):
         only.reset(episode=e)
-        assert tuple(tuple(round(c, 9) for c in p) for p in only.poses()) in as_tests
+        assert _key(only.poses()) in as_tests
     with pytest.raises(SpecError, match="tests_share applies to starts = 'mix' only"):
         spec_from_dict({"world": {"kind": "arena", "tests_share": 0.5}})
     with pytest.raises(SpecError, match="start_clearance applies"):

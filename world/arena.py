@@ -72,11 +72,10 @@ from world import arena_sets
 from world.arena_physics import (
     ZERO,
     ChipmunkQueries,
+    StartsSpace,
     build_room,
-    clear_of_solids,
     place,
     sensor_filters,
-    starts_space,
     weld,
 )
 from world.arena_render import draw_room
@@ -216,7 +215,7 @@ class Arena(World):
         self._obs: tuple[Observation, ...] = ()
         self._ranges: list[list[float]] = []
         self._dists: list[float] = []  # per robot: the true distance d bins (no noise)
-        self._starts_space = starts_space(layout)
+        self._starts_space = StartsSpace(layout)
         self._build()
 
     # -- physics ------------------------------------------------------------------------------
@@ -318,13 +317,18 @@ class Arena(World):
         uniform."""
         lay, r, c = self.layout, ROBOT_RADIUS, clearance
         apart = 2 * r + (START_SEPARATION if self.n_agents <= 4 else 110.0)
+        # rng.uniform(lo, hi) is lo + (hi - lo) * rng.random(), the same double (numpy's C
+        # code does just that), at half the cost of the call
+        rand, clear = rng.random, self._starts_space.clear
+        x0, y0 = r + c, r + c
+        xs, ys = (lay.width - r - c) - x0, (lay.height - r - c) - y0
         for _ in range(1000):
             poses: list[tuple[float, float, float]] = []
             for _ in range(200 * self.n_agents):  # then start over: earlier poses may block
-                x = float(rng.uniform(r + c, lay.width - r - c))
-                y = float(rng.uniform(r + c, lay.height - r - c))
-                heading = float(rng.uniform(0.0, 360.0))
-                if not clear_of_solids(self._starts_space, x, y, r + c):
+                x = x0 + xs * rand()
+                y = y0 + ys * rand()
+                heading = 0.0 + 360.0 * rand()
+                if not clear(x, y, r + c):
                     continue
                 if any(math.hypot(x - px, y - py) < apart for px, py, _ in poses):
                     continue
@@ -539,7 +543,7 @@ class Arena(World):
                 return False
             if not (r + gap < y < self.layout.height - r - gap):
                 return False
-            if not clear_of_solids(self._starts_space, x, y, r + gap):
+            if not self._starts_space.clear(x, y, r + gap):
                 return False
             for other in start[k + 1 :]:
                 if math.hypot(x - float(other[0]), y - float(other[1])) < 2 * r + gap:

@@ -9,7 +9,8 @@ makes (:class:`ChipmunkQueries`).  The rules that use them are :class:`world.are
   (:func:`weld`).
 * **Filters**: walls, obstacles, robots and the box are shape-filter categories, so that the
   range sensors see walls, obstacles and other robots (:data:`SENSED`), not the box, and
-  starts are checked against walls, obstacles and the box (:data:`SOLID`).
+  starts are checked against walls, obstacles and the box (:data:`SOLID`,
+  :class:`StartsSpace`).
 """
 
 from __future__ import annotations
@@ -120,25 +121,28 @@ def add_room(space: pymunk.Space, layout: ArenaLayout) -> None:
         space.add(s)
 
 
-def starts_space(layout: ArenaLayout) -> pymunk.Space:
+class StartsSpace:
     """Walls, obstacles and the box where it starts, as static shapes: where starts are
-    checked for room (:func:`clear_of_solids`)."""
-    space = pymunk.Space()
-    add_room(space, layout)
-    x0, x1, y0, y1 = layout.target
-    box = pymunk.Poly(space.static_body, [(x0, y0), (x1, y0), (x1, y1), (x0, y1)])
-    box.filter = pymunk.ShapeFilter(categories=CAT_BOX)
-    space.add(box)
-    return space
+    checked for room (:meth:`clear`)."""
 
+    def __init__(self, layout: ArenaLayout) -> None:
+        self.space = space = pymunk.Space()
+        add_room(space, layout)
+        x0, x1, y0, y1 = layout.target
+        box = pymunk.Poly(space.static_body, [(x0, y0), (x1, y0), (x1, y1), (x0, y1)])
+        box.filter = pymunk.ShapeFilter(categories=CAT_BOX)
+        space.add(box)
+        self._space = space._space
+        self._filter = ffi.new("cpShapeFilter *", tuple(pymunk.ShapeFilter(mask=SOLID)))
+        self._info = ffi.new("cpPointQueryInfo *")
 
-_SOLIDS = pymunk.ShapeFilter(mask=SOLID)
-
-
-def clear_of_solids(space: pymunk.Space, x: float, y: float, radius: float) -> bool:
-    """Whether a disc of ``radius`` at (x, y) touches no wall, obstacle or box of
-    :func:`starts_space`'s ``space``."""
-    return space.point_query_nearest((x, y), radius, _SOLIDS) is None
+    def clear(self, x: float, y: float, radius: float) -> bool:
+        """Whether a disc of ``radius`` at (x, y) touches no wall, obstacle or box: pymunk's
+        ``point_query_nearest((x, y), radius, ShapeFilter(mask=SOLID)) is None``, through
+        chipmunk's C function (random starts try it some six times a start)."""
+        return not lib.cpSpacePointQueryNearest(
+            self._space, (x, y), radius, self._filter[0], self._info
+        )
 
 
 class Room(NamedTuple):

@@ -4,11 +4,11 @@ so that every run, study and commit evaluates on exactly the same starts.
 * ``tests``: Table 2's three tests (the layout's ``[starts]``);
 * ``perturbed``: each test moved by up to :data:`PERTURB_MM` (uniform in a disc) and turned by
   up to :data:`PERTURB_DEG` degrees, robot by robot, :data:`PERTURBED_PER_TEST` times each
-  (30 starts for Table 2), drawn from :data:`PERTURB_SEED`; a draw that leaves a robot's rim
-  under :data:`MIN_GAP_MM` from anything is drawn again;
+  (30 starts for Table 2), drawn from :func:`held_out_rng` of :data:`PERTURB_SEED`; a draw
+  that leaves a robot's rim under :data:`MIN_GAP_MM` from anything is drawn again;
 * ``random``: :data:`RANDOM_COUNT` random starts with arena-paper's rule (rims 210 mm from
-  walls, obstacles and the box, 410 mm apart, headings uniform), from :data:`RANDOM_SEED`,
-  a seed no training run uses for its starts (training draws from (world seed, episode));
+  walls, obstacles and the box, 410 mm apart, headings uniform), from :func:`held_out_rng`
+  of :data:`RANDOM_SEED`: a generator no training run can draw from (see there);
 * ``<set>-noisy``: the same starts in a world with :data:`NOISY` sensor noise (10 mm on the
   ranges and d, 5 degrees on the bearing): evaluation only, the training world keeps its own.
 
@@ -37,6 +37,20 @@ MIN_GAP_MM = 5.0
 NOISY = {"sensor_noise": 10.0, "bearing_noise": 5.0}
 NOISY_SUFFIX = "-noisy"
 HELD_OUT = ("tests", "perturbed", "random")
+# the spawn key of the held-out sets' generators (:func:`held_out_rng`): "HELD" in ASCII
+HELD_OUT_KEY = 0x48454C44
+
+
+def held_out_rng(seed: int) -> np.random.Generator:
+    """A held-out set's generator: ``SeedSequence(seed, spawn_key=(HELD_OUT_KEY,))``.
+
+    Training draws its starts from ``default_rng(seed)`` or ``default_rng([seed, episode])``
+    (:class:`world.arena.Arena`, seeds and episode numbers below 2**64): entropy of at most
+    four 32-bit words and no spawn key.  numpy pads a spawn-keyed entropy to four words and
+    appends the key, so this one is five words, [seed, 0, 0, 0, key]: no training seed and
+    episode reproduce it.  (Plain seeds could: numpy reads ``default_rng([140002, 0])`` as
+    ``default_rng(140002)``, so an arena seeded 140002 drew the random set in training.)"""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(HELD_OUT_KEY,)))
 
 
 def perturbed_starts(env: Any, tests: tuple[Start, ...], rng: np.random.Generator) -> list[Start]:
@@ -81,17 +95,17 @@ def make_sets(env: Any) -> dict[str, Any]:
             "how": f"each test, each robot moved up to {PERTURB_MM:g} mm and turned up to "
             f"{PERTURB_DEG:g} degrees, {PERTURBED_PER_TEST} per test",
             "seed": PERTURB_SEED,
+            "spawn_key": HELD_OUT_KEY,
             "starts": [
                 [list(p) for p in s]
-                for s in perturbed_starts(env, tests, np.random.default_rng(PERTURB_SEED))
+                for s in perturbed_starts(env, tests, held_out_rng(PERTURB_SEED))
             ],
         }
     sets["random"] = {
         "how": "rims 210 mm from walls, obstacles and the box, 410 mm apart, headings uniform",
         "seed": RANDOM_SEED,
-        "starts": [
-            [list(p) for p in s] for s in random_starts(env, np.random.default_rng(RANDOM_SEED))
-        ],
+        "spawn_key": HELD_OUT_KEY,
+        "starts": [[list(p) for p in s] for s in random_starts(env, held_out_rng(RANDOM_SEED))],
     }
     return {
         "arena": env.layout.name,
