@@ -17,6 +17,7 @@ import pytest
 from agents.evaluate import greedy_rollout
 from agents.robot import Robot
 from bus.net import free_port
+from deploy.local import make_robots, run_episodes
 from deploy.spec import SpecError, load_spec, spec_from_dict
 from learner.wolf_phc import WoLFPHC
 from storage.rundir import RunDir
@@ -41,7 +42,7 @@ from world.arena import (
 from world.base import DELIVERED, STEP_LIMIT
 
 from conftest import ROOT, run_wolfpack
-from test_distributed import assert_same_snapshots, strip_greedy
+from test_distributed import assert_same_snapshots
 
 R = ROBOT_RADIUS
 # An empty 1.8 m room with a wide box (two robots fit below it side by side) and the goal
@@ -591,11 +592,32 @@ def test_up_with_the_arena_gives_the_same_snapshots_as_local_training(tmp_path, 
     dist, local = RunDir(tmp_path / "dist"), RunDir(tmp_path / "local")
     assert_same_snapshots(dist, local)
     records = dist.read_episodes()
-    assert strip_greedy(records) == strip_greedy(local.read_episodes()) and len(records) == 20
-    assert {rec["outcome"] for rec in records} <= {"collision", "delivered", "step-limit"}
+    assert [rec["episode"] for rec in records] == list(range(20))
+    # every field of every record (steps, returns, delivered, outcome, shaped returns), but
+    # the in-process run's greedy checks
+    assert records == [{k: v for k, v in rec.items() if not k.startswith("greedy")}
+                       for rec in local.read_episodes()]  # fmt: skip
     assert all(("shaped_returns" in rec) == (name == "arena-learn") for rec in records)
+    if name == "arena-learn":  # the bus run's returns, shaped and not, against the world's
+        replay_run(load_spec(dist.path / "spec.toml"), records)
     info = json.loads((dist.path / "report.json").read_text())
     assert info["bus"]["drops"] == {} and info["agents"] == 2
+
+
+def replay_run(spec, records) -> None:
+    """The run of ``spec`` again in this process (its robots, its world noting every
+    episode's actions), then each of ``records`` (a bus run's episodes.jsonl) against a
+    replay of its episode's actions in a fresh world, the returns summed from the world's
+    own rewards (tests/test_shaping.py's assert_records_replay)."""
+    from test_shaping import Recorder, assert_records_replay
+
+    world = Recorder(spec.world.build(spec.world_seed()))
+    robots = make_robots(spec, world.n_actions, world.observation_space)
+    run_episodes([world], robots, len(records), drain_every=spec.checkpoint_every,
+                 shaping=spec.shaping())  # fmt: skip
+    fresh = spec.world.build(spec.world_seed())
+    assert_records_replay(records, dict.fromkeys(world.actions, fresh), world.actions,
+                          spec.shaping())  # fmt: skip
 
 
 def test_the_fast_queries_agree_with_pymunks_public_api():

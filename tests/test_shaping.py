@@ -3,12 +3,14 @@ potential, terminal states, the telescoping identity, and how training applies i
 
 from __future__ import annotations
 
+import math
 import random
 
 import pytest
 
 from deploy.spec import SpecError, load_spec, spec_from_dict
-from world.arena import ROBOT_RADIUS, Arena, load_arena
+from world.arena import COLLISION, FORWARD, ROBOT_RADIUS, Arena, load_arena
+from world.base import DELIVERED, World
 from world.episodes import Lockstep
 from world.shaping import (
     GAP_SCALE_MM,
@@ -42,15 +44,76 @@ def test_a_terminal_state_has_potential_zero():
         PotentialShaping(0.96, 0.0)
 
 
+def _box_gap(x: float, y: float, box: list, size: tuple[float, float]) -> float:
+    """Plane geometry: from a robot's rim at (x, y) to the box [x, y, angle in degrees] of
+    ``size`` (width, height) mm, the robot's centre outside it."""
+    bx, by, deg = box
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    u, v = (x - bx) * c + (y - by) * s, -(x - bx) * s + (y - by) * c  # in the box's frame
+    w, h = size[0] / 2, size[1] / 2
+    return math.hypot(max(abs(u) - w, 0.0), max(abs(v) - h, 0.0)) - R
+
+
+def _goal_gap(box: list, goal: tuple) -> float:
+    """Plane geometry: from the box's centre to the goal region [x0, x1, y0, y1]."""
+    (x, y, _), (x0, x1, y0, y1) = box, goal
+    return math.hypot(max(x0 - x, 0.0, x - x1), max(y0 - y, 0.0, y - y1))
+
+
+def _geometric_potentials(env: Arena) -> list[float]:
+    """Each robot's Phi from the frame's poses alone: 1 - gap / 3000 before a grasp, 2 -
+    goal distance / 600 while holding (world/shaping.py's definition)."""
+    f, lay = env.frame(), env.layout
+    tx0, tx1, ty0, ty1 = lay.target
+    out = []
+    for (x, y, _), held in zip(f["robots"], f["grasps"], strict=True):
+        if held:
+            out.append(2.0 - min(_goal_gap(f["box"], lay.goal), GOAL_SCALE_MM) / GOAL_SCALE_MM)
+        else:
+            gap = _box_gap(x, y, f["box"], (tx1 - tx0, ty1 - ty0))
+            out.append(1.0 - min(gap, GAP_SCALE_MM) / GAP_SCALE_MM)
+    return out
+
+
 def test_the_arena_potential_follows_the_box_then_the_goal():
+    """Arena.potentials against plane geometry: robot 1 500 mm below the box, robot 2 300 mm
+    left of it, both driving at it: robot 2 grasps (its Phi is then the box's distance to
+    the goal), robot 1 grasps too, and the two carry (and turn) the box until it hits a wall."""
     lay = load_arena("paper")
     env = Arena(lay, 2)
-    x0, _, y0, _ = lay.target
-    # robot 1 500 mm below the box (rim to box), robot 2 far away
-    env.reset(((x0 + 100.0, y0 - R - 500.0, 90.0), (1500.0, 300.0, 90.0)))
+    x0, _, y0, y1 = lay.target
+    env.reset(((x0 + 70.0, y0 - R - 500.0, 90.0), (x0 - R - 300.0, (y0 + y1) / 2, 0.0)))
     phi = env.potentials()
-    assert phi[0] == pytest.approx(1 - 500.0 / GAP_SCALE_MM, abs=1e-6)
-    assert 0.0 < phi[1] < phi[0]
+    assert phi == pytest.approx((1 - 500.0 / GAP_SCALE_MM, 1 - 300.0 / GAP_SCALE_MM), abs=1e-6)
+    seen = []
+    while not env.done:
+        env.step([FORWARD, FORWARD])
+        seen.append((tuple(env.frame()["grasps"]), env.potentials()))
+        assert env.potentials() == pytest.approx(_geometric_potentials(env), abs=1e-6)
+    assert [g for g, _ in seen if g != (0, 0)][:1] == [(0, 1)] and (1, 1) in dict(seen)
+    carried = {p for g, p in seen if g == (1, 1)}
+    assert len(carried) > 5 and all(min(p) > 1.0 for p in carried)  # the box moved, held
+    assert env.outcome == COLLISION
+
+
+def test_sensor_noise_leaves_the_potentials_alone():
+    """Phi is the true state's: a noisy arena's observations differ from a clean one's, its
+    potentials are the same, step by step."""
+    lay = load_arena("paper")
+    clean = Arena(lay, 2, 300, seed=5)
+    noisy = Arena(lay, 2, 300, sensor_noise=40.0, bearing_noise=20.0, seed=5)
+    rng = random.Random(2)
+    differ = 0
+    for e in range(3):
+        a, b = clean.reset(episode=e), noisy.reset(episode=e)
+        assert clean.potentials() == noisy.potentials()
+        while not clean.done:
+            acts = [rng.choice((0, 0, 1, 2)), rng.choice((0, 0, 1, 2))]
+            a, b = clean.step(acts), noisy.step(acts)
+            differ += a.observation != b.observation
+            assert clean.potentials() == noisy.potentials() and a.rewards == b.rewards
+        assert noisy.done and clean.outcome == noisy.outcome
+    assert differ > 10
 
 
 def _random_episode(env, rng, gamma, start=None):
@@ -88,38 +151,137 @@ def test_shaped_discounted_returns_telescope():
     assert ends == {False, True}  # both truncated and terminal episodes were checked
 
 
-def test_training_shows_the_agents_shaped_rewards_and_logs_both_returns():
+class Recorder(World):
+    """A world played as it is, noting every episode's joint actions (by episode number)."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self.kind, self.n_agents, self.n_actions = world.kind, world.n_agents, world.n_actions
+        self.action_names, self.max_steps = world.action_names, world.max_steps
+        self.observation_space, self.state_space = world.observation_space, world.state_space
+        self.actions: dict[int | None, list[list[int]]] = {}
+        self._playing: int | None = None
+
+    def reset(self, start=None, *, episode=None):
+        self._playing = episode
+        self.actions[episode] = []
+        return self.world.reset(start, episode=episode)
+
+    def step(self, actions):
+        self.actions[self._playing].append(list(actions))
+        return self.world.step(actions)
+
+    def observations(self):
+        return self.world.observations()
+
+    def potentials(self):
+        return self.world.potentials()
+
+    def frame(self):
+        return self.world.frame()
+
+    def scene(self):
+        return self.world.scene()
+
+    def evaluation_starts(self):
+        return self.world.evaluation_starts()
+
+    @property
+    def steps(self) -> int:
+        return self.world.steps
+
+    @property
+    def done(self) -> bool:
+        return self.world.done
+
+    @property
+    def outcome(self) -> str | None:
+        return self.world.outcome
+
+
+def replay(world: World, episode: int, actions, shaping: PotentialShaping | None) -> dict:
+    """Episode ``episode`` played again in ``world`` with ``actions``, its returns summed
+    here from the world's own rewards, step by step: the task's returns, and with
+    ``shaping`` the shaped ones (:func:`world.shaping.shaped_reward` of the world's
+    potentials) and each step's shaped rewards."""
+    world.reset(episode=episode)
+    n = world.n_agents
+    returns, shaped, shown = [0.0] * n, [0.0] * n, []
+    phi = world.potentials()
+    for acts in actions:
+        res = world.step(acts)
+        nxt = world.potentials()
+        step = []
+        for i in range(n):
+            returns[i] += res.rewards[i]
+            if shaping is not None:
+                step.append(shaped_reward(res.rewards[i], phi[i], nxt[i], shaping.gamma,
+                                          shaping.scale, res.terminated))  # fmt: skip
+                shaped[i] += step[i]
+        shown.append(tuple(step))
+        phi = nxt
+    assert world.done  # the actions are the whole episode
+    return {"steps": world.steps, "returns": returns, "outcome": world.outcome,
+            "shaped_returns": shaped if shaping is not None else None, "shown": shown}  # fmt: skip
+
+
+def assert_records_replay(records, worlds: dict, actions: dict, shaping) -> None:
+    """Every episode record (``EpisodeSummary.to_dict`` or a line of episodes.jsonl): its
+    steps, outcome, returns and shaped returns are the replay's (:func:`replay`)."""
+    for rec in records:
+        ep = rec["episode"]
+        want = replay(worlds[ep], ep, actions[ep], shaping)
+        assert rec["steps"] == want["steps"] and rec["outcome"] == want["outcome"], ep
+        assert rec["delivered"] == (want["outcome"] == DELIVERED)
+        assert rec["returns"] == want["returns"], ep  # the task's own rewards, unshaped
+        if shaping is None:
+            assert "shaped_returns" not in rec
+        else:
+            assert rec["shaped_returns"] == pytest.approx(want["shaped_returns"], abs=1e-9), ep
+
+
+def _mix_arena() -> Arena:
+    return Arena(load_arena("paper"), 2, 60, starts="mix", start_clearance=40.0, seed=3)
+
+
+@pytest.mark.parametrize("lanes", [1, 3])
+def test_training_shows_the_agents_shaped_rewards_and_logs_both_returns(lanes):
+    """In 1 lane and in 3 (the replicas' path of Lockstep.advance): the agents are shown
+    the shaped rewards, and every episode's summary keeps the world's own returns and the
+    shaped ones, each checked against a replay of the episode's actions in a fresh world."""
     shaping = PotentialShaping(0.9, 2.0)
-    env = Arena(load_arena("paper"), 2, 60, starts="mix", start_clearance=40.0, seed=3)
-    twin = Arena(load_arena("paper"), 2, 60, starts="mix", start_clearance=40.0, seed=3)
-    loop = Lockstep(env, 4, shaping=shaping)
+    worlds = [Recorder(_mix_arena()) for _ in range(lanes)]
+    loop = Lockstep(worlds, 12, shaping=shaping)
     rng = random.Random(1)
-    summaries, seen = [], []
-    phi = None
+    shown: dict[int, list] = {}  # per episode: the rewards the agents saw, step by step
+    summaries = []
     while not loop.finished:
         views = loop.views()
-        if views[0].step[0] == 0 and not views[0].terminated[0]:
-            twin.reset(episode=views[0].episode[0])
-            phi, got = twin.potentials(), [0.0, 0.0]
-        nil = loop.expected_nil()[0]
-        acts = [None, None] if nil else [rng.randrange(4), rng.randrange(4)]
-        if not nil:
-            res = twin.step(acts)
-            nxt = twin.potentials()
-        ended = loop.advance([[a] for a in acts])
-        if not nil:
-            want = shaping.rewards(res.rewards, phi, nxt, res.terminated)
-            assert loop.rewards == want
-            got = [g + w for g, w in zip(got, want, strict=True)]
-            seen.append(res.rewards)
-            phi = nxt
-        for s in ended:
-            assert s.shaped_returns == pytest.approx(tuple(got))
-            summaries.append(s)
-    assert len(summaries) == 4
+        for r in range(lanes):
+            e, step = views[0].episode[r], views[0].step[r]
+            if e is not None and step > 0:
+                shown.setdefault(e, []).append(tuple(v.reward[r] for v in views))
+        nil = loop.expected_nil()
+        acts = [[None if nil[r] else rng.choice((0, 0, 0, 1, 2, 3)) for r in range(lanes)]
+                for _ in range(2)]  # fmt: skip
+        summaries += loop.advance(acts)
+    assert sorted(s.episode for s in summaries) == list(range(12))
+    actions, played_in = {}, {}
+    for r, w in enumerate(worlds):
+        for e, acts in w.actions.items():
+            actions[e], played_in[e] = acts, r
+    assert len(set(played_in.values())) == lanes  # every lane played episodes
+    fresh = _mix_arena()
+    assert_records_replay([s.to_dict() for s in summaries], dict.fromkeys(actions, fresh),
+                          actions, shaping)  # fmt: skip
     for s in summaries:
-        d = s.to_dict()
-        assert set(d) >= {"returns", "shaped_returns"} and d["returns"] != d["shaped_returns"]
+        assert s.replica == (played_in[s.episode] if lanes > 1 else None)
+        want = replay(fresh, s.episode, actions[s.episode], shaping)["shown"]
+        assert len(shown[s.episode]) == len(want) == s.steps
+        for got, step in zip(shown[s.episode], want, strict=True):
+            assert got == pytest.approx(step, abs=1e-12)
+    rewarded = [s for s in summaries if any(s.returns)]
+    assert rewarded and all(s.returns != s.shaped_returns for s in summaries)  # grasps too
 
 
 def test_shaping_is_a_spec_option_off_by_default_and_on_in_arena_learn():
