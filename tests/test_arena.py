@@ -638,7 +638,24 @@ def test_the_fast_queries_agree_with_pymunks_public_api():
             assert fast.angle(body) == body.angle
 
 
-class _PymunkStepped(Arena):
+class _Counted(Arena):
+    """The arena, counting the physics steps pymunk's own ``Space.step`` takes (the real
+    method runs: each space is given a counting wrapper of its bound ``step``)."""
+
+    pymunk_steps = 0
+
+    def _build(self) -> None:
+        super()._build()
+        step = self._space.step
+
+        def counted(dt: float) -> None:
+            self.pymunk_steps += 1
+            step(dt)
+
+        self._space.step = counted
+
+
+class _PymunkStepped(_Counted):
     """Every physics step through pymunk's ``Space.step`` (the arena calls chipmunk's
     ``cpSpaceStep`` itself once pymunk has nothing to check or schedule)."""
 
@@ -648,8 +665,8 @@ class _PymunkStepped(Arena):
 def test_stepping_chipmunk_directly_changes_no_bit():
     rng = random.Random(5)
     fast, slow = (cls(load_arena("paper"), 2, seed=4, observation="local", starts="mix",
-                      start_clearance=40.0) for cls in (Arena, _PymunkStepped))  # fmt: skip
-    grasps = 0
+                      start_clearance=40.0) for cls in (_Counted, _PymunkStepped))  # fmt: skip
+    grasps = steps = crashes = 0
     for e in range(40):
         assert fast.reset(episode=e) == slow.reset(episode=e)
         while not fast.done:
@@ -658,8 +675,15 @@ def test_stepping_chipmunk_directly_changes_no_bit():
             assert a == b and fast.frame() == slow.frame()
             assert fast.potentials() == slow.potentials()
             grasps += sum(1 for r in a.rewards if r >= 1.0)
+            steps += 1
         assert slow.done and fast.outcome == slow.outcome
+        crashes += fast.outcome == COLLISION
     assert grasps  # the episodes include grasps (joints added during an episode)
+    # pymunk stepped every physics step of one (a crash ends its step early) and, of the
+    # other, only the first after a build (a reset) or a grasp
+    n = fast.substeps
+    assert n * (steps - crashes) + crashes <= slow.pymunk_steps <= n * steps
+    assert 40 <= fast.pymunk_steps <= 40 + grasps < slow.pymunk_steps / 10
 
 
 def test_wolfpack_eval_runs_table_2s_tests_with_every_method(tmp_path):
@@ -754,3 +778,30 @@ def test_up_evaluates_arena_learn_on_a_held_out_noisy_set_as_in_process(tmp_path
     for got, want in zip(dist["methods"], local["methods"], strict=True):
         assert got == want, got["method"]
     assert all(len(m["steps_by_start"]) == 30 for m in dist["methods"])
+    # Apart from evaluation_plan and evaluation_worlds (which both sides share): the table's
+    # team played here from the committed file's perturbed starts, start k in an arena given
+    # the noise by hand and reset as episode EPISODE_BASE + k, gives the table's row; the
+    # same starts in a clean arena read otherwise
+    from world.arena_sets import load_sets
+    from world.evaluation import EPISODE_BASE
+
+    spec = load_spec(rd.path / "spec.toml")
+    kw = {"observation": "local", "seed": spec.world_seed()}
+    noisy = Arena(load_arena("paper"), 2, spec.world.max_steps, sensor_noise=10.0,
+                  bearing_noise=5.0, **kw)  # fmt: skip
+    clean = Arena(load_arena("paper"), 2, spec.world.max_steps, **kw)
+    robots = [Robot(i, WoLFPHC.from_snapshot(rd.read_snapshot(i)), noisy.observation_space)
+              for i in (0, 1)]  # fmt: skip
+    steps, delivered, differ = [], [], 0
+    for k, start in enumerate(load_sets("paper", 2)["perturbed"]):
+        differ += clean.reset(start, episode=EPISODE_BASE + k) != noisy.reset(
+            start, episode=EPISODE_BASE + k
+        )
+        obs = noisy.observations()
+        while not noisy.done:
+            obs = noisy.step([r.greedy_action(o) for r, o in zip(robots, obs, strict=True)])[4]
+        steps.append(noisy.steps)
+        delivered.append(noisy.outcome == DELIVERED)
+    table = dist["methods"][0]
+    assert (table["steps_by_start"], table["delivered_by_start"]) == (steps, delivered)
+    assert differ >= 15  # noise 10 mm, 5 degrees: most starts' first readings move a bin

@@ -193,12 +193,22 @@ def test_a_writer_killed_mid_write_leaves_the_previous_file_whole(tmp_path):
         for _attempt in range(5):  # a loaded machine may let the write finish unseen: again
             size = _kill_writer_at(tmp_path, path, fraction * full)
             assert path.read_bytes() == b"old checkpoint"
-            for tmp in tmp_path.glob(".checkpoint.bin.*.tmp"):
+            left = {tmp: tmp.stat().st_size for tmp in tmp_path.glob(".checkpoint.bin.*.tmp")}
+            if size is not None:
+                # killed writing: the new bytes went into one temporary file, which stays
+                # with at least the bytes seen before the kill, all of them the new content
+                ((tmp, n),) = left.items()
+                assert size <= n <= full, (size, n)
+                with tmp.open("rb") as f:
+                    head = f.read(1 << 16)
+                    f.seek(max(0, n - (1 << 16)))
+                    assert set(head + f.read()) == {ord("N")}
+                killed.append(size)
+            for tmp in left:
                 tmp.unlink()
             if size is not None:
-                killed.append(size)
                 break
-    assert len(killed) == 3 and all(0 <= s < full for s in killed), killed
+    assert len(killed) == 3, killed  # each point of the write was reached and killed
 
 
 def _kill_writer_at(tmp_path: Path, path: Path, at: float) -> int | None:

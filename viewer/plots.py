@@ -5,10 +5,16 @@ per episode (with the exact optimum), deliveries, and, for in-process runs, when
 joint policy delivers; ``greedy_path`` the final greedy path on the map; ``method_summary``
 and ``evaluation_paths`` an evaluation's success rates, path ratios and delivered paths;
 ``check_curves`` a study's greedy checks per seed and variant.
+
+Every agent has one colour in every plot (:func:`agent_colour`: agent 0 blue, agent 1
+orange, ...), and every PNG carries the texts it draws (titles, axis labels, legend entries,
+annotations) as its ``Description`` (a JSON list, :func:`drawn_texts`), for searching and
+for tests that read a plot back.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import textwrap
 from collections.abc import Sequence
@@ -26,7 +32,8 @@ def _pyplot():
 
 def _save(plt, fig, out: Path) -> Path:
     """Save ``fig`` as a PNG whose bounds take in all of its text (titles wrapped to the
-    figure's width first), with a margin on every side."""
+    figure's width first), with a margin on every side; its texts in the PNG's
+    ``Description``."""
     width_pt = fig.get_figwidth() * 72
     for text in [*fig.texts, *(ax.title for ax in fig.axes)]:  # suptitle, axes titles
         if text.get_text():
@@ -34,12 +41,39 @@ def _save(plt, fig, out: Path) -> Path:
             text.set_text(textwrap.fill(text.get_text(), per_line))
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, bbox_inches="tight", pad_inches=0.15)
+    fig.savefig(out, bbox_inches="tight", pad_inches=0.15,
+                metadata={"Description": json.dumps(_texts_of(fig))})  # fmt: skip
     plt.close(fig)
     return out
 
 
-AGENT_COLOURS = ("tab:orange", "tab:blue", "tab:green", "tab:purple")
+def _texts_of(fig) -> list[str]:
+    """What ``fig`` writes: its suptitle and other figure texts, then per visible axes its
+    title, axis labels, annotations and legend entries."""
+    artists = list(fig.texts)
+    for ax in fig.axes:
+        if ax.get_visible():
+            artists += [ax.title, ax.xaxis.label, ax.yaxis.label, *ax.texts]
+            if ax.get_legend() is not None:
+                artists += ax.get_legend().get_texts()
+    return [t.get_text() for t in artists if t.get_visible() and t.get_text()]
+
+
+def drawn_texts(png: Path) -> list[str]:
+    """The texts a PNG of this module draws (its ``Description``), in drawing order."""
+    from PIL import Image
+
+    with Image.open(png) as img:
+        return json.loads(img.text["Description"])
+
+
+AGENT_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink",
+                 "tab:olive", "tab:cyan")  # fmt: skip
+
+
+def agent_colour(i: int) -> str:
+    """Agent ``i``'s colour in every plot: 0 blue, 1 orange, 2 green, ..."""
+    return AGENT_COLOURS[i % len(AGENT_COLOURS)]
 
 
 def _moving_average(values: Sequence[float], width: int) -> list[float]:
@@ -64,7 +98,7 @@ def learning_curves(records: Sequence[dict], out: Path, *, title: str, optimum: 
     width = max(1, min(50, len(records) // 20))
     for i in range(n_agents):
         ret = [r["returns"][i] for r in records]
-        c = AGENT_COLOURS[i % len(AGENT_COLOURS)]
+        c = agent_colour(i)
         top.scatter(ep, ret, s=4, color=c, alpha=0.25, lw=0)
         label = f"agent {i}" + (f" ({width}-episode mean)" if width > 1 else "")
         top.plot(ep, _moving_average(ret, width), color=c, lw=1.5, label=label)
@@ -75,9 +109,7 @@ def learning_curves(records: Sequence[dict], out: Path, *, title: str, optimum: 
     ax.plot(ep, [r["steps"] for r in records], color="0.6", lw=1, label="training episode steps")
     delivered = [(e, r["steps"]) for e, r in zip(ep, records, strict=True) if r["delivered"]]
     if delivered:
-        ax.scatter(
-            *zip(*delivered, strict=True), s=10, color="tab:blue", label="delivered", zorder=3
-        )
+        ax.scatter(*zip(*delivered, strict=True), s=10, color="black", label="delivered", zorder=3)
     greedy = [(e, r["greedy_steps"]) for e, r in zip(ep, records, strict=True)
               if r.get("greedy_steps")]  # fmt: skip
     if greedy:
@@ -93,6 +125,7 @@ def learning_curves(records: Sequence[dict], out: Path, *, title: str, optimum: 
 
 
 def _draw_map(plt, ax, layout) -> None:
+    """The grid's map on ``ax``: cells as unit squares, the home row, the obstacles."""
     ax.set_xlim(0.5, layout.width + 0.5)
     ax.set_ylim(0.5, layout.height + 0.5)
     ax.set_aspect("equal")
@@ -124,7 +157,7 @@ def greedy_path(layout, path: Sequence[Sequence[int]], out: Path, *, title: str)
         jitter = (i - (k - 1) / 2) * 0.12
         xs = [o[3 * i] + jitter for o in path]
         ys = [o[3 * i + 1] + jitter for o in path]
-        c = AGENT_COLOURS[i % len(AGENT_COLOURS)]
+        c = agent_colour(i)
         ax.plot(xs, ys, color=c, lw=2, marker=".", zorder=4, label=f"agent {i}")
         ax.scatter(xs[:1], ys[:1], s=80, color=c, marker="o", zorder=5)
         ax.scatter(xs[-1:], ys[-1:], s=80, color=c, marker="s", zorder=5)
@@ -210,14 +243,8 @@ def evaluation_paths(layout, results, out: Path, *, title: str):
     plt = _pyplot()
     n = len(results)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.2), dpi=110, squeeze=False)
-    colours = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
     for ax, res in zip(axes[0], results, strict=True):
-        ax.set_xlim(0.5, layout.width + 0.5)
-        ax.set_ylim(0.5, layout.height + 0.5)
-        ax.set_aspect("equal")
-        ax.axhspan(layout.home_row - 0.5, layout.home_row + 0.5, color="0.85", zorder=0)
-        for x, y in layout.obstacles:
-            ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, color="0.25", zorder=1))
+        _draw_map(plt, ax, layout)
         tx, ty = layout.target
         ax.add_patch(plt.Rectangle((tx - 0.4, ty - 0.4), 0.8, 0.8, color="tab:red", zorder=2))
         for path, ok in zip(res.paths, res.outcomes, strict=True):
@@ -228,18 +255,15 @@ def evaluation_paths(layout, results, out: Path, *, title: str):
                 if ok:
                     jitter = (i - (k - 1) / 2) * 0.12
                     ax.plot([x + jitter for x in xs], [y + jitter for y in ys],
-                            color=colours[i % 4], alpha=0.15, lw=1.5, zorder=3)  # fmt: skip
+                            color=agent_colour(i), alpha=0.15, lw=1.5, zorder=3)  # fmt: skip
                 else:
-                    ax.scatter([xs[0]], [ys[0]], marker="x", color=colours[i % 4], s=30, zorder=4)
+                    ax.scatter([xs[0]], [ys[0]], marker="x", color=agent_colour(i), s=30, zorder=4)
         d = res.to_dict()
         ax.set_title(
             f"{res.method}: {res.delivered}/{res.starts} delivered"
             + (f", ratio {d['mean_ratio']:.2f}" if d["mean_ratio"] else ""),
             fontsize=9,
         )
-        ax.set_xticks(range(1, layout.width + 1))
-        ax.set_yticks(range(1, layout.height + 1))
-        ax.tick_params(labelsize=7)
     fig.suptitle(title, fontsize=10)
     return _save(plt, fig, out)
 
@@ -264,14 +288,12 @@ def _arena_room(ax, plt, scene: dict) -> None:
 def arena_path(ax, plt, scene: dict, frames: Sequence[dict], *, alpha: float = 0.8) -> None:
     """One arena episode from its frames: each robot's track (a circle at its start, its
     heading there), the box's track, and where they ended."""
-    colours = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink",
-               "tab:olive", "tab:cyan")  # fmt: skip
     r = scene["robot_radius"]
     n = len(frames[0]["robots"])
     for i in range(n):
         xs = [f["robots"][i][0] for f in frames]
         ys = [f["robots"][i][1] for f in frames]
-        c = colours[i % len(colours)]
+        c = agent_colour(i)
         ax.plot(xs, ys, color=c, alpha=alpha, lw=1.2, zorder=3)
         x0, y0, h0 = frames[0]["robots"][i]
         ax.add_patch(plt.Circle((x0, y0), r, fill=False, color=c, lw=1, zorder=4))
