@@ -43,6 +43,7 @@ from world.base import DELIVERED, STEP_LIMIT
 
 from conftest import ROOT, run_wolfpack
 from test_distributed import assert_same_snapshots
+from test_shaping import Recorder, assert_records_replay
 
 R = ROBOT_RADIUS
 # An empty 1.8 m room with a wide box (two robots fit below it side by side) and the goal
@@ -609,8 +610,6 @@ def replay_run(spec, records) -> None:
     episode's actions), then each of ``records`` (a bus run's episodes.jsonl) against a
     replay of its episode's actions in a fresh world, the returns summed from the world's
     own rewards (tests/test_shaping.py's assert_records_replay)."""
-    from test_shaping import Recorder, assert_records_replay
-
     world = Recorder(spec.world.build(spec.world_seed()))
     robots = make_robots(spec, world.n_actions, world.observation_space)
     run_episodes([world], robots, len(records), drain_every=spec.checkpoint_every,

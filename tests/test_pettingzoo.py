@@ -54,12 +54,17 @@ strict_warnings = pytest.mark.filterwarnings(
 )
 
 
-def _module(**kwargs) -> types.SimpleNamespace:
-    """A module-like object whose env/parallel_env have some arguments fixed."""
+def module_with(module, **kwargs) -> types.SimpleNamespace:
+    """A module-like object whose env/parallel_env are ``module``'s with some arguments
+    fixed (test_pettingzoo_arena.py uses it too)."""
     return types.SimpleNamespace(
-        env=functools.partial(grid_transport.env, **kwargs),
-        parallel_env=functools.partial(grid_transport.parallel_env, **kwargs),
+        env=functools.partial(module.env, **kwargs),
+        parallel_env=functools.partial(module.parallel_env, **kwargs),
     )
+
+
+def _module(**kwargs) -> types.SimpleNamespace:
+    return module_with(grid_transport, **kwargs)
 
 
 def _cell_rows(text: str) -> list[list[str]]:

@@ -3,7 +3,6 @@ arena's behaviour through them."""
 
 from __future__ import annotations
 
-import functools
 import types
 
 import gymnasium
@@ -23,16 +22,11 @@ from pettingzoo.test import (
 from world.arena import FORWARD, GRASP_REWARD, ROBOT_RADIUS, STAND, ArenaLayout
 from world.pettingzoo import khepera_arena
 
-strict_warnings = pytest.mark.filterwarnings(
-    "error", r"ignore:(Observation|State) space .* probably should be:UserWarning"
-)
+from test_pettingzoo import module_with, strict_warnings
 
 
 def _module(**kwargs) -> types.SimpleNamespace:
-    return types.SimpleNamespace(
-        env=functools.partial(khepera_arena.env, **kwargs),
-        parallel_env=functools.partial(khepera_arena.parallel_env, **kwargs),
-    )
+    return module_with(khepera_arena, **kwargs)
 
 
 @strict_warnings

@@ -1,7 +1,8 @@
 """A PettingZoo parallel environment around any :class:`world.base.World`.
 
 The world modules (``grid_transport``, ``khepera_arena``) subclass it with their own
-arguments, metadata, starts and rendering; the API (spaces as persistent per-agent objects,
+arguments, metadata, starts and rendering, and get their module-level ``env`` and
+``parallel_env`` from :func:`entry_points`; the API (spaces as persistent per-agent objects,
 seeding, validation of actions, ``state()``, ``max_cycles``) lives here once.
 """
 
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import json
 import operator
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium
@@ -27,6 +29,25 @@ def aec_env(parallel: ParallelEnv) -> AECEnv:
     aec = parallel_to_aec(parallel)
     aec = wrappers.AssertOutOfBoundsWrapper(aec)
     return wrappers.OrderEnforcingWrapper(aec)
+
+
+def entry_points(
+    cls: type[WorldParallelEnv],
+) -> tuple[Callable[..., AECEnv], Callable[..., WorldParallelEnv]]:
+    """A PettingZoo module's two constructors for ``cls``: ``env(**kwargs)``, the task as an
+    AEC environment (:func:`aec_env`), and ``parallel_env(**kwargs)``, as a parallel one;
+    both take ``cls``'s arguments."""
+
+    def env(**kwargs: Any) -> AECEnv:
+        return aec_env(cls(**kwargs))
+
+    def parallel_env(**kwargs: Any) -> WorldParallelEnv:
+        return cls(**kwargs)
+
+    name = cls.__name__
+    env.__doc__ = f"The task as a PettingZoo AEC environment; arguments as for :class:`{name}`."
+    parallel_env.__doc__ = f"The task as a PettingZoo parallel environment (:class:`{name}`)."
+    return env, parallel_env
 
 
 def gym_space(space: MultiDiscrete) -> spaces.MultiDiscrete:

@@ -32,23 +32,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, ClassVar
 
-from pettingzoo import AECEnv
-
 from world.grid import GridTransport, load_layout
 from world.grid_types import Layout
-from world.pettingzoo._world_env import WorldParallelEnv, aec_env
+from world.pettingzoo._world_env import WorldParallelEnv, entry_points
 
 __all__ = ["GridTransportParallelEnv", "env", "parallel_env"]
-
-
-def env(**kwargs: Any) -> AECEnv:
-    """The task as a PettingZoo AEC environment; arguments as for :func:`parallel_env`."""
-    return aec_env(parallel_env(**kwargs))
-
-
-def parallel_env(**kwargs: Any) -> GridTransportParallelEnv:
-    """The task as a PettingZoo parallel environment (see :class:`GridTransportParallelEnv`)."""
-    return GridTransportParallelEnv(**kwargs)
 
 
 class GridTransportParallelEnv(WorldParallelEnv):
@@ -105,3 +93,6 @@ class GridTransportParallelEnv(WorldParallelEnv):
 
     def _text(self) -> str:
         return self._grid.render_ansi()
+
+
+env, parallel_env = entry_points(GridTransportParallelEnv)

@@ -21,16 +21,17 @@ physics, the sensors and the bins.
 * ``render_mode="ansi"``: ``render()`` returns the room as text, 100 mm a character;
   ``"human"`` prints it after every reset and step.
 
-Example (parallel API; ``env(...)`` takes the same arguments and gives the AEC version)::
+Example (the AEC API, one agent at a time; ``parallel_env(...)`` takes the same arguments and
+gives the parallel version, as in :mod:`world.pettingzoo.grid_transport`)::
 
     from world.pettingzoo import khepera_arena
 
-    env = khepera_arena.parallel_env(n_agents=2, observation="joint")
-    observations, infos = env.reset(seed=0)
-    while env.agents:
-        actions = {agent: env.action_space(agent).sample() for agent in env.agents}
-        observations, rewards, terminations, truncations, infos = env.step(actions)
-    env.close()
+    env = khepera_arena.env(observation="local", starts="tests", render_mode="ansi")
+    env.reset(seed=0)
+    for agent in env.agent_iter():
+        observation, reward, termination, truncation, info = env.last()
+        env.step(None if termination or truncation else env.action_space(agent).sample())
+    print(env.render())
 """
 
 from __future__ import annotations
@@ -38,22 +39,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, ClassVar
 
-from pettingzoo import AECEnv
-
 from world.arena import Arena, ArenaLayout, load_arena
-from world.pettingzoo._world_env import WorldParallelEnv, aec_env
+from world.pettingzoo._world_env import WorldParallelEnv, entry_points
 
 __all__ = ["KheperaArenaParallelEnv", "env", "parallel_env"]
-
-
-def env(**kwargs: Any) -> AECEnv:
-    """The task as a PettingZoo AEC environment; arguments as for :func:`parallel_env`."""
-    return aec_env(parallel_env(**kwargs))
-
-
-def parallel_env(**kwargs: Any) -> KheperaArenaParallelEnv:
-    """The task as a PettingZoo parallel environment (see :class:`KheperaArenaParallelEnv`)."""
-    return KheperaArenaParallelEnv(**kwargs)
 
 
 class KheperaArenaParallelEnv(WorldParallelEnv):
@@ -106,3 +95,6 @@ class KheperaArenaParallelEnv(WorldParallelEnv):
 
     def _text(self) -> str:
         return self._arena.render_ansi()
+
+
+env, parallel_env = entry_points(KheperaArenaParallelEnv)
