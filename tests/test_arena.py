@@ -715,17 +715,6 @@ def test_wolfpack_eval_runs_table_2s_tests_with_every_method(tmp_path):
     assert r.returncode == 2 and "has no start set" in r.stderr
 
 
-def test_arena_layout_errors_are_clear(tmp_path):
-    with pytest.raises(FileNotFoundError, match="no built-in arena layout 'nope'; built-ins:"):
-        load_arena("nope")
-    with pytest.raises(FileNotFoundError, match="arena layout file not found"):
-        load_arena(tmp_path / "missing.toml")
-    bad = tmp_path / "bad.toml"
-    bad.write_text("width = [1800, \n")
-    with pytest.raises(ValueError, match=r"arena layout file .*bad\.toml"):
-        load_arena(bad)
-
-
 # Digests of a short arena-paper run (seed 3, 30 episodes, in-process), computed on main before
 # reward shaping, start sets and the held-out evaluation sets were added: none of them may
 # change what arena-paper learns.

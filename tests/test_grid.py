@@ -243,16 +243,10 @@ def test_random_layouts_are_seeded_and_solvable():
 
 
 def test_layout_errors_are_clear(tmp_path):
-    with pytest.raises(FileNotFoundError, match="no built-in layout"):
-        load_layout("nope")
-    with pytest.raises(FileNotFoundError, match="not found"):
-        load_layout(tmp_path / "missing.toml")
+    """(A missing file, an unknown built-in, bad TOML: tests/test_worlds.py, for each world.)"""
     bad = tmp_path / "bad.toml"
     bad.write_text("target = [4, 7]\nstarts = [[1, 1], [2, 1]]\n")
     with pytest.raises(ValueError, match="home row"):
-        load_layout(bad)
-    bad.write_text("target = [4, \n")
-    with pytest.raises(ValueError, match=r"bad\.toml"):
         load_layout(bad)
     with pytest.raises(ValueError, match="start cells"):
         GridTransport(Layout("one", (4, 4), frozenset(), ((1, 1),)), 2)

@@ -34,6 +34,24 @@ def plain(value):
 
 
 @pytest.mark.parametrize("kind", SPECS)
+def test_a_worlds_layout_files_fail_with_clear_errors(kind, tmp_path):
+    """The one loader of layout files (world/layout_files.py) for each world: an unknown
+    built-in, a missing file and bad TOML each say what and where."""
+    from world.arena import load_arena
+    from world.grid import load_layout
+
+    load, what = {"grid": (load_layout, "layout"), "arena": (load_arena, "arena layout")}[kind]
+    with pytest.raises(FileNotFoundError, match=f"no built-in {what} 'nope'; built-ins: "):
+        load("nope")
+    with pytest.raises(FileNotFoundError, match=f"{what} file not found: .*missing\\.toml"):
+        load(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("width = [1800, \n")
+    with pytest.raises(ValueError, match=f"{what} file .*bad\\.toml"):
+        load(bad)
+
+
+@pytest.mark.parametrize("kind", SPECS)
 def test_a_world_keeps_the_interface(kind):
     env = build(kind)
     assert env.kind == kind and env.n_actions == len(env.action_names) >= 2
