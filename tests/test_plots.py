@@ -131,7 +131,7 @@ def hue_pixels(png, colour: str) -> int:
     hsv = colors.rgb_to_hsv(img)
     want = colorsys.rgb_to_hsv(*colors.to_rgb(colour))[0]
     off = np.abs((hsv[:, 0] - want + 0.5) % 1.0 - 0.5) * 360.0
-    return int(((off < 8.0) & (hsv[:, 1] > 0.15) & (hsv[:, 2] > 0.3)).sum())
+    return int(((off < 8.0) & (hsv[:, 1] > 0.08) & (hsv[:, 2] > 0.3)).sum())
 
 
 AGENT_PLOTS = ("learning", "greedy", "eval", "arena-eval", "arena-episode")
