@@ -24,6 +24,7 @@ from storage.rundir import RunDir
 from world.arena import (
     COLLISION,
     DELIVERY_REWARD,
+    DISTANCE_EDGES,
     FAR_MM,
     FORWARD,
     GRASP_REWARD,
@@ -137,6 +138,58 @@ def test_range_readings_at_their_edges():
     assert [range_reading(v) for v in (0.0, 99.9, 100.0, 299.9, 300.0, math.inf)] == [
         0, 0, 1, 1, 2, 2,
     ]  # fmt: skip
+
+
+def _near(value: float, edges, tol: float = 1e-6) -> bool:
+    return any(abs(value - e) < tol for e in edges)
+
+
+def test_the_pure_sensing_functions_make_the_arenas_observations():
+    """world/arena_sensing.py (no pymunk): eq. 25's 8 values made from a robot's range
+    distances, its distance and bearing to the box (held: to the goal) and its grasp, all
+    measured here from the frames by plane geometry, are the arena's own; and the team's
+    joint and local observations and their spaces are the arena's."""
+    from world.arena_sensing import (
+        bearing_deg,
+        goal_distance,
+        observation_spaces,
+        robot_values,
+        team_observations,
+    )
+
+    from test_shaping import _box_gap
+
+    lay = load_arena("paper")
+    tx0, tx1, ty0, ty1 = lay.target
+    env = Arena(lay, 3, 150, observation="local", start_clearance=40.0, seed=2)
+    near_box = ((tx0 + 70.0, ty0 - R - 100.0, 90.0), (tx0 - R - 150.0, (ty0 + ty1) / 2, 0.0),
+                (1500.0, 300.0, 45.0))  # fmt: skip
+    rng = random.Random(4)
+    steps = held_steps = 0
+    for e in range(24):
+        env.reset(near_box if e % 4 == 0 else None, episode=e)
+        while not env.done:
+            res = env.step([rng.choice((0, 0, 0, 1, 2)) for _ in range(3)])
+            f, rows = env.frame(), []
+            bx, by, _ = f["box"]
+            for i, ((x, y, h), held) in enumerate(zip(f["robots"], f["grasps"], strict=True)):
+                ranges = [math.inf if m < 0 else m for m in f["ranges"][i]]
+                if held:
+                    dist, (px, py) = goal_distance(lay.goal, bx, by), lay.goal_centre
+                else:
+                    dist, (px, py) = _box_gap(x, y, f["box"], (tx1 - tx0, ty1 - ty0)), (bx, by)
+                bearing = bearing_deg(x, y, math.radians(h), px, py)
+                got, want = robot_values(ranges, dist, bearing, held), res.observation[8 * i :][:8]
+                assert got[:5] == list(want[:5]) and got[7] == want[7] == held
+                assert got[5] == want[5] or _near(dist, DISTANCE_EDGES)
+                assert got[6] == want[6] or _near((bearing + 20.0) % 40.0, (0.0, 40.0))
+                rows.append(want)
+                held_steps += held
+            assert team_observations(rows, "local") == (res.observation, res.observations)
+            assert team_observations(rows, "joint") == (res.observation, (res.observation,) * 3)
+            steps += 1
+    assert steps > 200 and held_steps > 30  # both ways of measuring d and p were checked
+    assert observation_spaces(3, "local") == (env.state_space, env.observation_space)
 
 
 def test_distance_and_bearing_follow_the_box_then_the_goal():
