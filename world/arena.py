@@ -60,6 +60,7 @@ distance_bin, ...``).
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -427,11 +428,12 @@ class Arena(World):
 
     # -- sensing (eq. 25, world.arena_sensing) ------------------------------------------------
     def _sense(self) -> None:
-        """Every robot's 8 values (:func:`world.arena_sensing.robot_values`, its range
-        readings inline); the joint and per-agent observations."""
+        """Every robot's 8 values (:func:`world.arena_sensing.robot_values`, inline: this
+        runs every step; a test holds the two equal); the joint and per-agent observations."""
         fast, rays, r, n = self._fast, self._rays, ROBOT_RADIUS, self.n_agents
         query, cp_space, info = lib.cpSpaceSegmentQueryFirst, fast._space, fast._ray
         position, angle, cos, sin = lib.cpBodyGetPosition, lib.cpBodyGetAngle, math.cos, math.sin
+        atan2, degrees, bisect_right = math.atan2, math.degrees, bisect.bisect_right
         reach, inf = r + FAR_MM, math.inf
         noise, bnoise = self.sensor_noise, self.bearing_noise
         z = self._rng.normal(size=(n, 7)).tolist() if noise or bnoise else None
@@ -470,12 +472,12 @@ class Arena(World):
             else:
                 dist = lib.cpShapePointQuery(fast.box_shape, (px, py), fast._point) - r
                 tx, ty = bx, by
-            bearing = bearing_deg(px, py, th, tx, ty)
+            bearing = degrees(atan2(ty - py, tx - px) - th)  # bearing_deg, inline
             dists.append(dist)
             if z is not None:
                 dist += noise * z[i][5]
                 bearing += bnoise * z[i][6]
-            row.append(distance_bin(dist))
+            row.append(bisect_right(DISTANCE_EDGES, dist))  # distance_bin, inline
             row.append(bearing_bin(bearing))
             row.append(1 if held[i] else 0)
             rows.append(row)
