@@ -295,7 +295,8 @@ class Arena(World):
     def training_start(self, episode: int | None = None) -> Start:
         """The start :meth:`reset` plays when given none, as ``starts`` says, drawn from the
         generator (with ``episode``: first seeded from (seed, episode), as reset seeds it).
-        Nothing else changes: a study of training's starts needs no physics."""
+        It moves only the generator (and the tests' cycle), not the physics: training's
+        starts can be studied without stepping anything."""
         if episode is not None:
             self._rng = self._episode_rng(episode)
         mode = self.starts_mode
