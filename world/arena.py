@@ -212,6 +212,7 @@ class Arena(World):
         self._filters = sensor_filters(n_agents)
         self.seed(seed)
         self._eval_starts: dict[str, tuple[Start, ...]] | None = None
+        self._t, self._done, self._outcome = 0, True, None
         self._joint: Observation = ()
         self._obs: tuple[Observation, ...] = ()
         self._ranges: list[list[float]] = []

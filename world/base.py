@@ -78,10 +78,11 @@ class World(ABC):
     def step(self, actions: Sequence[int]) -> StepResult:
         """Apply one joint action (one int in ``[0, n_actions)`` per agent)."""
 
-    # -- the episode's bookkeeping: a world keeps these three up to date ---------------------
-    _t: int = 0  # steps taken in the current episode
-    _done: bool = True  # no episode running (before the first reset, after its end)
-    _outcome: str | None = None  # how the current episode ended; None while it runs
+    # -- the episode's bookkeeping: a world sets these three in __init__ and keeps them up to
+    # date; the three properties below read them
+    _t: int  # steps taken in the current episode
+    _done: bool  # no episode running (True before the first reset and after its end)
+    _outcome: str | None  # how the current episode ended; None while it runs
 
     @property
     def steps(self) -> int:
