@@ -78,16 +78,27 @@ class World(ABC):
     def step(self, actions: Sequence[int]) -> StepResult:
         """Apply one joint action (one int in ``[0, n_actions)`` per agent)."""
 
-    @property
-    @abstractmethod
-    def steps(self) -> int:
-        """Steps taken in the current episode."""
+    # -- the episode's bookkeeping: a world sets these three in __init__ and keeps them up to
+    # date; the three properties below read them
+    _t: int  # steps taken in the current episode
+    _done: bool  # no episode running (True before the first reset and after its end)
+    _outcome: str | None  # how the current episode ended; None while it runs
 
     @property
-    @abstractmethod
+    def steps(self) -> int:
+        """Steps taken in the current episode."""
+        return self._t
+
+    @property
+    def done(self) -> bool:
+        """Whether the current episode has ended (True before the first :meth:`reset`)."""
+        return self._done
+
+    @property
     def outcome(self) -> str | None:
         """How the current episode ended: ``"delivered"``, ``"step-limit"``, or a
         world-specific terminal outcome (the arena's ``"collision"``); None while it runs."""
+        return self._outcome
 
     @abstractmethod
     def frame(self) -> dict[str, Any]:
