@@ -133,12 +133,18 @@ def format_table(results: Sequence, title: str) -> str:
     return "\n".join(lines)
 
 
-def evaluation_title(run: str, plan, *, where: str) -> str:
+def evaluation_title(run: str, plan, *, where: str, policy: str = "greedy") -> str:
+    how = "greedy Q-tables" if policy == "greedy" else f"policy {policy} of the tables"
     return (
         f"evaluation of {run} from {len(plan.starts)} {plan.starts_name} starts "
-        f"(greedy Q-tables{', loop escape' if plan.escape else ''}, approximator where a table "
+        f"({how}{', loop escape' if plan.escape else ''}, approximator where a table "
         f"does not know the state: {plan.ask}; {where})"
     )
+
+
+def evaluation_name(starts: str, policy: str = "greedy") -> str:
+    """``eval-<starts>`` (greedy) or ``eval-<starts>-<policy>``: the evaluation's file stem."""
+    return f"eval-{starts}" if policy == "greedy" else f"eval-{starts}-{policy.replace(':', '-')}"
 
 
 def write_evaluation(
@@ -152,9 +158,11 @@ def write_evaluation(
     via_bus: bool,
     png=None,
     extra: dict | None = None,
+    policy: str = "greedy",
 ) -> dict:
-    """``eval-<starts>.json`` (and a PNG of the paths, if the viewer extra is installed) in
-    the run directory; returns the report, with its table."""
+    """``eval-<starts>.json`` (``eval-<starts>-<policy>.json`` for a policy other than
+    greedy; and a PNG of the paths, if the viewer extra is installed) in the run directory;
+    returns the report, with its table."""
     report = {
         "run": spec.run.name,
         "starts": plan.starts_name,
@@ -164,16 +172,18 @@ def write_evaluation(
         "robots": where,
         "lanes": plan.lanes,
         "escape": plan.escape,
+        "policy": policy,
         "methods": [r.to_dict() for r in results],
         **({"world": dict(plan.world)} if getattr(plan, "world", ()) else {}),
         **(extra or {}),
     }
-    run_dir.write_json(f"eval-{plan.starts_name}.json", report)
+    stem = evaluation_name(plan.starts_name, policy)
+    run_dir.write_json(f"{stem}.json", report)
     if png is not False and results:  # an evaluation stopped before its first pass: no paths
         try:
             from viewer.plots import arena_paths, evaluation_paths
 
-            out = png or run_dir.path / f"eval-{plan.starts_name}.png"
+            out = png or run_dir.path / f"{stem}.png"
             title = f"{spec.run.name}: {plan.starts_name} starts"
             if env.kind == "grid":
                 evaluation_paths(env.layout, results, out, title=title)
@@ -182,5 +192,6 @@ def write_evaluation(
             report["png"] = str(out)
         except ImportError:
             pass
-    report["table"] = format_table(results, evaluation_title(spec.run.name, plan, where=where))
+    title = evaluation_title(spec.run.name, plan, where=where, policy=policy)
+    report["table"] = format_table(results, title)
     return report

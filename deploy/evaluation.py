@@ -127,20 +127,27 @@ def play_lanes(
     robots: Sequence[Robot],
     plan,
     asks: dict[str, Callable[[int, int], Callable]],
+    *,
+    choice=None,
+    seed: int = 0,
 ):
     """The evaluation phase in this process: ``plan``'s passes over ``envs`` (its lanes), each
     robot deciding as an agent process does (``agents.policy.Greedy``, driven by
     ``deploy.local.play``); ``asks[method](agent_id, column)`` is a robot's ask for a
-    method's pass (a method without one: the tables alone).  Returns the finished
-    ``world.evaluation.EvaluationLoop``."""
+    method's pass (a method without one: the tables alone); ``choice``: the evaluation
+    policy (``agents.choice``, None: greedy), its draws seeded by the run's ``seed``.  Returns
+    the finished ``world.evaluation.EvaluationLoop``."""
+    from agents.choice import evaluation_policy
     from agents.policy import Greedy
     from deploy.local import play
     from world.evaluation import EvaluationLoop
 
     loop = EvaluationLoop(envs, plan.starts, plan.methods, frames=envs[0].kind != "grid")
     team = [
-        Greedy(r, escape=plan.escape,
-               asks={m: f(r.agent_id, c) for m, f in asks.items() if f is not None})
+        evaluation_policy(
+            Greedy(r, escape=plan.escape,
+                   asks={m: f(r.agent_id, c) for m, f in asks.items() if f is not None}),
+            choice, seed)
         for c, r in enumerate(robots)
     ]  # fmt: skip
     play(loop, robots, team)
@@ -208,12 +215,18 @@ def run_evaluation(
     log=print,
     escape: bool = False,
     lanes: int | None = None,
+    policy: str = "greedy",
 ) -> dict:
     """Evaluate a finished run (``run_dir`` holds its snapshots) with every method, the
     robots in this process playing the evaluation phase's lanes (:func:`play_lanes`, what
     the agent processes do when the world drives it).  Models come from the service over
     the bus when ``client`` is given, else from the models the service saved in
-    ``runs/<run>/approximator/models/``, else they are fitted here with the default options."""
+    ``runs/<run>/approximator/models/``, else they are fitted here with the default options.
+    ``policy``: the evaluation policy by name (``agents.choice``: greedy, sample,
+    epsilon-greedy[:EPSILON])."""
+    from agents.choice import parse_choice
+
+    choice = parse_choice(policy)
     from approximator.client import bus_ask
     from approximator.data import from_snapshots
     from approximator.models import build_model
@@ -258,7 +271,7 @@ def run_evaluation(
         asks[method] = lambda agent_id, col, model=model: model_ask(model, col)
     robots = robots_from_snapshots(snaps, env, plan.ask)
     envs = evaluation_worlds(spec, plan)
-    loop = play_lanes(envs, robots, plan, asks)
+    loop = play_lanes(envs, robots, plan, asks, choice=choice, seed=spec.run.seed)
     results = loop_results(loop, env, plan.starts)
     where = "robots in this process" + (", approximator over the bus" if client else "")
     return write_evaluation(
@@ -271,4 +284,5 @@ def run_evaluation(
         via_bus=client is not None,
         png=png,
         extra={"models": models} if models else None,
+        policy=choice.label,
     )

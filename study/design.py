@@ -95,8 +95,12 @@ class Method:
 
 @dataclass(frozen=True)
 class FirstPhase:
+    """``by``: the tables also count the seeds whose greedy policy first delivered within
+    this many episodes (the paper's 24 trials, say)."""
+
     every: int = 1
     starts: str = "reference"
+    by: int | None = None
 
 
 @dataclass(frozen=True)
@@ -155,6 +159,7 @@ class Study:
         fp, sp = self.first_phase, self.second_phase
         return {
             "first_phase": None if fp is None else {"every": fp.every, "starts": fp.starts},
+            # (fp.by only changes the tables, not what runs measure)
             "second_phase": None
             if sp is None
             else {
@@ -178,7 +183,7 @@ _TABLES = {
     "set": None,
     "sweep": None,
     "variants": None,
-    "first_phase": {"every", "starts"},
+    "first_phase": {"every", "starts", "by"},
     "second_phase": {"sets", "methods", "policies", "epsilon", "method"},
     "compare": {"baseline", "pairs"},
 }
@@ -326,9 +331,11 @@ class _Reader:
         if t is None:
             return None
         every, starts = t.get("every", 1), t.get("starts", "reference")
-        if not isinstance(every, int) or isinstance(every, bool) or every < 1:
-            self.fail("first_phase.every", f"first_phase.every must be an int >= 1, got {every!r}")
-        return FirstPhase(every, self._str("first_phase.starts", starts))
+        by = t.get("by")
+        for key, v in (("every", every), ("by", 1 if by is None else by)):
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                self.fail(f"first_phase.{key}", f"first_phase.{key} must be an int >= 1, got {v!r}")
+        return FirstPhase(every, self._str("first_phase.starts", starts), by)
 
     def _second_phase(self, t) -> SecondPhase | None:
         if t is None:

@@ -200,7 +200,7 @@ def write_outputs(study: Study, results: list[dict], out: Path, info: dict) -> d
     pngs: dict = {}
     with contextlib.suppress(ImportError):  # matplotlib is the viewer extra's
         pngs = plots(study, rows, results, agg, imp, out)
-    md = markdown(study, agg, imp, {**info, **costs}, pngs)
+    md = markdown(study, agg, imp, {**info, **costs}, pngs, rows)
     (out / "study.md").write_text(md)
     return {"markdown": md, "rows": len(rows), "aggregates": agg, "improvement": imp}
 
@@ -227,7 +227,9 @@ def _fmt(v, lo, hi, percent: bool) -> str:
     return s + (" %" if percent else "")
 
 
-def markdown(study: Study, agg: list[dict], imp: list[dict], info: dict, pngs: dict) -> str:
+def markdown(
+    study: Study, agg: list[dict], imp: list[dict], info: dict, pngs: dict, rows: list[dict]
+) -> str:
     labels = {c.id: c.label for c in study.cells}
     order = [c.id for c in study.cells]
     lines = [f"# Study {study.name}", ""]
@@ -302,6 +304,7 @@ def markdown(study: Study, agg: list[dict], imp: list[dict], info: dict, pngs: d
                     + " |"
                 )
         lines.append("")
+    lines += seed_tables(study, rows)
     if imp:
         lines += [
             "## Probability of improvement",
@@ -329,6 +332,91 @@ def markdown(study: Study, agg: list[dict], imp: list[dict], info: dict, pngs: d
         if name in pngs:
             lines += [f"![{title}]({pngs[name]})", ""]
     return "\n".join(lines)
+
+
+def _med(xs: list) -> str:
+    xs = [x for x in xs if x is not None]
+    return "-" if not xs else f"{float(np.median(xs)):g}"
+
+
+def _range(xs: list) -> str:
+    xs = [x for x in xs if x is not None]
+    return "-" if not xs else f"{min(xs):g}-{max(xs):g}"
+
+
+def seed_tables(study: Study, rows: list[dict]) -> list[str]:
+    """Medians and ranges over seeds, as the earlier study scripts printed them (a run that
+    never got there is left out of a median and counted apart)."""
+    labels = {c.id: c.label for c in study.cells}
+    lines: list[str] = []
+    firsts = [r for r in rows if r["check"] == FIRST and "first_delivery" in r]
+    if firsts:
+        by = study.first_phase.by if study.first_phase else None
+        lines += [
+            "### First phase per seed: medians and ranges",
+            "",
+            "| cell | greedy first delivers after (median, range), seeds | "
+            + (f"seeds by episode {by} | " if by else "")
+            + "delivers at every later check from (median, seeds) | final greedy path "
+            "(median, range), seeds delivering | median path / optimum | training "
+            "deliveries (median) |",
+            "|---|---|" + ("---:|" if by else "") + "---|---|---:|---:|",
+        ]
+        for c in study.cells:
+            rs = [r for r in firsts if r["cell"] == c.id]
+            n = len(rs)
+            first = [r["first_delivery"] for r in rs if r["first_delivery"] is not None]
+            stable = [r["stable_from"] for r in rs if r["stable_from"] is not None]
+            paths = [r["final_steps"] for r in rs if r["final_all"]]
+            opt = rs[0]["optimum"] if rs else None
+            ratio = f"{float(np.median(paths)) / opt:.2f}" if paths and opt else "-"
+            cells = [f"{_med(first)} ({_range(first)}), {len(first)}/{n}"]
+            if by:
+                cells.append(f"{sum(1 for f in first if f <= by)}/{n}")
+            cells += [
+                f"{_med(stable)} ({len(stable)}/{n})",
+                f"{_med(paths)} ({_range(paths)}), {len(paths)}/{n}",
+                ratio,
+                f"{_med([r['training_deliveries'] for r in rs])}/{study.episodes}",
+            ]
+            lines.append(f"| {labels[c.id]} | " + " | ".join(cells) + " |")
+        lines.append("")
+    seconds = [r for r in rows if r["check"] == SECOND]
+    if seconds:
+        lines += [
+            "### Second phase per seed: medians and ranges",
+            "",
+            "| cell | set | method | policy | delivered (median over seeds) | mean | range "
+            "| delivered within 2x the optimum (median) | mean ratio to optimum (median) "
+            "| steps answered by the approximator (median) |",
+            "|---|---|---|---|---:|---:|---|---:|---:|---:|",
+        ]
+        groups = list(dict.fromkeys(group_key(r) for r in seconds))
+        for c in study.cells:
+            for g in groups:
+                rs = [r for r in seconds if r["cell"] == c.id and group_key(r) == g]
+                if not rs:
+                    continue
+                rate = [100 * r["delivered_rate"] for r in rs]
+                within = [
+                    None if r["within_2x_rate"] is None else 100 * r["within_2x_rate"] for r in rs
+                ]
+                ratio = [r["mean_ratio"] for r in rs]
+                share = [100 * r["approximator_share"] for r in rs]
+                has_within = any(w is not None for w in within)
+                lines.append(
+                    f"| {labels[c.id]} | {g[1]} | {g[2]} | {g[3]} | "
+                    f"{float(np.median(rate)):.1f} % | {float(np.mean(rate)):.1f} % | "
+                    f"{min(rate):.0f}-{max(rate):.0f} % | "
+                    + (
+                        f"{float(np.median([w for w in within if w is not None])):.1f} %"
+                        if has_within
+                        else "-"
+                    )
+                    + f" | {_med(ratio)} | {float(np.median(share)):.0f} % |"
+                )
+        lines.append("")
+    return lines
 
 
 def _seed_text(seeds) -> str:

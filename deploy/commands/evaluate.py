@@ -43,6 +43,15 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
         help="loop escape: a robot that sees a joint state again for the k-th time in an "
         "episode shifts its greedy action by k (not the paper's policy; reported as such)",
     )
+    p.add_argument(
+        "--policy",
+        default="greedy",
+        metavar="NAME",
+        help="evaluation policy: greedy (eq. 26, the default), sample (a sample of the learned "
+        "pi, eq. 10 with epsilon 0, drawn from a generator seeded by the run seed and the "
+        "start) or epsilon-greedy[:EPSILON] (default epsilon 0.05); results go to "
+        "eval-<starts>-<policy>.json",
+    )
     p.add_argument("--timeout", type=float, help="with --bus: seconds per query (spec's)")
     p.add_argument("--png", type=Path, help="where to draw the paths (default in the run dir)")
     add_session_args(p, default_mode="client")
@@ -53,7 +62,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from deploy.evaluation import run_evaluation
     from storage.rundir import RunDir
 
+    from agents.choice import parse_choice
+
     check_run_name(args.run)
+    parse_choice(args.policy)  # a bad name is an error before anything is read
     run_dir = RunDir(args.runs_dir / args.run)
     spec = load_spec(run_dir.path / "spec.toml")
     methods = ["qtable", "kernel", "mlp"] if args.method == "all" else [args.method]
@@ -66,7 +78,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         report = run_evaluation(
             spec, run_dir, methods=methods, starts=args.starts, count=args.count,
             ask=args.ask, client=client, timeout=args.timeout,
-            png=args.png, escape=args.escape,
+            png=args.png, escape=args.escape, policy=args.policy,
         )  # fmt: skip
     finally:
         if session is not None:
