@@ -59,10 +59,9 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    from agents.choice import parse_choice
     from deploy.evaluation import run_evaluation
     from storage.rundir import RunDir
-
-    from agents.choice import parse_choice
 
     check_run_name(args.run)
     parse_choice(args.policy)  # a bad name is an error before anything is read
