@@ -32,6 +32,57 @@ FIRST = "first-phase"
 SECOND = "second-phase"
 
 
+class LoopCut:
+    """A grid world for greedy plays, cut short where the result is already known: a team
+    acting deterministically on what it sees (greedy, eq. 26, with or without a model's
+    answers, without the loop escape) that brings the world back to a state of this episode
+    repeats itself until the step limit, so the episode ends there at once with what the
+    limit would have given (not delivered, ``max_steps`` steps).  On the grid the joint
+    observation is the whole state (cells and grasps; the target moves only with all its
+    holders, so it is where they are or where it started) and steps are deterministic; the
+    arena's observation is not its state, so only the grid is cut (:func:`cut_loops`)."""
+
+    def __init__(self, env) -> None:
+        self.env = env
+        self._seen: set = set()
+        self._cut = False
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, start=None, *, episode=None):
+        joint = self.env.reset(start, episode=episode)
+        self._seen = {joint}
+        self._cut = False
+        return joint
+
+    def step(self, actions):
+        res = self.env.step(actions)
+        if res.terminated or res.truncated:
+            return res
+        seen = self._seen
+        if res.observation in seen:
+            self._cut = True
+            return res._replace(truncated=True)
+        seen.add(res.observation)
+        return res
+
+    @property
+    def steps(self) -> int:
+        return self.env.max_steps if self._cut else self.env.steps
+
+    @property
+    def outcome(self):
+        from world.base import STEP_LIMIT
+
+        return STEP_LIMIT if self._cut else self.env.outcome
+
+
+def cut_loops(env):
+    """``env`` wrapped in :class:`LoopCut` where that is exact (the grid), else itself."""
+    return LoopCut(env) if env.kind == "grid" else env
+
+
 def job_key(spec_text: str, seed: int, episodes: int, checks: dict) -> str:
     """What a run's result is a function of (a result file is reused only under its key)."""
     blob = json.dumps([spec_text, seed, episodes, checks], sort_keys=True)
@@ -77,7 +128,7 @@ def train(spec, first: dict | None):
 
     replicas = spec.world.build_replicas(spec.world_seed())
     env = replicas[0]
-    check_env = spec.world.build(spec.world_seed())
+    check_env = cut_loops(spec.world.build(spec.world_seed()))
     robots = make_robots(spec, env.n_actions, env.observation_space)
     episodes = spec.run.episodes
     every = first["every"] if first else 0
@@ -206,7 +257,10 @@ def second_phase(spec, trained, second: dict) -> list[dict]:
                     )
                     for c, r in enumerate(robots)
                 ]
-                loop = EvaluationLoop(evaluation_worlds(spec, plan), plan.starts, plan.methods)
+                worlds = evaluation_worlds(spec, plan)
+                if choice.name == "greedy" and not plan.escape:  # deterministic: cut loops
+                    worlds = [cut_loops(w) for w in worlds]
+                loop = EvaluationLoop(worlds, plan.starts, plan.methods)
                 t0 = time.process_time()
                 play(loop, robots, team)
                 res = method_result(

@@ -68,6 +68,12 @@ def _table(path: Path) -> list[dict]:
         return [{k: v for k, v in r.items() if not k.endswith(TIMING)} for r in csv.DictReader(f)]
 
 
+def _group(pgid: int) -> list[str]:
+    """The processes left in a process group (pgrep)."""
+    found = subprocess.run(["pgrep", "-g", str(pgid)], capture_output=True, text=True)
+    return found.stdout.split()
+
+
 def _untimed(rows: list[dict]) -> list[dict]:
     return [{k: v for k, v in r.items() if not k.endswith(TIMING)} for r in rows]
 
@@ -209,8 +215,10 @@ def test_a_study_stopped_with_ctrl_c_and_resumed_gives_the_table_of_one_run_thro
     assert 1 <= len(kept) < 8, "interrupted after the first result, before the last"
     assert "--resume runs the rest" in err
     assert not list(part.glob("runs/*/.*.tmp")), "a result file is whole or absent"
-    leftover = subprocess.run(["pgrep", "-g", str(proc.pid)], capture_output=True, text=True)
-    assert leftover.stdout.strip() == "", "the study's workers ended with it"
+    deadline = time.monotonic() + 30  # its helpers (spawn's resource tracker) end after it
+    while _group(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert _group(proc.pid) == [], "the study's workers ended with it"
     assert _cli("study", path, "--out", part, cwd=tmp_path).returncode == 2  # no --resume
     resumed = _cli("study", path, "--out", part, "--resume", "--no-progress", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
