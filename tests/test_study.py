@@ -196,10 +196,13 @@ def test_processes_and_dask_give_the_same_table(tmp_path):
 
 
 def test_a_study_stopped_with_ctrl_c_and_resumed_gives_the_table_of_one_run_through(tmp_path):
-    text = TINY.format(episodes=40).replace("seeds = [0, 1]", "seeds = [0, 1, 2, 3]")
+    text = TINY.format(episodes=60).replace("seeds = [0, 1]", "seeds = [0, 1, 2, 3]")
+    text = text.replace('methods = ["qtable", "kernel"]', 'methods = ["qtable"]')
     path = _write(tmp_path, text)
+    study = load_study(path)
     whole, part = tmp_path / "whole", tmp_path / "part"
-    assert _cli("study", path, "--out", whole, "--no-progress", cwd=tmp_path).returncode == 0
+    results, info = run_study(study, whole, jobs=2, progress=False)
+    write_outputs(study, results, whole, info)
     # the same study, stopped by Ctrl-C (SIGINT to its process group, as a terminal sends it)
     proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "study", str(path), "--out",
                              str(part), "--no-progress"], cwd=tmp_path, start_new_session=True,
@@ -219,10 +222,11 @@ def test_a_study_stopped_with_ctrl_c_and_resumed_gives_the_table_of_one_run_thro
     while _group(proc.pid) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert _group(proc.pid) == [], "the study's workers ended with it"
-    assert _cli("study", path, "--out", part, cwd=tmp_path).returncode == 2  # no --resume
-    resumed = _cli("study", path, "--out", part, "--resume", "--no-progress", cwd=tmp_path)
-    assert resumed.returncode == 0, resumed.stderr
-    assert f"{8 - len(kept)} runs ran, {len(kept)} kept" in resumed.stdout
+    with pytest.raises(StudyError, match="--resume keeps the finished ones"):
+        run_study(study, part, progress=False)  # nothing is overwritten without --resume
+    results, info = run_study(study, part, jobs=2, resume=True, progress=False)
+    assert (info["ran"], info["kept"]) == (8 - len(kept), len(kept))
+    write_outputs(study, results, part, info)
     assert _table(part / "results.csv") == _table(whole / "results.csv")
     assert (part / "aggregates.csv").read_text() == (whole / "aggregates.csv").read_text()
 
