@@ -527,6 +527,7 @@ class _Reader:
                 table.pop(name, None)
             else:
                 table[name] = value
+        _fit_learner(d, over)
         d["run"] = {**d.get("run", {}), "seed": seed, "episodes": episodes}
         try:
             return spec_text(d)
@@ -595,6 +596,28 @@ def spec_text(d: dict) -> RunSpec:
         p = Path(tmp) / "spec.toml"
         p.write_text(dumps_toml(d))
         return load_spec(p)
+
+
+def _fit_learner(d: dict, over: dict) -> None:
+    """An override of ``learner.kind`` keeps the spec's learner keys the new kind shares
+    (alpha, gamma, epsilon and its schedule, the trace) and drops the ones it does not have
+    (WoLF-PHC's delta_win and delta_lose for ``q``), unless the study sets them itself (then
+    the spec says they are unknown)."""
+    from dataclasses import fields
+
+    from learner.registry import kind
+
+    name = over.get("learner.kind")
+    if not isinstance(name, str):
+        return
+    try:
+        keys = {f.name for f in fields(kind(name).config)}
+    except ValueError:
+        return  # the spec names the known kinds in its error
+    table = d.get("learner", {})
+    for key in list(table):
+        if key != "kind" and key not in keys and f"learner.{key}" not in over:
+            del table[key]
 
 
 def _spec_sections() -> set[str]:
