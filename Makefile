@@ -78,7 +78,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/train_throughput.py
 
 reproduce: $(STAMP)
-	$(BIN)/python bench/reproduce_grid.py
+	$(BIN)/wolfpack study studies/reproduce-grid.toml --resume
 
 clean:
 	rm -rf $(VENV) $(LATEST) runs bench/out .pytest_cache .ruff_cache .hypothesis

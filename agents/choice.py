@@ -19,10 +19,9 @@ from __future__ import annotations
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-
-from world.episodes import LaneViews
 
 CHOICES = ("greedy", "sample", "epsilon-greedy")
 DEFAULT_EPSILON = 0.05
@@ -106,7 +105,9 @@ class Choosing:
             )
         return got[1]
 
-    def decide(self, views: LaneViews, states: Sequence[int | None]):
+    def decide(self, views: Any, states: Sequence[int | None]):
+        """``views``: the tick's views of this robot (``episode``: each lane's start index,
+        ``step``, ``method``), as :class:`agents.policy.Greedy` takes them."""
         actions, answered, failures = self.greedy.decide(views, states)
         name = self.choice.name
         if name == "greedy":
