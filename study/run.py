@@ -232,6 +232,8 @@ def second_phase(spec, trained, second: dict) -> list[dict]:
             if key not in models:
                 if data is None:
                     data = from_snapshots({r.agent_id: r.snapshot() for r in trained}, space)
+                if m["model"] == "mlp":
+                    _one_thread()
                 t0 = time.process_time()
                 model = build_model(m["model"], m["options"])
                 model.fit(informed(data) if m["informed"] else data, space)
@@ -298,6 +300,14 @@ def second_phase(spec, trained, second: dict) -> list[dict]:
                     }
                 )
     return rows
+
+
+def _one_thread() -> None:
+    """torch on one thread: a study's parallelism is its runs (``--jobs``), and a fit then
+    computes alike on every machine and engine."""
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def _ratios(res: dict, starts, optima: dict) -> list[float]:
