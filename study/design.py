@@ -152,7 +152,9 @@ class Study:
     swept: tuple[str, ...] = field(default=())  # the keys that vary between cells
 
     def runs(self) -> list[tuple[Cell, int]]:
-        return [(c, s) for c in self.cells for s in self.seeds]
+        """Seed by seed, every cell of a seed together: a study stopped early has its cells
+        at (nearly) the same seeds, so what it kept compares cell with cell."""
+        return [(c, s) for s in self.seeds for c in self.cells]
 
     def checks(self) -> dict:
         """What every run measures (part of a result's key: a changed check reruns)."""
