@@ -50,7 +50,8 @@ def add_study(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--report",
         action="store_true",
-        help="rewrite the tables and plots from the results in --out; run nothing",
+        help="rewrite the tables and plots from the results in --out (a study not run through: "
+        "the seeds every cell has finished); run nothing",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress display")
     p.set_defaults(func=cmd_study)
@@ -79,12 +80,11 @@ def cmd_study(args: argparse.Namespace) -> int:
     )
     load_before = _load()
     if args.report:
-        results = [read_result(out, j) for j in jobs_of(study)]
-        if any(r is None for r in results):
-            missing = sum(r is None for r in results)
+        study, results = _kept(study, out)
+        if not results:
             print(
-                f"wolfpack: error: {out}: {missing} of {len(results)} runs have no result "
-                "(run the study, or --resume it)",
+                f"wolfpack: error: {out}: no seed has a result for every cell (run the "
+                "study, or --resume it)",
                 file=sys.stderr,
             )
             return 2
@@ -124,6 +124,22 @@ def cmd_study(args: argparse.Namespace) -> int:
     )
     print(f"  {written['rows']} rows in {out / 'results.csv'}; report {out / 'study.md'}")
     return 0
+
+
+def _kept(study, out: Path):
+    """The study cut to the seeds whose every cell has a kept result (all of them once it
+    has run through), and those results, in the study's order."""
+    from dataclasses import replace
+
+    from study.engine import jobs_of, read_result
+
+    found = {(j["cell"], j["seed"]): read_result(out, j) for j in jobs_of(study)}
+    seeds = tuple(s for s in study.seeds if all(found[c.id, s] for c in study.cells))
+    if seeds != study.seeds:
+        shown = ", ".join(map(str, seeds)) or "none"
+        print(f"  a partial report: seeds {shown} of {len(study.seeds)} have every cell's result")
+    study = replace(study, seeds=seeds)
+    return study, [found[c.id, s] for c, s in study.runs()]
 
 
 def _load() -> str:
