@@ -1,0 +1,261 @@
+"""The world's one rclpy node: the robots' commands out, each step's readings in.
+
+A step's readings are one message on every reading topic of :meth:`Topics.readings` plus
+each robot's grasp and bumper flags.  The stamped ones (odometry, ranges, the box) must all
+carry one stamp, later than the last step taken (and, in real time, no earlier than the
+moment the command ended); older messages are stale and dropped (counted).  The flags have
+no header (std_msgs/Bool): in synchronous mode the sim publishes exactly one of each per
+step, so the next one on each topic is the step's; in real time the newest counts.
+
+One executor spins the node in a background thread (rclpy's experimental events executor
+processed nothing here, measured); its callbacks only append to a queue per topic and wake
+the caller, who waits for a complete step: a topic with
+nothing for ``timeout`` seconds is a :class:`ReadingError` naming it.  Every
+exit of the process (normal, an exception, SIGTERM through ``wolfpack``'s handler) sends each
+robot a zero Twist first (``atexit``); a world that is not shut down cleanly (SIGKILL) leaves
+that to the robot's own command watchdog (the sim's stops a robot after 0.5 s).
+"""
+
+from __future__ import annotations
+
+import atexit
+import logging
+import os
+import threading
+import time
+from collections import Counter, deque
+from typing import ClassVar
+
+import rclpy
+from geometry_msgs.msg import PoseArray, Twist
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
+
+from world.ros2 import contract as c
+from world.ros2.contract import ReadingError, Topics
+from world.ros2.observe import RobotReading, StepReadings
+
+log = logging.getLogger("wolfpack.ros2")
+
+GRAPH_TIMEOUT = 30.0  # seconds for the robots' topics to be matched at first
+
+
+def ensure_init() -> None:
+    """rclpy initialised once per process, without its signal handlers (the process's own
+    handle SIGINT/SIGTERM, and the zero Twists go out before rclpy shuts down)."""
+    if not rclpy.ok():
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+        atexit.register(_shutdown)
+
+
+def _shutdown() -> None:
+    for link in list(Link.open_links):
+        link.close()
+    if rclpy.ok():
+        rclpy.shutdown()
+
+
+class Link:
+    """Commands to and readings from ``n_agents`` robots named by ``topics``; ``width`` and
+    ``height`` (mm) bound the poses it accepts; ``sync``: the robots' clock is the sim's
+    (readings taken as one per step per topic)."""
+
+    open_links: ClassVar[set[Link]] = set()
+    _count = 0
+
+    def __init__(self, topics: Topics, n_agents: int, width: float, height: float, *,
+                 sync: bool, timeout: float) -> None:  # fmt: skip
+        ensure_init()
+        Link._count += 1
+        self.topics, self.n, self.sync, self.timeout = topics, n_agents, sync, timeout
+        self.width, self.height = width, height
+        self.faults: Counter = Counter()  # (topic, reason) -> count
+        self.stale = 0
+        self.node = rclpy.create_node(f"wolfpack_world_{os.getpid()}_{Link._count}")
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self._arrived = threading.Condition()
+        self.last_stamp = -1
+        t, rq = topics, c.QOS["readings"]
+        self._cmd = [self.node.create_publisher(Twist, t.cmd_vel_of(i), c.QOS["cmd_vel"])
+                     for i in range(n_agents)]  # fmt: skip
+        self._reset = self.node.create_publisher(PoseArray, t.reset, c.QOS["reset"])
+        self._q: dict[str, deque] = {}
+        self._subs = []
+        for i in range(n_agents):
+            self._listen(c.Odometry, t.odom_of(i), rq)
+            for k in range(c.SONARS):
+                self._listen(c.Range, t.sonar_of(i, k), rq)
+            self._listen(c.Bool, t.grasp_of(i), rq)
+            self._listen(c.Bool, t.bumper_of(i), rq)
+        self._listen(c.PoseStamped, t.box, rq)
+        self.stamped = [t.odom_of(i) for i in range(n_agents)]
+        self.stamped += [t.sonar_of(i, k) for i in range(n_agents) for k in range(c.SONARS)]
+        self.stamped.append(t.box)
+        self.flags = [x for i in range(n_agents) for x in (t.grasp_of(i), t.bumper_of(i))]
+        self._matched = False
+        Link.open_links.add(self)
+        self._spinner = threading.Thread(target=self._spin, name="ros2-link", daemon=True)
+        self._spinner.start()
+
+    def _spin(self) -> None:
+        try:
+            self.executor.spin()
+        except Exception as exc:  # shutdown races end the thread, nothing else
+            log.debug("the ROS 2 executor stopped: %s", exc)
+
+    def _listen(self, kind, topic: str, qos) -> None:
+        q: deque = deque()
+        self._q[topic] = q
+        arrived = self._arrived
+
+        def on_message(msg) -> None:
+            q.append(msg)
+            with arrived:
+                arrived.notify()
+
+        self._subs.append(self.node.create_subscription(kind, topic, on_message, qos))
+
+    # -- graph ---------------------------------------------------------------------------------
+    def wait_for_robots(self, timeout: float = GRAPH_TIMEOUT) -> None:
+        """Until every reading topic has a publisher and every command topic a subscriber
+        (a message sent before that would be lost); RuntimeError naming what is missing."""
+        if self._matched:
+            return
+        deadline = time.monotonic() + timeout
+        while True:
+            missing = [s.topic_name for s in self._subs if s.get_publisher_count() == 0]
+            missing += [p.topic_name for p in (*self._cmd, self._reset)
+                        if p.get_subscription_count() == 0]  # fmt: skip
+            if not missing:
+                self._matched = True
+                return
+            many = [s.topic_name for s in self._subs if s.get_publisher_count() > 1]
+            if many:
+                raise ReadingError(many[0], "publishers", f"{len(many)} reading topics have "
+                                   "more than one publisher (two robots or sims on one "
+                                   "ROS_DOMAIN_ID?)")  # fmt: skip
+            if time.monotonic() > deadline:
+                raise ReadingError(
+                    missing[0], "silent",
+                    f"no robot on {len(missing)} topics after {timeout:g}s (ROS_DOMAIN_ID "
+                    f"{os.environ.get('ROS_DOMAIN_ID', '0')}; is the robot or "
+                    f"`wolfpack ros2 sim` up?): {', '.join(missing[:4])}"
+                    + (" ..." if len(missing) > 4 else ""),
+                )  # fmt: skip
+            time.sleep(0.05)
+
+    # -- commands ------------------------------------------------------------------------------
+    def command(self, twists) -> None:
+        """Each robot's velocity (m/s, rad/s)."""
+        for pub, (v, w) in zip(self._cmd, twists, strict=True):
+            pub.publish(c.twist(v, w))
+
+    def stop(self) -> None:
+        """A zero Twist to every robot (best effort: never raises)."""
+        try:
+            if rclpy.ok():
+                for pub in self._cmd:
+                    pub.publish(c.twist(0.0, 0.0))
+        except Exception as exc:  # on the way out: report, go on
+            log.warning("could not send the robots a zero Twist: %s", exc)
+
+    def reset(self, start) -> None:
+        self._reset.publish(c.start_poses(c.stamp(0), start))
+
+    def drain(self) -> None:
+        """Forget what arrived and was not taken (before every command: in synchronous mode
+        nothing is left but what a failed step left; in real time, older readings)."""
+        for q in self._q.values():
+            q.clear()
+
+    # -- readings ------------------------------------------------------------------------------
+    def readings(self, not_before: int = 0) -> StepReadings:
+        """The next step's readings (see the module docstring), validated."""
+        deadline = time.monotonic() + self.timeout
+        arrived = self._arrived
+        while True:
+            with arrived:
+                got = self._take(not_before)
+                if got is not None:
+                    return got
+                left = deadline - time.monotonic()
+                if left > 0:
+                    arrived.wait(min(left, 0.5))
+                    continue
+            if left <= 0:
+                topic = next((t for t in (*self.stamped, *self.flags) if not self._q[t]),
+                             self.stamped[0])  # fmt: skip
+                raise self._fault(ReadingError(
+                    topic, "silent", f"no reading for {self.timeout:g}s (the robot or its "
+                    "sensor is gone, or the sim died)"))  # fmt: skip
+
+    def _fault(self, exc: ReadingError) -> ReadingError:
+        self.faults[(exc.topic, exc.reason)] += 1
+        return exc
+
+    def _take(self, not_before: int) -> StepReadings | None:
+        qs, floor = self._q, max(self.last_stamp + 1, not_before)
+        target = None
+        for topic in self.stamped:
+            q = qs[topic]
+            while q and c.stamp_ns(q[0].header.stamp) < floor:
+                q.popleft()
+                self.stale += 1
+            if not q:
+                return None
+            s = c.stamp_ns(q[0].header.stamp)
+            target = s if target is None else max(target, s)
+        for topic in self.stamped:  # a newer head elsewhere: this one's older ones are stale
+            q = qs[topic]
+            while q and c.stamp_ns(q[0].header.stamp) < target:
+                q.popleft()
+                self.stale += 1
+            if not q or c.stamp_ns(q[0].header.stamp) != target:
+                return None
+        if any(not qs[t] for t in self.flags):
+            return None
+        msgs = {t: qs[t].popleft() for t in self.stamped}
+        if self.sync:
+            flags = {t: qs[t].popleft().data for t in self.flags}
+        else:
+            flags = {t: qs[t][-1].data for t in self.flags}
+            for t in self.flags:
+                qs[t].clear()
+        self.last_stamp = target
+        return self._parse(target, msgs, flags)
+
+    def _parse(self, stamp: int, msgs: dict, flags: dict) -> StepReadings:
+        t, w, h = self.topics, self.width, self.height
+        try:
+            robots = []
+            for i in range(self.n):
+                topic = t.odom_of(i)
+                odom = msgs[topic]
+                if odom.header.frame_id != t.odom_frame(i):
+                    got, want = odom.header.frame_id, t.odom_frame(i)
+                    raise ReadingError(topic, "frame", f"odometry in frame {got!r}, not {want!r}")
+                x, y, yaw = c.pose_mm(odom.pose.pose, topic, w, h)
+                ranges = tuple(c.range_mm(msgs[t.sonar_of(i, k)], t.sonar_of(i, k))
+                               for k in range(c.SONARS))  # fmt: skip
+                robots.append(RobotReading(ranges, x, y, yaw, flags[t.grasp_of(i)],
+                                           flags[t.bumper_of(i)]))  # fmt: skip
+            box = msgs[t.box]
+            if box.header.frame_id != c.MAP_FRAME:
+                raise ReadingError(t.box, "frame", f"box pose in frame {box.header.frame_id!r}")
+            return StepReadings(stamp, tuple(robots), c.pose_mm(box.pose, t.box, w, h))
+        except ReadingError as exc:
+            raise self._fault(exc) from None
+
+    def close(self) -> None:
+        if self not in Link.open_links:
+            return
+        Link.open_links.discard(self)
+        self.stop()
+        try:
+            time.sleep(0.05)  # let the zero Twists go out
+            self.executor.shutdown()
+            self._spinner.join(timeout=2.0)
+            self.node.destroy_node()
+        except Exception as exc:  # closing anyway
+            log.debug("closing the ROS 2 node: %s", exc)
