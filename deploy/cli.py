@@ -14,7 +14,7 @@ import logging
 import signal
 import sys
 
-from deploy.commands import certs, evaluate, layout, nodes, run, service, viewer
+from deploy.commands import certs, evaluate, layout, nodes, ros2, run, service, viewer
 from deploy.spec import SpecError
 
 log = logging.getLogger("wolfpack")
@@ -33,6 +33,7 @@ COMMANDS = (
     service.add_query,
     evaluate.add_eval,
     layout.add_layout,
+    ros2.add_ros2,
 )
 
 

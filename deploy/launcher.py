@@ -169,6 +169,7 @@ def up(
     resume: bool = False,
     mode: str = "peer",
     viewer: bool = False,
+    ros2: str | None = None,
 ) -> dict:
     """Run ``spec`` distributed on this machine; returns the report (also written).
 
@@ -189,7 +190,11 @@ def up(
 
     ``viewer``: also start a viewer (``wolfpack viewer``) that records the run into
     ``runs/<run>/run.rrd``; the world starts once it listens, so the recording has every tick.
-    A viewer that fails never fails the run (it is reported)."""
+    A viewer that fails never fails the run (it is reported).
+
+    ``ros2`` (``live`` or ``bag``): also start ``wolfpack ros2 bridge``, which republishes
+    the run on ROS 2 (with ``bag``: into ``runs/<run>/ros2-bag``); like the viewer, it never
+    fails the run."""
     run = spec.run.name
     run_dir = RunDir(runs_dir / run)
     if resume:
@@ -255,6 +260,10 @@ def up(
                 *common, *conf("viewer"), log_level=log_level,
             )  # fmt: skip
             _wait_for_viewer(sup.start("viewer", argv), connect, Keys(run), configs, write)
+        if ros2:
+            sup.start("ros2-bridge", child_argv("ros2", "bridge", *_bridge_args(run_dir, ros2),
+                                                "--run", run, "--connect", connect,
+                                                log_level=log_level))  # fmt: skip
         evaluating = ["--evaluate", evaluate] if evaluate else []
         sup.start("world", child_argv("world", "--spec", spec_file, *common, *conf("world"),
                                       *resuming, *evaluating, log_level=log_level))  # fmt: skip
@@ -273,7 +282,7 @@ def up(
                 return watch.final_seen or _training_complete(spec, run_dir)
 
             while not sup.all_exited(workers):
-                bad = sup.failed({c.name for c in sup.children} - {"viewer"} - set(left))
+                bad = sup.failed({c.name for c in sup.children} - OPTIONAL - set(left))
                 if bad is not None:
                     _restart_or_fail(sup, bad, spec, write, over, left)
                 time.sleep(0.1)
@@ -286,6 +295,8 @@ def up(
             bar.close()
         if viewer:
             _stop_viewer(sup, write)
+        if ros2:
+            _stop_viewer(sup, write, "ros2-bridge")
         sup.stop()
     restarts = {c.name: c.restarts for c in sup.children if c.restarts}
     if restarts:
@@ -293,6 +304,21 @@ def up(
     extra = {"left_after_training": left} if left else {}
     return _finish(spec, run_dir, time.perf_counter() - t0, evaluate,
                    restarted=bool(restarts) or resume, extra=extra)  # fmt: skip
+
+
+OPTIONAL = {"viewer", "ros2-bridge"}
+"""Children whose failure never fails the run (it is reported)."""
+
+
+def _bridge_args(run_dir: RunDir, ros2: str) -> list[str]:
+    """``wolfpack ros2 bridge``'s flags: ``--bag`` into a directory not used yet."""
+    if ros2 != "bag":
+        return ["--id", "0"]
+    bag, n = run_dir.path / "ros2-bag", 1
+    while bag.exists():
+        n += 1
+        bag = run_dir.path / f"ros2-bag-{n}"
+    return ["--id", "0", "--bag", str(bag)]
 
 
 UP_FILE = "up.json"
@@ -355,22 +381,23 @@ def _wait_for_viewer(child: Child, connect: str, keys: Keys, configs, write, tim
     write(f"wolfpack up: the viewer is not ready after {timeout:.0f}s; the run goes on")
 
 
-def _stop_viewer(sup: Supervisor, write, timeout: float = 60.0) -> None:
-    """SIGTERM the viewer first (it draws what has arrived and closes the recording), while
-    the router still carries its last messages; report it if it failed."""
+def _stop_viewer(sup: Supervisor, write, name: str = "viewer", timeout: float = 60.0) -> None:
+    """SIGTERM the viewer (or the ROS 2 bridge) first (it draws what has arrived and closes
+    the recording), while the router still carries its last messages; report it if it
+    failed."""
     for c in sup.children:
-        if c.name != "viewer" or c.proc is None:
+        if c.name != name or c.proc is None:
             continue
         if c.proc.poll() is None:
             c.proc.send_signal(signal.SIGTERM)
             try:
                 c.proc.wait(timeout)
             except subprocess.TimeoutExpired:
-                write(f"[viewer] did not stop in {timeout:.0f}s; killing it")
+                write(f"[{name}] did not stop in {timeout:.0f}s; killing it")
                 c.proc.kill()
                 c.proc.wait()
         if c.proc.returncode not in (0, None):
-            write(f"wolfpack up: the viewer exited with code {c.proc.returncode} "
+            write(f"wolfpack up: the {name} exited with code {c.proc.returncode} "
                   "(the run is not affected)")  # fmt: skip
 
 

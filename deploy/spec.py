@@ -155,7 +155,7 @@ class RunSpec:
         return PotentialShaping(self.learner.gamma, self.reward.shaping_scale)
 
     def __post_init__(self) -> None:
-        if self.reward.shaping != "none" and self.world.kind != "arena":
+        if self.reward.shaping != "none" and self.world.kind not in ("arena", "ros2"):
             raise ValueError(
                 f"reward.shaping = {self.reward.shaping!r} needs a world with a potential "
                 f"(the arena), not {self.world.kind!r}"

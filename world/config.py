@@ -12,20 +12,25 @@ from dataclasses import dataclass, fields
 from world.base import World
 from world.grid import MAX_AGENTS, GridTransport, load_layout, random_layout
 
-KINDS = ("grid", "arena")
+KINDS = ("grid", "arena", "ros2")
 MAX_REPLICAS = 1024  # bus.messages.MAX_REPLICAS
-# Keys that only one kind reads, and each kind's defaults for the shared ones.
+# Keys that only some kinds read (ros2: the arena's task on ROS 2 robots, world.ros2), and
+# each kind's defaults for the shared ones.
+_ARENA_TASK = ("arena", "ros2")
 _ONLY = {
-    "obstacles": "grid",
-    "layout_seed": "grid",
-    "observation": "arena",
-    "starts": "arena",
-    "sensor_noise": "arena",
-    "bearing_noise": "arena",
-    "substeps": "arena",
-    "collision_reward": "arena",
-    "start_clearance": "arena",
-    "tests_share": "arena",
+    "obstacles": ("grid",),
+    "layout_seed": ("grid",),
+    "observation": _ARENA_TASK,
+    "starts": _ARENA_TASK,
+    "sensor_noise": ("arena",),
+    "bearing_noise": ("arena",),
+    "substeps": _ARENA_TASK,
+    "collision_reward": _ARENA_TASK,
+    "start_clearance": _ARENA_TASK,
+    "tests_share": _ARENA_TASK,
+    "clock": ("ros2",),
+    "namespace": ("ros2",),
+    "reading_timeout": ("ros2",),
 }
 _DEFAULTS = {
     "grid": {"max_steps": 500, "obstacles": 6},
@@ -38,9 +43,18 @@ _DEFAULTS = {
         "substeps": 5,
         "collision_reward": 0.0,
     },
+    "ros2": {
+        "max_steps": 2000,
+        "observation": "joint",
+        "starts": "random",
+        "substeps": 5,
+        "collision_reward": 0.0,
+        "clock": "sync",
+    },
 }
-_MAX_AGENTS = {"grid": MAX_AGENTS, "arena": 8}
-_FLOATS = ("sensor_noise", "bearing_noise", "collision_reward", "start_clearance", "tests_share")
+_MAX_AGENTS = {"grid": MAX_AGENTS, "arena": 8, "ros2": 8}
+_FLOATS = ("sensor_noise", "bearing_noise", "collision_reward", "start_clearance", "tests_share",
+           "reading_timeout")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -60,6 +74,13 @@ class WorldConfig:
     ``sensor_noise`` (mm) and ``bearing_noise`` (degrees), ``substeps`` (physics steps per
     action) and ``collision_reward``.  ``start_clearance`` and ``tests_share`` left unset
     stay out of the spec's digest (their defaults are the arena's).
+
+    ``kind = "ros2"``: the arena's task played by robots reached over ROS 2
+    (:mod:`world.ros2`, docs/ros2.md), with the arena's keys but the noise ones, and
+    ``clock`` (``sync``: the synchronous sim's clock, one step per command; ``real``: real
+    time), ``namespace`` (each robot's topic namespace, with ``{i}``; default
+    ``robot_{i}``) and ``reading_timeout`` (seconds a step waits for its readings,
+    default 5).
     """
 
     kind: str = "grid"
@@ -77,15 +98,19 @@ class WorldConfig:
     start_clearance: float | None = None  # random starts (arena): default 210 mm
     tests_share: float | None = None  # starts = "mix" (arena): default 0.25
     replicas: int | None = None  # copies of the task stepped each tick (None: 1, the paper's)
+    clock: str | None = None  # ros2: "sync" or "real"
+    namespace: str | None = None  # ros2: robot i's topics under /<namespace with {i}>/
+    reading_timeout: float | None = None  # ros2: seconds to wait for a step's readings
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ValueError(f"world kind {self.kind!r} is not known (known: {KINDS})")
         for f in fields(self):
             owner = _ONLY.get(f.name)
-            if owner is not None and owner != self.kind and getattr(self, f.name) is not None:
+            if owner is not None and self.kind not in owner and getattr(self, f.name) is not None:
                 raise ValueError(
-                    f"world.{f.name} applies to kind {owner!r} only, not {self.kind!r}"
+                    f"world.{f.name} applies to kind {' or '.join(map(repr, owner))} only, "
+                    f"not {self.kind!r}"
                 )
         for key, value in _DEFAULTS[self.kind].items():
             if getattr(self, key) is None:
@@ -107,8 +132,22 @@ class WorldConfig:
             raise ValueError(f"world.max_steps must be >= 1, got {self.max_steps}")
         if self.obstacles is not None and self.obstacles < 0:
             raise ValueError(f"world.obstacles must be >= 0, got {self.obstacles}")
-        if self.kind == "arena":
+        if self.kind in _ARENA_TASK:
             self._check_arena()
+        if self.kind == "ros2":
+            self._check_ros2()
+
+    def _check_ros2(self) -> None:
+        if self.clock not in ("sync", "real"):
+            raise ValueError(f"world.clock must be 'sync' or 'real', not {self.clock!r}")
+        if self.replicas is not None:
+            raise ValueError("world.replicas needs simulated worlds, not kind 'ros2' (one team)")
+        if self.namespace is not None:
+            _ros2_topics(self.namespace)
+        if self.reading_timeout is not None and not 0.1 <= self.reading_timeout <= 600:
+            raise ValueError(
+                f"world.reading_timeout must be in 0.1..600 s, got {self.reading_timeout}"
+            )
 
     def _check_arena(self) -> None:
         if self.layout == "random":
@@ -136,12 +175,12 @@ class WorldConfig:
         if not 1 <= self.substeps <= 100:
             raise ValueError(f"world.substeps must be in 1..100, got {self.substeps}")
         for key in ("sensor_noise", "bearing_noise"):
-            if getattr(self, key) < 0:
+            if getattr(self, key) is not None and getattr(self, key) < 0:
                 raise ValueError(f"world.{key} must be >= 0, got {getattr(self, key)}")
 
     def load_layout(self) -> object:
         """The layout this config names (FileNotFoundError, ValueError if unusable)."""
-        if self.kind == "arena":
+        if self.kind in _ARENA_TASK:
             return _arena().load_arena(self.layout)
         return load_layout(self.layout)
 
@@ -156,6 +195,8 @@ class WorldConfig:
 
     def build(self, seed: int) -> World:
         """The world this config describes, its randomness (if any) drawn from ``seed``."""
+        if self.kind == "ros2":
+            return _ros2_world(self, seed)
         if self.kind == "arena":
             arena = _arena()
             return arena.Arena(
@@ -195,3 +236,46 @@ def _arena():
             "the arena world needs pymunk: pip install 'wolfpack[arena]'", name="pymunk"
         ) from None
     return arena
+
+
+def _ros2_world(config: WorldConfig, seed: int) -> World:
+    """world.ros2.world.Ros2World (the ``ros2`` extra: rclpy); connects on its first reset."""
+    try:
+        from world.ros2.world import Ros2World
+    except ModuleNotFoundError as exc:
+        if exc.name == "pymunk":
+            raise
+        raise ModuleNotFoundError(
+            f"the ros2 world needs rclpy ({exc.name} is missing): pip install 'wolfpack[ros2]'",
+            name=exc.name,
+        ) from None
+    arena = _arena()
+    extra = {} if config.start_clearance is None else {"start_clearance": config.start_clearance}
+    if config.tests_share is not None:
+        extra["tests_share"] = config.tests_share
+    if config.namespace is not None:
+        extra["namespace"] = config.namespace
+    if config.reading_timeout is not None:
+        extra["timeout"] = config.reading_timeout
+    return Ros2World(
+        arena.load_arena(config.layout),
+        config.agents,
+        config.max_steps,
+        observation=config.observation,
+        starts=config.starts,
+        substeps=config.substeps,
+        collision_reward=config.collision_reward,
+        seed=seed,
+        clock=config.clock,
+        **extra,
+    )
+
+
+def _ros2_topics(namespace: str) -> None:
+    """A namespace that makes ROS 2 names (checked without rclpy: the same rule as
+    world.ros2.contract.Topics)."""
+    if "{i}" not in namespace:
+        raise ValueError(f"world.namespace needs {{i}} (the robot's index), got {namespace!r}")
+    probe = namespace.format(i=0).strip("/")
+    if not probe or probe[0].isdigit() or not all(c.isalnum() or c in "_/" for c in probe):
+        raise ValueError(f"world.namespace {namespace!r} does not make a ROS 2 name")

@@ -83,6 +83,15 @@ def add_up(sub: argparse._SubParsersAction) -> None:
         "(open it with `rerun runs/<NAME>/run.rrd`)",
     )
     p.add_argument(
+        "--ros2",
+        nargs="?",
+        const="live",
+        choices=["live", "bag"],
+        help="also republish the run on ROS 2 (`wolfpack ros2 bridge`: the arena's poses, "
+        "readings, grasps and markers, for RViz, Foxglove, ros2 bag record); `--ros2 bag` "
+        "also writes them to runs/<NAME>/ros2-bag (rosbag2). Needs the ros2 extra",
+    )
+    p.add_argument(
         "--child-log-level",
         default="INFO",
         choices=["DEBUG", "INFO", "WARNING", "ERROR"],
@@ -152,6 +161,7 @@ def up_from_args(args: argparse.Namespace) -> int:
             certs=getattr(args, "certs", None),
             approximator=not getattr(args, "no_approximator", False),
             viewer=getattr(args, "viewer", False),
+            ros2=getattr(args, "ros2", None),
             evaluate=getattr(args, "evaluate", None),
             resume=resume is not None,
             mode=getattr(args, "mode", None) or "peer",

@@ -379,3 +379,34 @@ def markers(t: Time, scene: dict, box: tuple[float, float, float] | None = None)
     cube.scale.x, cube.scale.y, cube.scale.z = m(tx1 - tx0), m(ty1 - ty0), 0.1
     out.markers.append(cube)
     return out
+
+
+def frame_messages(
+    topics: Topics,
+    t: Time,
+    frame: dict,
+    bumpers,
+    twists=None,
+) -> list[tuple[str, object]]:
+    """One step's readings, (topic, message) in the order of :meth:`Topics.readings` with
+    each robot's grasp and bumper after its sonars, from an arena frame
+    (:meth:`world.arena.Arena.frame`: robots [x, y, heading degrees], ``ranges`` in mm or -1,
+    ``grasps``, ``box`` [x, y, degrees]); ``twists``: each robot's (m/s, rad/s) for its
+    odometry (default at rest)."""
+    out: list[tuple[str, object]] = []
+    for i, ((x, y, heading), ranges) in enumerate(zip(frame["robots"], frame["ranges"],
+                                                      strict=True)):  # fmt: skip
+        v, w = twists[i] if twists is not None else ZERO_TWIST
+        out.append((topics.odom_of(i), odometry(topics, i, t, x, y, math.radians(heading), v, w)))
+        for k, r in enumerate(ranges):
+            out.append((topics.sonar_of(i, k), sonar(topics, i, k, t, math.inf if r < 0 else r)))
+        out.append((topics.grasp_of(i), flag(frame["grasps"][i])))
+        out.append((topics.bumper_of(i), flag(bumpers[i])))
+    bx, by, bdeg = frame["box"]
+    out.append((topics.box, box_pose(t, bx, by, math.radians(bdeg))))
+    return out
+
+
+def type_name(msg) -> str:
+    """``sensor_msgs/msg/Range`` for a Range (the name rosbag2 and ``ros2 topic`` use)."""
+    return f"{type(msg).__module__.split('.')[0]}/msg/{type(msg).__name__}"

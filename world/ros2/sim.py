@@ -166,23 +166,24 @@ class ArenaSim(Node):
         self._pending: list[tuple[float, float] | None] = [None] * n_agents
         self._bumped = [False] * n_agents
         self._markers_at = 0.0
-        t = topics
         rq = c.QOS["readings"]
-        self._odom = [self.create_publisher(c.Odometry, t.odom_of(i), rq) for i in range(n_agents)]
-        self._sonar = [
-            [self.create_publisher(c.Range, t.sonar_of(i, k), rq) for k in range(c.SONARS)]
-            for i in range(n_agents)
-        ]
-        self._grasp = [self.create_publisher(c.Bool, t.grasp_of(i), rq) for i in range(n_agents)]
-        self._bumper = [self.create_publisher(c.Bool, t.bumper_of(i), rq) for i in range(n_agents)]
-        self._box = self.create_publisher(c.PoseStamped, t.box, rq)
-        self._markers = self.create_publisher(c.MarkerArray, t.markers, c.QOS["markers"])
-        self._clock = self.create_publisher(c.Clock, t.clock, c.QOS["clock"]) if self.sync else None
+        kinds = {topics.odom_of(i): c.Odometry for i in range(n_agents)}
+        for i in range(n_agents):
+            kinds.update({topics.sonar_of(i, k): c.Range for k in range(c.SONARS)})
+            kinds[topics.grasp_of(i)] = kinds[topics.bumper_of(i)] = c.Bool
+        kinds[topics.box] = c.PoseStamped
+        self._pubs = {
+            topic: self.create_publisher(kind, topic, rq) for topic, kind in kinds.items()
+        }
+        self._markers = self.create_publisher(c.MarkerArray, topics.markers, c.QOS["markers"])
+        self._clock = (
+            self.create_publisher(c.Clock, topics.clock, c.QOS["clock"]) if self.sync else None
+        )
         for i in range(n_agents):
             self.create_subscription(
-                Twist, t.cmd_vel_of(i), lambda msg, i=i: self._on_cmd(i, msg), c.QOS["cmd_vel"]
+                Twist, topics.cmd_vel_of(i), lambda msg, i=i: self._on_cmd(i, msg), c.QOS["cmd_vel"]
             )
-        self.create_subscription(PoseArray, t.reset, self._on_reset, c.QOS["reset"])
+        self.create_subscription(PoseArray, topics.reset, self._on_reset, c.QOS["reset"])
         self._place(self.start)
         if not self.sync:
             self.create_timer(c.action_period(1), self._tick)
@@ -263,19 +264,11 @@ class ArenaSim(Node):
     def _publish(self, twists, markers: bool = False) -> None:
         t = self._now()
         frame = self.arena.frame()
-        topics = self.topics
-        moving = not self.arena.done
-        for i, ((x, y, heading), ranges) in enumerate(
-            zip(self.arena.poses(), frame["ranges"], strict=True)
-        ):
-            v, w = twists[i] if moving else c.ZERO_TWIST
-            self._odom[i].publish(c.odometry(topics, i, t, x, y, math.radians(heading), v, w))
-            for k, r in enumerate(ranges):
-                self._sonar[i][k].publish(c.sonar(topics, i, k, t, math.inf if r < 0 else r))
-            self._grasp[i].publish(c.flag(frame["grasps"][i]))
-            self._bumper[i].publish(c.flag(self._bumped[i]))
+        moving = twists if not self.arena.done else None
+        pubs = self._pubs
+        for topic, msg in c.frame_messages(self.topics, t, frame, self._bumped, moving):
+            pubs[topic].publish(msg)
         bx, by, bdeg = frame["box"]
-        self._box.publish(c.box_pose(t, bx, by, math.radians(bdeg)))
         if self._clock is not None:
             self._clock.publish(c.clock(t))
         wall = time.monotonic()
