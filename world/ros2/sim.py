@@ -176,7 +176,7 @@ class ArenaSim(Node):
             topic: self.create_publisher(kind, topic, rq) for topic, kind in kinds.items()
         }
         self._markers = self.create_publisher(c.MarkerArray, topics.markers, c.QOS["markers"])
-        self._clock = (
+        self._clock_pub = (
             self.create_publisher(c.Clock, topics.clock, c.QOS["clock"]) if self.sync else None
         )
         for i in range(n_agents):
@@ -269,8 +269,8 @@ class ArenaSim(Node):
         for topic, msg in c.frame_messages(self.topics, t, frame, self._bumped, moving):
             pubs[topic].publish(msg)
         bx, by, bdeg = frame["box"]
-        if self._clock is not None:
-            self._clock.publish(c.clock(t))
+        if self._clock_pub is not None:
+            self._clock_pub.publish(c.clock(t))
         wall = time.monotonic()
         due = not self.sync and wall - self._markers_at > MARKERS_EVERY
         if markers or self.steps == 0 or due:
