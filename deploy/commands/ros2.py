@@ -62,6 +62,11 @@ def _add_sim(sub) -> None:
     p.add_argument(
         "--watchdog", type=float, default=0.5, help="seconds before a silent robot stops"
     )
+    p.add_argument(
+        "--stats", metavar="FILE.json",
+        help="on exit, write steps, resets and the latency from a step's last reading to the "
+        "next step's commands (sync) there",
+    )  # fmt: skip
     p.set_defaults(func=cmd_sim)
 
 
@@ -80,7 +85,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise ValueError(f"--agents must be in 1..8, got {args.agents}")
     return run_sim(
         dict(layout=layout, n_agents=args.agents, clock=args.clock, start=start,
-             substeps=args.substeps, topics=Topics(args.namespace), watchdog=args.watchdog)
+             substeps=args.substeps, topics=Topics(args.namespace), watchdog=args.watchdog),
+        stats=args.stats,
     )  # fmt: skip
 
 

@@ -166,6 +166,10 @@ class ArenaSim(Node):
         self._pending: list[tuple[float, float] | None] = [None] * n_agents
         self._bumped = [False] * n_agents
         self._markers_at = 0.0
+        # synchronous mode: seconds from a step's last reading out to the next step's last
+        # command in (the world, the agents and the bus in between)
+        self.latencies: list[float] = []
+        self._published_at: float | None = None
         rq = c.QOS["readings"]
         kinds = {topics.odom_of(i): c.Odometry for i in range(n_agents)}
         for i in range(n_agents):
@@ -206,6 +210,8 @@ class ArenaSim(Node):
                             self.topics.cmd_vel_of(i))  # fmt: skip
             self._pending[i] = (v, w)
             if all(p is not None for p in self._pending):
+                if self._published_at is not None:
+                    self.latencies.append(time.perf_counter() - self._published_at)
                 twists, self._pending = self._pending, [None] * self.n
                 self._advance(twists)
         else:
@@ -271,6 +277,7 @@ class ArenaSim(Node):
         bx, by, bdeg = frame["box"]
         if self._clock_pub is not None:
             self._clock_pub.publish(c.clock(t))
+        self._published_at = time.perf_counter()
         wall = time.monotonic()
         due = not self.sync and wall - self._markers_at > MARKERS_EVERY
         if markers or self.steps == 0 or due:
@@ -282,8 +289,9 @@ class ArenaSim(Node):
         return all(self.arena.frame()["grasps"]) and in_goal(bx, by, self.layout.goal)
 
 
-def run_sim(sim_args: dict) -> int:
-    """Run an :class:`ArenaSim` until SIGINT or SIGTERM (rclpy's handlers end the spin)."""
+def run_sim(sim_args: dict, stats: str | None = None) -> int:
+    """Run an :class:`ArenaSim` until SIGINT or SIGTERM (rclpy's handlers end the spin);
+    ``stats``: a JSON file for its steps, resets and reading-to-command latencies."""
     rclpy.init()
     sim = ArenaSim(**sim_args)
     executor = SingleThreadedExecutor()
@@ -299,7 +307,23 @@ def run_sim(sim_args: dict) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        log.info("arena sim: %d steps, %d resets", sim.steps, sim.resets)
+        lat = sorted(sim.latencies)
+        pct = {q: round(lat[min(len(lat) - 1, int(q / 100 * len(lat)))] * 1e6, 1) if lat else None
+               for q in (50, 99)}  # fmt: skip
+        log.info("arena sim: %d steps, %d resets; last reading to next command p50 %s us, "
+                 "p99 %s us", sim.steps, sim.resets, pct[50], pct[99])  # fmt: skip
+        if stats is not None:
+            import json
+
+            with open(stats, "w") as f:
+                json.dump(
+                    {
+                        "steps": sim.steps,
+                        "resets": sim.resets,
+                        "latency_us": {"p50": pct[50], "p99": pct[99], "n": len(lat)},
+                    },
+                    f,
+                )
         executor.shutdown()
         sim.destroy_node()
         if rclpy.ok():
