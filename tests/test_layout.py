@@ -211,3 +211,73 @@ def test_no_arrows_up():
         if _within(t, NOT_ABOVE.get(m.split(".")[0], ()))
     ]
     assert not bad, "\n".join(bad)
+
+
+# ROS 2 (the ros2 extra) is reached at the edge only: these import rclpy, the message
+# packages or rosbags; nothing else does, and nothing else imports them at module level, so
+# every other module runs without the extra (world.config and the CLI import them lazily).
+ROS_PACKAGES = (
+    "rclpy",
+    "rosbags",
+    "builtin_interfaces",
+    "geometry_msgs",
+    "nav_msgs",
+    "rosgraph_msgs",
+    "sensor_msgs",
+    "std_msgs",
+    "std_srvs",
+    "visualization_msgs",
+)
+ROS_EDGE = ("world.ros2", "viewer.ros2")
+ROS_PURE = ("world.ros2.observe",)  # eq. 25 from readings: no rclpy
+
+
+def _top_level_imports(name: str, path: Path) -> list[str]:
+    """What ``name`` imports when it is imported: its module-level statements (and those
+    under a module-level ``if``/``try``), not its functions'."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out: list[str] = []
+    todo = list(ast.parse(path.read_text(), str(path)).body)
+    while todo:
+        node = todo.pop()
+        if isinstance(node, ast.Import):
+            out += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join([*up, base] if base else up)
+            out += [f"{base}.{a.name}" for a in node.names] + [base]
+        elif isinstance(node, ast.If | ast.Try):
+            todo += [*node.body, *node.orelse, *getattr(node, "handlers", ()),
+                     *getattr(node, "finalbody", ())]  # fmt: skip
+        elif isinstance(node, ast.ExceptHandler):
+            todo += node.body
+    return out
+
+
+def _ros(names) -> bool:
+    return any(n.split(".")[0] in ROS_PACKAGES for n in names)
+
+
+def test_rclpy_is_imported_at_the_ros2_edge_only():
+    direct = {m for m, p in MODULES.items() if _ros(_imports(m, p))}
+    assert {"world.ros2.contract", "world.ros2.link", "world.ros2.sim"} <= direct
+    bad = sorted(m for m in direct if not _within(m, ROS_EDGE) or _within(m, ROS_PURE))
+    assert not bad, f"modules importing ROS 2 outside the edge: {bad}"
+
+
+def test_nothing_outside_the_ros2_edge_needs_the_extra_to_be_imported():
+    top = {
+        m: {t for t in map(_project_module, _top_level_imports(m, p)) if t and t != m}
+        for m, p in MODULES.items()
+    }
+    needs = {m for m, p in MODULES.items() if _ros(_top_level_imports(m, p))}
+    changed = True
+    while changed:  # whatever imports a module that needs the extra needs it too
+        more = {m for m, ts in top.items() if ts & needs} - needs
+        changed = bool(more)
+        needs |= more
+    bad = sorted(m for m in needs if not _within(m, ROS_EDGE) or _within(m, ROS_PURE))
+    assert not bad, f"modules that cannot be imported without the ros2 extra: {bad}"
+    assert "world.config" not in needs and "deploy.cli" not in needs
