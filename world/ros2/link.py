@@ -3,14 +3,19 @@
 A step's readings are one message on every reading topic of :meth:`Topics.readings` plus
 each robot's grasp and bumper flags.  The stamped ones (odometry, ranges, the box) must all
 carry one stamp, later than the last step taken (and, in real time, no earlier than the
-moment the command ended); older messages are stale and dropped (counted).  The flags have
-no header (std_msgs/Bool): in synchronous mode the sim publishes exactly one of each per
-step, so the next one on each topic is the step's; in real time the newest counts.
+moment the command ended); older messages are stale and dropped (counted).  In synchronous
+mode every command round and every reset moves the sim's time one action period on, so the
+world knows each step's stamp: the last one plus a period for every round it sent since
+(zero Twists after a fault are a round too).  The flags have no header (std_msgs/Bool): in
+synchronous mode the sim publishes exactly one of each per round, so the world passes over
+one of each for every round it did not read, and takes the next; in real time the newest
+counts.
 
-One executor spins the node in a background thread (rclpy's experimental events executor
-processed nothing here, measured); its callbacks only append to a queue per topic and wake
-the caller, who waits for a complete step: a topic with
-nothing for ``timeout`` seconds is a :class:`ReadingError` naming it.  Every
+The caller's thread spins the node (rclpy's events executor, one ``spin_once`` at a time:
+1.4x the steps per second of the default executor spinning in a thread of its own, measured;
+the events executor's own ``spin`` delivered nothing here) until the step is complete; the
+callbacks only append to a queue per topic.  A topic with nothing for ``timeout`` seconds is
+a :class:`ReadingError` naming it.  Every
 exit of the process (normal, an exception, SIGTERM through ``wolfpack``'s handler) sends each
 robot a zero Twist first (``atexit``); a world that is not shut down cleanly (SIGKILL) leaves
 that to the robot's own command watchdog (the sim's stops a robot after 0.5 s).
@@ -21,14 +26,13 @@ from __future__ import annotations
 import atexit
 import logging
 import os
-import threading
 import time
 from collections import Counter, deque
 from typing import ClassVar
 
 import rclpy
 from geometry_msgs.msg import PoseArray, Twist
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from world.ros2 import contract as c
@@ -64,7 +68,7 @@ class Link:
     _count = 0
 
     def __init__(self, topics: Topics, n_agents: int, width: float, height: float, *,
-                 sync: bool, timeout: float) -> None:  # fmt: skip
+                 sync: bool, timeout: float, period_ns: int) -> None:  # fmt: skip
         ensure_init()
         Link._count += 1
         self.topics, self.n, self.sync, self.timeout = topics, n_agents, sync, timeout
@@ -72,10 +76,12 @@ class Link:
         self.faults: Counter = Counter()  # (topic, reason) -> count
         self.stale = 0
         self.node = rclpy.create_node(f"wolfpack_world_{os.getpid()}_{Link._count}")
-        self.executor = SingleThreadedExecutor()
+        self.executor = EventsExecutor()
         self.executor.add_node(self.node)
-        self._arrived = threading.Condition()
         self.last_stamp = -1
+        self.period_ns = period_ns  # sync: what every command round or reset adds to sim time
+        self._extra = 0  # sync: rounds sent and not read since the last step read
+        self._target = 0
         t, rq = topics, c.QOS["readings"]
         self._cmd = [self.node.create_publisher(Twist, t.cmd_vel_of(i), c.QOS["cmd_vel"])
                      for i in range(n_agents)]  # fmt: skip
@@ -93,26 +99,16 @@ class Link:
         self.stamped += [t.sonar_of(i, k) for i in range(n_agents) for k in range(c.SONARS)]
         self.stamped.append(t.box)
         self.flags = [x for i in range(n_agents) for x in (t.grasp_of(i), t.bumper_of(i))]
+        self._skip = dict.fromkeys(self.flags, 0)
         self._matched = False
         Link.open_links.add(self)
-        self._spinner = threading.Thread(target=self._spin, name="ros2-link", daemon=True)
-        self._spinner.start()
-
-    def _spin(self) -> None:
-        try:
-            self.executor.spin()
-        except Exception as exc:  # shutdown races end the thread, nothing else
-            log.debug("the ROS 2 executor stopped: %s", exc)
 
     def _listen(self, kind, topic: str, qos) -> None:
         q: deque = deque()
         self._q[topic] = q
-        arrived = self._arrived
 
         def on_message(msg) -> None:
             q.append(msg)
-            with arrived:
-                arrived.notify()
 
         self._subs.append(self.node.create_subscription(kind, topic, on_message, qos))
 
@@ -152,11 +148,14 @@ class Link:
             pub.publish(c.twist(v, w))
 
     def stop(self) -> None:
-        """A zero Twist to every robot (best effort: never raises)."""
+        """A zero Twist to every robot (best effort: never raises).  In synchronous mode
+        that is a command round like any other: the sim stands one period."""
         try:
             if rclpy.ok():
                 for pub in self._cmd:
                     pub.publish(c.twist(0.0, 0.0))
+                if self.sync:
+                    self._extra += 1
         except Exception as exc:  # on the way out: report, go on
             log.warning("could not send the robots a zero Twist: %s", exc)
 
@@ -173,19 +172,27 @@ class Link:
     def readings(self, not_before: int = 0) -> StepReadings:
         """The next step's readings (see the module docstring), validated."""
         deadline = time.monotonic() + self.timeout
-        arrived = self._arrived
+        if self.sync and self.last_stamp >= 0:
+            # every command round and reset moves the sim one period on: this step's stamp
+            # is known, and each round the world sent but never read (zero Twists after a
+            # fault, a step that timed out) left one message on every topic to pass over
+            self._target = self.last_stamp + self.period_ns * (1 + self._extra)
+            for t in self.flags:
+                self._skip[t] += self._extra
+            self._extra = 0
         while True:
-            with arrived:
-                got = self._take(not_before)
-                if got is not None:
-                    return got
-                left = deadline - time.monotonic()
-                if left > 0:
-                    arrived.wait(min(left, 0.5))
-                    continue
+            got = self._take(not_before)
+            if got is not None:
+                return got
+            left = deadline - time.monotonic()
+            if left > 0:
+                self.executor.spin_once(timeout_sec=min(left, 0.5))
+                continue
             if left <= 0:
                 topic = next((t for t in (*self.stamped, *self.flags) if not self._q[t]),
                              self.stamped[0])  # fmt: skip
+                if self.sync and self.last_stamp >= 0:
+                    self._extra += 1  # the round happened, or the sim is gone
                 raise self._fault(ReadingError(
                     topic, "silent", f"no reading for {self.timeout:g}s (the robot or its "
                     "sensor is gone, or the sim died)"))  # fmt: skip
@@ -196,6 +203,8 @@ class Link:
 
     def _take(self, not_before: int) -> StepReadings | None:
         qs, floor = self._q, max(self.last_stamp + 1, not_before)
+        if self.sync and self.last_stamp >= 0:
+            return self._take_sync(self._target)
         target = None
         for topic in self.stamped:
             q = qs[topic]
@@ -222,6 +231,35 @@ class Link:
             flags = {t: qs[t][-1].data for t in self.flags}
             for t in self.flags:
                 qs[t].clear()
+        self.last_stamp = target
+        return self._parse(target, msgs, flags)
+
+    def _take_sync(self, target: int) -> StepReadings | None:
+        """Synchronous mode: the set stamped ``target``, older ones passed over (the flags:
+        as many of each as rounds were passed over)."""
+        qs = self._q
+        for topic in self.stamped:
+            q = qs[topic]
+            while q and c.stamp_ns(q[0].header.stamp) < target:
+                q.popleft()
+                self.stale += 1
+            if not q:
+                return None
+            if c.stamp_ns(q[0].header.stamp) != target:
+                raise self._fault(ReadingError(
+                    topic, "stale", f"a reading stamped {c.stamp_ns(q[0].header.stamp)} ns, "
+                    f"not this step's {target} ns: does another world drive these robots, or "
+                    "does the sim's period differ from the world's substeps?"))  # fmt: skip
+        skip = self._skip
+        for t in self.flags:
+            q = qs[t]
+            while skip[t] and q:
+                q.popleft()
+                skip[t] -= 1
+            if skip[t] or not q:
+                return None
+        msgs = {t: qs[t].popleft() for t in self.stamped}
+        flags = {t: qs[t].popleft().data for t in self.flags}
         self.last_stamp = target
         return self._parse(target, msgs, flags)
 
@@ -255,7 +293,6 @@ class Link:
         try:
             time.sleep(0.05)  # let the zero Twists go out
             self.executor.shutdown()
-            self._spinner.join(timeout=2.0)
             self.node.destroy_node()
         except Exception as exc:  # closing anyway
             log.debug("closing the ROS 2 node: %s", exc)

@@ -28,7 +28,8 @@ import time
 
 import rclpy
 from geometry_msgs.msg import PoseArray, Twist
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
 from world.arena import (
@@ -290,11 +291,12 @@ class ArenaSim(Node):
 
 
 def run_sim(sim_args: dict, stats: str | None = None) -> int:
-    """Run an :class:`ArenaSim` until SIGINT or SIGTERM (rclpy's handlers end the spin);
+    """Run an :class:`ArenaSim` until SIGINT or SIGTERM (rclpy's handlers end the spin: the
+    events executor, one ``spin_once`` at a time, its own ``spin`` delivered nothing here);
     ``stats``: a JSON file for its steps, resets and reading-to-command latencies."""
     rclpy.init()
     sim = ArenaSim(**sim_args)
-    executor = SingleThreadedExecutor()
+    executor = EventsExecutor()
     executor.add_node(sim)
     log.info(
         "arena sim: %d robots (%s), %s clock, domain %s; start %s",
@@ -303,7 +305,8 @@ def run_sim(sim_args: dict, stats: str | None = None) -> int:
     )  # fmt: skip
     sim._publish([c.ZERO_TWIST] * sim.n, markers=True)
     try:
-        executor.spin()
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -122,7 +122,8 @@ class Ros2World(World):
 
             self._link = Link(self.topics, self.n_agents, self.layout.width,
                               self.layout.height, sync=self.clock == "sync",
-                              timeout=self.timeout)  # fmt: skip
+                              timeout=self.timeout,
+                              period_ns=round(self.period * 1e9))  # fmt: skip
         try:
             self._link.wait_for_robots()
         except ReadingError:
