@@ -76,12 +76,14 @@ def one_run(tmp: Path, kind: str, episodes: int, max_steps: int, domain: int) ->
                                env=env, start_new_session=True, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)  # fmt: skip
     try:
-        subprocess.run(
+        r = subprocess.run(
             wolfpack("up", "--spec", str(spec), "--run", name, "--runs-dir", str(tmp),
                      "--listen", f"tcp/127.0.0.1:{free_port()}", "--no-progress",
                      "--no-approximator"),
-            env=env, check=True, capture_output=True, text=True, timeout=3600,
+            env=env, capture_output=True, text=True, timeout=3600,
         )  # fmt: skip
+        if r.returncode != 0:
+            raise RuntimeError(f"{kind} run failed:\n{r.stdout[-4000:]}\n{r.stderr[-2000:]}")
     finally:
         if sim is not None:
             os.killpg(sim.pid, signal.SIGINT)

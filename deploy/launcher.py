@@ -261,9 +261,10 @@ def up(
             )  # fmt: skip
             _wait_for_viewer(sup.start("viewer", argv), connect, Keys(run), configs, write)
         if ros2:
-            sup.start("ros2-bridge", child_argv("ros2", "bridge", *_bridge_args(run_dir, ros2),
-                                                "--run", run, "--connect", connect,
-                                                log_level=log_level))  # fmt: skip
+            argv = child_argv("ros2", "bridge", *_bridge_args(run_dir, ros2), "--run", run,
+                              "--connect", connect, log_level=log_level)  # fmt: skip
+            bridge = sup.start("ros2-bridge", argv)
+            _wait_for_viewer(bridge, connect, Keys(run), {}, write, ident="ros2")
         evaluating = ["--evaluate", evaluate] if evaluate else []
         sup.start("world", child_argv("world", "--spec", spec_file, *common, *conf("world"),
                                       *resuming, *evaluating, log_level=log_level))  # fmt: skip
@@ -313,12 +314,12 @@ OPTIONAL = {"viewer", "ros2-bridge"}
 def _bridge_args(run_dir: RunDir, ros2: str) -> list[str]:
     """``wolfpack ros2 bridge``'s flags: ``--bag`` into a directory not used yet."""
     if ros2 != "bag":
-        return ["--id", "0"]
+        return ["--id", "ros2"]
     bag, n = run_dir.path / "ros2-bag", 1
     while bag.exists():
         n += 1
         bag = run_dir.path / f"ros2-bag-{n}"
-    return ["--id", "0", "--bag", str(bag)]
+    return ["--id", "ros2", "--bag", str(bag)]
 
 
 UP_FILE = "up.json"
@@ -361,9 +362,12 @@ def _finish(
     return report
 
 
-def _wait_for_viewer(child: Child, connect: str, keys: Keys, configs, write, timeout=60.0):
-    """Until the viewer announces ``alive/viewer/0`` (it then listens to the run), or
-    ``timeout``; a viewer that dies or is slow is reported and the run goes on."""
+def _wait_for_viewer(
+    child: Child, connect: str, keys: Keys, configs, write, timeout=60.0, ident="0"
+):
+    """Until the viewer announces ``alive/viewer/<ident>`` (it then listens to the run; the
+    ROS 2 bridge is viewer ``ros2``), or ``timeout``; a viewer that dies or is slow is
+    reported and the run goes on."""
     conf_file = configs.get("viewer", [None, None])[1]
     # a client of the router even with a peer config (which would listen on the viewer's port)
     conf = make_config(conf_file, mode="client", connect=[connect])
@@ -374,7 +378,7 @@ def _wait_for_viewer(child: Child, connect: str, keys: Keys, configs, write, tim
                 write(f"wolfpack up: the viewer exited with code {child.proc.returncode}; "
                       "the run goes on without it")  # fmt: skip
                 return
-            if any(r.ok is not None for r in session.liveliness().get(keys.alive("viewer", 0),
+            if any(r.ok is not None for r in session.liveliness().get(keys.alive("viewer", ident),
                                                                        timeout=1.0)):  # fmt: skip
                 return
             time.sleep(0.1)

@@ -312,3 +312,39 @@ def test_the_sim_dying_mid_run_fails_up_and_keeps_the_checkpoints(tmp_path, proc
     assert max(cps) >= 4
     for i in range(2):
         assert run.read_snapshot(i, max(cps))
+
+
+def test_up_republishes_a_run_on_the_built_in_arena_on_ros2_and_into_a_bag(tmp_path, monkeypatch):
+    """`up --ros2 bag`: the bridge (a child of up) republishes the training on ROS 2 and writes
+    what it publishes into runs/<run>/ros2-bag, which rosbags (not our code) reads back with
+    the contract's types, frames, metres and the run's own time (tick x 0.2 s)."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    ros_domain(monkeypatch)
+    spec = small_spec(tmp_path, "seen", "arena", episodes=3, max_steps=60)
+    r = run_wolfpack(
+        "up", "--spec", str(spec), "--run", "seen", "--runs-dir", str(tmp_path), "--listen",
+        f"tcp/127.0.0.1:{free_port()}", "--no-progress", "--no-approximator", "--ros2", "bag",
+        cwd=tmp_path, timeout=400,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "[ros2-bridge]" in r.stdout and "states republished" in r.stdout
+    ticks = json.loads((tmp_path / "seen" / "world-0.stats.json").read_text())["ticks"]
+    store = get_typestore(Stores.ROS2_KILTED)
+    odom = []
+    with Reader(tmp_path / "seen" / "ros2-bag") as reader:
+        types = {x.topic: x.msgtype for x in reader.connections}
+        assert types["/robot_1/odom"] == "nav_msgs/msg/Odometry"
+        assert types["/robot_0/sonar_0"] == "sensor_msgs/msg/Range"
+        assert types["/arena/markers"] == "visualization_msgs/msg/MarkerArray"
+        assert types["/clock"] == "rosgraph_msgs/msg/Clock"
+        for conn, stamp, raw in reader.messages():
+            if conn.topic == "/robot_1/odom":
+                odom.append((stamp, store.deserialize_cdr(raw, conn.msgtype)))
+    assert 0 < len(odom) <= ticks
+    for stamp, msg in odom:
+        assert stamp % 200_000_000 == 0 and msg.header.frame_id == "robot_1/odom"
+        assert stamp == msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        p = msg.pose.pose.position
+        assert 0 < p.x < 1.8 and 0 < p.y < 3.0  # metres, in the 1.8 x 3 m room
