@@ -169,9 +169,27 @@ class Link:
             q.clear()
 
     # -- readings ------------------------------------------------------------------------------
-    def readings(self, not_before: int = 0) -> StepReadings:
-        """The next step's readings (see the module docstring), validated."""
+    def first_reset(self, start, not_before: int = 0) -> StepReadings:
+        """The first reset of this link, sent again each second until a whole step of
+        readings comes back: a robot that has just discovered this node may not yet deliver
+        to it (DDS discovery is matched on each side on its own), and what it sent before
+        that is lost to this node."""
         deadline = time.monotonic() + self.timeout
+        while True:
+            self.drain()
+            self.reset(start)
+            left = deadline - time.monotonic()
+            try:
+                return self.readings(not_before, timeout=min(1.0, max(left, 0.1)), count=False)
+            except ReadingError as exc:
+                if exc.reason != "silent" or time.monotonic() >= deadline:
+                    raise self._fault(exc) from None
+
+    def readings(self, not_before: int = 0, *, timeout: float | None = None,
+                 count: bool = True) -> StepReadings:  # fmt: skip
+        """The next step's readings (see the module docstring), validated; ``count``:
+        count a step that does not come as a fault."""
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         if self.sync and self.last_stamp >= 0:
             # every command round and reset moves the sim one period on: this step's stamp
             # is known, and each round the world sent but never read (zero Twists after a
@@ -193,9 +211,10 @@ class Link:
                              self.stamped[0])  # fmt: skip
                 if self.sync and self.last_stamp >= 0:
                     self._extra += 1  # the round happened, or the sim is gone
-                raise self._fault(ReadingError(
-                    topic, "silent", f"no reading for {self.timeout:g}s (the robot or its "
-                    "sensor is gone, or the sim died)"))  # fmt: skip
+                waited = self.timeout if timeout is None else timeout
+                exc = ReadingError(topic, "silent", f"no reading for {waited:g}s (the robot "
+                                   "or its sensor is gone, or the sim died)")  # fmt: skip
+                raise self._fault(exc) if count else exc
 
     def _fault(self, exc: ReadingError) -> ReadingError:
         self.faults[(exc.topic, exc.reason)] += 1

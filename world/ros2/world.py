@@ -134,8 +134,10 @@ class Ros2World(World):
     def _now_ns(self) -> int:
         return self._link.node.get_clock().now().nanoseconds if self.clock == "real" else 0
 
-    def _read(self, link, not_before: int = 0) -> StepReadings:
+    def _read(self, link, not_before: int = 0, first_start=None) -> StepReadings:
         try:
+            if first_start is not None:
+                return link.first_reset(first_start, not_before)
             return link.readings(not_before)
         except ReadingError as exc:
             link.stop()
@@ -160,10 +162,13 @@ class Ros2World(World):
         self.model.reset(start, episode=episode)
         start = self.model.poses() if start is None else start
         link = self._connected()
-        link.drain()
         t0 = self._now_ns()
-        link.reset(start)
-        self._sense(self._read(link, t0))
+        if link.last_stamp < 0:
+            self._sense(self._read(link, t0, start))
+        else:
+            link.drain()
+            link.reset(start)
+            self._sense(self._read(link, t0))
         if any(self._held):
             raise ReadingError(self.topics.grasp_of(self._held.index(True)), "out-of-range",
                                "a robot holds the box right after a reset")  # fmt: skip
