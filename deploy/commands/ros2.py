@@ -109,19 +109,24 @@ def _add_drive(sub) -> None:
                    help="the robots' clock: the synchronous sim's, or real time")  # fmt: skip
     p.add_argument("--namespace", help="robot i's namespace (with {i}; default robot_{i})")
     p.add_argument("--reading-timeout", type=float, help="seconds to wait for readings (5)")
+    p.add_argument("--max-steps", type=int,
+                   help="steps a start may take before it counts as not delivered (default: "
+                   "the spec's; real robots take 0.2 s a step at least)")  # fmt: skip
     p.add_argument("--bus", action="store_true", help="ask the approximator service over Zenoh")
     p.add_argument("--png", type=Path, help="where to draw the paths (default in the run dir)")
     add_session_args(p, default_mode="client")
     p.set_defaults(func=cmd_drive)
 
 
-def ros2_spec(spec, *, clock: str, namespace: str | None, timeout: float | None):
+def ros2_spec(spec, *, clock: str, namespace: str | None, timeout: float | None,
+              max_steps: int | None = None):  # fmt: skip
     """``spec`` with its arena played on ROS 2 robots (``[world] kind = "ros2"``)."""
     w = spec.world
     if w.kind not in ("arena", "ros2"):
         raise ValueError(f"ros2 drive needs an arena run, not a {w.kind!r} one")
     world = replace(w, kind="ros2", sensor_noise=None, bearing_noise=None, clock=clock,
-                    namespace=namespace, reading_timeout=timeout)  # fmt: skip
+                    namespace=namespace, reading_timeout=timeout,
+                    max_steps=max_steps or w.max_steps)  # fmt: skip
     return replace(spec, world=world)
 
 
@@ -133,7 +138,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
     run_dir = RunDir(args.runs_dir / args.run)
     spec = load_spec(run_dir.path / "spec.toml")
     spec = ros2_spec(spec, clock=args.clock, namespace=args.namespace,
-                     timeout=args.reading_timeout)  # fmt: skip
+                     timeout=args.reading_timeout, max_steps=args.max_steps)  # fmt: skip
     methods = ["qtable", "kernel", "mlp"] if args.method == "all" else [args.method]
     session = client = None
     if args.bus:
