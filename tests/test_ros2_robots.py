@@ -102,20 +102,24 @@ def test_training_over_ros2_gives_the_qtables_of_the_built_in_arena(tmp_path, pr
 
 
 def test_unshaped_training_over_ros2_in_one_process_is_byte_identical(tmp_path, procs, monkeypatch):
-    """`train --local` on the sim over ROS 2 (kind ros2, no shaping) leaves the snapshots of
+    """`train --local` on the sim over ROS 2 (kind ros2, no shaping, with its greedy checks
+    between episodes on the same robots) leaves the snapshots, episodes and greedy checks of
     `train --local` on the built-in arena, byte for byte."""
     ros_domain(monkeypatch)
     start_sim(procs, "sync")
     unshaped = 'shaping = "none"'
     for name, kind in (("ros", "ros2"), ("arena", "arena")):
         spec = small_spec(tmp_path, name, kind, episodes=4, max_steps=120)
-        spec.write_text(spec.read_text().replace('shaping = "potential"', unshaped))
+        text = spec.read_text().replace('shaping = "potential"', unshaped)
+        # a greedy check every 2 episodes: a second world of the process on the same robots
+        spec.write_text(text.replace("[evaluation]\nevery = 0", "[evaluation]\nevery = 2"))
         r = run_wolfpack("train", "--local", "--spec", str(spec), "--run", name, "--runs-dir",
                          str(tmp_path), "--no-progress", cwd=tmp_path, timeout=400)  # fmt: skip
         assert r.returncode == 0, r.stderr[-3000:]
     a, b = RunDir(tmp_path / "ros"), RunDir(tmp_path / "arena")
     assert_same_snapshots(a, b)
-    assert strip_greedy(a.read_episodes()) == strip_greedy(b.read_episodes())
+    assert a.read_episodes() == b.read_episodes()
+    assert sum("greedy_steps" in e for e in a.read_episodes()) == 2
 
 
 def test_a_plain_rclpy_node_reads_the_robots_and_drives_one(tmp_path, procs, monkeypatch):

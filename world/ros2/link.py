@@ -101,10 +101,11 @@ class Link:
         self.flags = [x for i in range(n_agents) for x in (t.grasp_of(i), t.bumper_of(i))]
         self._skip = dict.fromkeys(self.flags, 0)
         self._matched = False
+        self.users = 0  # the worlds that play on these robots (world.ros2.world)
         Link.open_links.add(self)
 
     def _listen(self, kind, topic: str, qos) -> None:
-        q: deque = deque()
+        q: deque = deque(maxlen=1000)  # real time: what arrives between steps, bounded
         self._q[topic] = q
 
         def on_message(msg) -> None:
@@ -303,6 +304,10 @@ class Link:
             return StepReadings(stamp, tuple(robots), c.pose_mm(box.pose, t.box, w, h))
         except ReadingError as exc:
             raise self._fault(exc) from None
+
+    @property
+    def open(self) -> bool:
+        return self in Link.open_links
 
     def close(self) -> None:
         if self not in Link.open_links:

@@ -54,6 +54,10 @@ log = logging.getLogger("wolfpack.ros2")
 
 CLOCKS = ("sync", "real")
 TIMEOUT = 5.0
+# One link per team of robots in a process: every world of the process that plays on them
+# (training's and the in-process greedy check's, say) shares its node, its queues and, in
+# synchronous mode, its count of the sim's rounds.
+_LINKS: dict[tuple, object] = {}
 
 
 class Ros2World(World):
@@ -120,10 +124,15 @@ class Ros2World(World):
         if self._link is None:
             from world.ros2.link import Link
 
-            self._link = Link(self.topics, self.n_agents, self.layout.width,
-                              self.layout.height, sync=self.clock == "sync",
-                              timeout=self.timeout,
-                              period_ns=round(self.period * 1e9))  # fmt: skip
+            key = (self.topics, self.n_agents, self.clock, self.substeps)
+            link = _LINKS.get(key)
+            if link is None or not link.open:
+                link = _LINKS[key] = Link(self.topics, self.n_agents, self.layout.width,
+                                          self.layout.height, sync=self.clock == "sync",
+                                          timeout=self.timeout,
+                                          period_ns=round(self.period * 1e9))  # fmt: skip
+            link.users += 1
+            self._link = link
         try:
             self._link.wait_for_robots()
         except ReadingError:
@@ -147,10 +156,13 @@ class Ros2World(World):
             raise
 
     def close(self) -> None:
-        """Stop every robot and leave ROS 2."""
+        """Stop every robot, and leave ROS 2 if no other world of this process plays on
+        them."""
         if self._link is not None:
-            self._link.close()
-            self._link = None
+            link, self._link = self._link, None
+            link.users -= 1
+            if link.users <= 0:
+                link.close()
 
     # -- episode -----------------------------------------------------------------------------
     def seed(self, seed: int | None) -> None:
