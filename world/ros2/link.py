@@ -95,6 +95,10 @@ class Link:
             self._listen(c.Bool, t.grasp_of(i), rq)
             self._listen(c.Bool, t.bumper_of(i), rq)
         self._listen(c.PoseStamped, t.box, rq)
+        self.clock_ns: int | None = None  # sync: the sim's time, latched on /clock
+        if sync:
+            self._subs.append(self.node.create_subscription(
+                c.Clock, t.clock, self._on_clock, c.QOS["clock"]))  # fmt: skip
         self.stamped = [t.odom_of(i) for i in range(n_agents)]
         self.stamped += [t.sonar_of(i, k) for i in range(n_agents) for k in range(c.SONARS)]
         self.stamped.append(t.box)
@@ -113,6 +117,9 @@ class Link:
 
         self._subs.append(self.node.create_subscription(kind, topic, on_message, qos))
 
+    def _on_clock(self, msg) -> None:
+        self.clock_ns = c.stamp_ns(msg.clock)
+
     # -- graph ---------------------------------------------------------------------------------
     def wait_for_robots(self, timeout: float = GRAPH_TIMEOUT) -> None:
         """Until every reading topic has a publisher and every command topic a subscriber
@@ -124,6 +131,8 @@ class Link:
             missing = [s.topic_name for s in self._subs if s.get_publisher_count() == 0]
             missing += [p.topic_name for p in (*self._cmd, self._reset)
                         if p.get_subscription_count() == 0]  # fmt: skip
+            if self.sync and self.clock_ns is None and not missing:
+                missing = [self.topics.clock]  # the sim's time, before the first reset
             if not missing:
                 self._matched = True
                 return
@@ -140,7 +149,7 @@ class Link:
                     f"`wolfpack ros2 sim` up?): {', '.join(missing[:4])}"
                     + (" ..." if len(missing) > 4 else ""),
                 )  # fmt: skip
-            time.sleep(0.05)
+            self.executor.spin_once(timeout_sec=0.05)
 
     # -- commands ------------------------------------------------------------------------------
     def command(self, twists) -> None:
@@ -176,6 +185,9 @@ class Link:
         to it (DDS discovery is matched on each side on its own), and what it sent before
         that is lost to this node."""
         deadline = time.monotonic() + self.timeout
+        if self.sync:  # the reset's readings are stamped after the sim's time now, not before
+            self.executor.spin_once(timeout_sec=0)
+            not_before = max(not_before, self.clock_ns + 1)
         while True:
             self.drain()
             self.reset(start)
