@@ -12,6 +12,7 @@ import itertools
 import json
 import math
 import os
+import re
 import signal
 import sys
 import time
@@ -311,7 +312,7 @@ def test_the_sim_dying_mid_run_fails_up_and_keeps_the_checkpoints(tmp_path, proc
     os.killpg(sim.pid, signal.SIGKILL)
     assert procs.wait("up", 120) != 0
     out = procs.log("up")
-    assert "no reading for 2s" in out and "/robot_0/odom" in out, out[-3000:]
+    assert re.search(r"(/robot_\d/\w+|/box/pose): no reading for 2s", out), out[-3000:]
     cps = run.read_checkpoints()
     assert max(cps) >= 4
     for i in range(2):

@@ -106,6 +106,7 @@ class Link:
         self._skip = dict.fromkeys(self.flags, 0)
         self._matched = False
         self.users = 0  # the worlds that play on these robots (world.ros2.world)
+        self.owner = None  # the one that placed or moved them last
         Link.open_links.add(self)
 
     def _listen(self, kind, topic: str, qos) -> None:

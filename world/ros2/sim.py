@@ -190,6 +190,8 @@ class ArenaSim(Node):
             )
         self.create_subscription(PoseArray, topics.reset, self._on_reset, c.QOS["reset"])
         self._place(self.start)
+        if self._clock_pub is not None:  # latched: the sim's time for a world that joins
+            self._clock_pub.publish(c.clock(c.stamp(0)))
         if not self.sync:
             self.create_timer(c.action_period(1), self._tick)
 

@@ -104,6 +104,7 @@ class Ros2World(World):
         tx0, tx1, ty0, ty1 = layout.target
         self._box_size = (tx1 - tx0, ty1 - ty0)
         self._link = None
+        self._start: Start = ()
         self._t = 0
         self._done = True
         self._outcome: str | None = None
@@ -174,6 +175,15 @@ class Ros2World(World):
         self.model.reset(start, episode=episode)
         start = self.model.poses() if start is None else start
         link = self._connected()
+        self._place(link, start)
+        if any(self._held):
+            raise ReadingError(self.topics.grasp_of(self._held.index(True)), "out-of-range",
+                               "a robot holds the box right after a reset")  # fmt: skip
+        self._t, self._done, self._outcome = 0, False, None
+        return self._joint
+
+    def _place(self, link, start: Start) -> None:
+        """The robots to ``start`` (the sim's reset), and observe."""
         t0 = self._now_ns()
         if link.last_stamp < 0:
             self._sense(self._read(link, t0, start))
@@ -181,11 +191,7 @@ class Ros2World(World):
             link.drain()
             link.reset(start)
             self._sense(self._read(link, t0))
-        if any(self._held):
-            raise ReadingError(self.topics.grasp_of(self._held.index(True)), "out-of-range",
-                               "a robot holds the box right after a reset")  # fmt: skip
-        self._t, self._done, self._outcome = 0, False, None
-        return self._joint
+        self._start, link.owner = start, self
 
     def observations(self) -> tuple[Observation, ...]:
         return self._obs
@@ -203,6 +209,13 @@ class Ros2World(World):
         twists = [action_twist(a if carrying or not h else STAND, self.substeps)
                   for a, h in zip(actions, self._held, strict=True)]  # fmt: skip
         link = self._link
+        if link.owner is not self:
+            # another world of this process moved the robots since (the in-process greedy
+            # check between episodes, which the schedule may play after this world's reset):
+            # at an episode's start they go back to its start, the same state again
+            if self._t:
+                raise RuntimeError("another world moved these robots in the middle of an episode")
+            self._place(link, self._start)
         link.drain()
         link.command(twists)
         not_before = 0
