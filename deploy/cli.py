@@ -14,7 +14,7 @@ import logging
 import signal
 import sys
 
-from deploy.commands import certs, evaluate, layout, nodes, run, service, study, viewer
+from deploy.commands import certs, evaluate, layout, nodes, ros2, run, service, study, viewer
 from deploy.spec import SpecError
 
 log = logging.getLogger("wolfpack")
@@ -34,6 +34,7 @@ COMMANDS = (
     evaluate.add_eval,
     layout.add_layout,
     study.add_study,
+    ros2.add_ros2,
 )
 
 
