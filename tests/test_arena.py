@@ -25,14 +25,18 @@ from world.arena import (
     COLLISION,
     DELIVERY_REWARD,
     DISTANCE_EDGES,
+    DT,
     FAR_MM,
     FORWARD,
+    FORWARD_MM,
     GRASP_REWARD,
     NEAR_MM,
     ROBOT_RADIUS,
     STAND,
+    SUBSTEPS,
     TURN_CCW,
     TURN_CW,
+    TURN_DEG,
     Arena,
     ArenaLayout,
     bearing_bin,
@@ -244,6 +248,28 @@ def test_actions_move_50_mm_and_turn_25_degrees():
     env.step([STAND, STAND])
     assert env.poses() == before
     assert env.poses()[1] == pytest.approx(FAR_AWAY)
+
+
+def test_drive_moves_as_the_actions_do_given_their_velocities_and_obeys_the_rules():
+    """Arena.drive (velocity commands, the ROS 2 sim's) is step's physics: each action's own
+    twist gives step's results and poses, step by step to the end of random walks."""
+    speed, omega = FORWARD_MM / (SUBSTEPS * DT), math.radians(TURN_DEG) / (SUBSTEPS * DT)
+    twist = {FORWARD: (speed, 0.0), STAND: (0.0, 0.0), TURN_CW: (0.0, -omega),
+             TURN_CCW: (0.0, omega)}  # fmt: skip
+    rng = random.Random(7)
+    ends = set()
+    for episode in range(6):
+        stepped, driven = arena(starts="random", seed=3), arena(starts="random", seed=3)
+        assert stepped.reset(episode=episode) == driven.reset(episode=episode)
+        while not stepped.done:
+            acts = [rng.choice((FORWARD, FORWARD, TURN_CW, TURN_CCW, STAND)) for _ in range(2)]
+            assert driven.drive([twist[a] for a in acts]) == stepped.step(acts)
+            assert driven.poses() == stepped.poses()
+        assert driven.outcome == stepped.outcome
+        ends.add(stepped.outcome)
+    assert COLLISION in ends  # the walk meets the rules' end, not only the step limit
+    with pytest.raises(ValueError, match="2 twists"):
+        driven.drive([(speed, 0.0)])
 
 
 def test_actions_are_validated():

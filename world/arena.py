@@ -242,6 +242,7 @@ class Arena(World):
         self._carrying = False
         self._crashed = False
         self._touched: list[int] = []
+        self._twists: Sequence[tuple[float, float]] | None = None  # during drive()
 
     def _on_crash(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: Any) -> None:
         self._crashed = True
@@ -401,17 +402,35 @@ class Arena(World):
         self._sense()
         return _new(StepResult, (self._joint, tuple(rewards), terminated, truncated, self._obs))
 
+    def drive(self, twists: Sequence[tuple[float, float]]) -> StepResult:
+        """One step with robot i moving at ``twists[i]`` = (mm/s along its heading, rad/s)
+        in place of an action: the same physics, rules and rewards as :meth:`step` (a holder
+        does nothing until every robot holds).  For a simulator driven by velocity commands
+        (the ROS 2 sim, world.ros2.sim); training uses :meth:`step`."""
+        if len(twists) != self.n_agents:
+            raise ValueError(f"expected {self.n_agents} twists, got {len(twists)}")
+        self._twists = twists
+        try:
+            return self.step([FORWARD] * self.n_agents)  # FORWARD reads the twist
+        finally:
+            self._twists = None
+
     def _command(self, i: int, action: int) -> None:
         """Robot ``i`` moves as ``action`` says for the rest of the step (a forward move keeps
-        the heading it starts with: nothing turns it meanwhile).  A free robot starts at the
-        commanded velocity (its motors have no lag at this time scale), so ``substeps``
-        physics steps move it exactly 50 mm or 25 degrees in free space."""
+        the heading it starts with: nothing turns it meanwhile), or as its twist says during
+        :meth:`drive`.  A free robot starts at the commanded velocity (its motors have no lag
+        at this time scale), so ``substeps`` physics steps move it exactly 50 mm or 25 degrees
+        in free space."""
         fast = self._fast
         control, body = fast.controls[i], fast.robots[i]
         if action == FORWARD:
             th = lib.cpBodyGetAngle(body)
-            v = (self._speed * math.cos(th), self._speed * math.sin(th))
-            w = 0.0
+            if self._twists is None:
+                v = (self._speed * math.cos(th), self._speed * math.sin(th))
+                w = 0.0
+            else:
+                speed, w = self._twists[i]
+                v = (speed * math.cos(th), speed * math.sin(th))
         else:
             v = ZERO
             w = -self._omega if action == TURN_CW else (self._omega if action == TURN_CCW else 0.0)

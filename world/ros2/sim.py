@@ -34,9 +34,7 @@ from rclpy.node import Node
 
 from world.arena import (
     COLLISION,
-    FORWARD,
     ROBOT_RADIUS,
-    STAND,
     Arena,
     ArenaLayout,
 )
@@ -52,38 +50,6 @@ WATCHDOG = 0.5  # seconds without a command before a robot stops (real time)
 CONTACT_MM = 1.0  # what counts as touching when a step ended in a collision
 MARKERS_EVERY = 1.0  # seconds between the room's markers (the box moves) in real time
 FOREVER = 1 << 62  # the sim's episodes never hit a step limit: the world counts steps
-
-
-class DrivenArena(Arena):
-    """The arena whose robots follow velocities (:meth:`drive`) as well as its four actions
-    (:meth:`world.arena.Arena.step`), the same physics either way.
-
-    It hooks :meth:`Arena._command` and reads ``_robots``, ``_controls`` and ``_held``:
-    private names of world/arena.py, kept to this one class (a public ``drive`` in the arena
-    would replace it)."""
-
-    _twists: list[tuple[float, float]] | None = None
-
-    def drive(self, twists: list[tuple[float, float]]):
-        """One step with robot i moving at ``twists[i]`` = (mm/s along its heading, rad/s);
-        a holder does nothing until every robot holds (the arena's rule)."""
-        self._twists = twists
-        try:
-            return self.step([FORWARD] * self.n_agents)  # FORWARD: "the twist" (see _command)
-        finally:
-            self._twists = None
-
-    def _command(self, i: int, action: int) -> None:
-        if self._twists is None or action == STAND:
-            super()._command(i, action)
-            return
-        v, w = self._twists[i]
-        body, control = self._robots[i], self._controls[i]
-        th = body.angle
-        vel = (v * math.cos(th), v * math.sin(th))
-        control.velocity, control.angular_velocity = vel, w
-        if not self._held[i]:
-            body.velocity, body.angular_velocity = vel, w
 
 
 def _polygon_gap(px: float, py: float, poly) -> float:
@@ -155,7 +121,7 @@ class ArenaSim(Node):
         self.layout, self.n, self.clock_mode, self.topics = layout, n_agents, clock, topics
         self.sync = clock == "sync"
         self.substeps = substeps if self.sync else 1  # real time: one physics step a tick
-        self.arena = DrivenArena(layout, n_agents, FOREVER, starts="random", substeps=self.substeps)
+        self.arena = Arena(layout, n_agents, FOREVER, starts="random", substeps=self.substeps)
         self.period_ns = round(c.action_period(self.substeps) * c.NS_PER_S)
         self.watchdog = watchdog
         self.start = start if start is not None else self.arena.test_starts()[0]
