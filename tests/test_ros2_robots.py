@@ -154,11 +154,18 @@ def test_a_plain_rclpy_node_reads_the_robots_and_drives_one(tmp_path, procs, mon
                             ("/box/pose", PoseStamped)):  # fmt: skip
             node.create_subscription(kind, topic, keep(topic), reliable)
         cmd = node.create_publisher(Twist, "/robot_0/cmd_vel", reliable)
+        wanted = ("/robot_0/odom", "/robot_0/sonar_4", "/robot_0/cmd_vel", "/arena/markers")
+
+        def graph():  # what discovery has seen so far (each publisher is matched on its own)
+            return dict(node.get_topic_names_and_types())
+
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and (len(got) < 5 or cmd.get_subscription_count() == 0):
+        while time.monotonic() < deadline and (
+            len(got) < 5 or cmd.get_subscription_count() == 0 or not set(wanted) <= set(graph())
+        ):
             ex.spin_once(timeout_sec=0.1)
         assert len(got) == 5, (sorted(got), procs.log("sim"))
-        types = dict(node.get_topic_names_and_types())
+        types = graph()
         assert types["/robot_0/odom"] == ["nav_msgs/msg/Odometry"]
         assert types["/robot_0/sonar_4"] == ["sensor_msgs/msg/Range"]
         assert types["/robot_0/cmd_vel"] == ["geometry_msgs/msg/Twist"]
