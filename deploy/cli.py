@@ -5,6 +5,11 @@ Every command has ``--help``.  ``wolfpack train --local`` trains in one process;
 one process per agent); ``wolfpack router|world|agent`` start one piece each, for runs that
 span machines.  Each command lives in :mod:`deploy.commands`; this module puts them together
 and turns errors into exit codes.
+
+Commands of packages on a floor above ``deploy`` (``wolfpack study``, :mod:`study.command`)
+are not imported here: they register themselves as entry points of the group
+:data:`PLUGIN_GROUP` (pyproject.toml's ``[project.entry-points."wolfpack.commands"]``), each
+a function that adds its subcommand to the parser, listed after the built-in ones.
 """
 
 from __future__ import annotations
@@ -13,8 +18,9 @@ import argparse
 import logging
 import signal
 import sys
+from importlib.metadata import entry_points
 
-from deploy.commands import certs, evaluate, layout, nodes, ros2, run, service, study, viewer
+from deploy.commands import certs, evaluate, layout, nodes, ros2, run, service, viewer
 from deploy.spec import SpecError
 
 log = logging.getLogger("wolfpack")
@@ -33,9 +39,16 @@ COMMANDS = (
     service.add_query,
     evaluate.add_eval,
     layout.add_layout,
-    study.add_study,
     ros2.add_ros2,
 )
+
+PLUGIN_GROUP = "wolfpack.commands"
+"""The entry-point group of commands that packages above ``deploy`` add (``study``)."""
+
+
+def plugin_commands() -> list:
+    """The ``add(subparsers)`` functions registered under :data:`PLUGIN_GROUP`, by name."""
+    return [ep.load() for ep in sorted(entry_points(group=PLUGIN_GROUP), key=lambda e: e.name)]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="logging level",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in COMMANDS:
+    for add in (*COMMANDS, *plugin_commands()):
         add(sub)
     return parser
 

@@ -10,6 +10,9 @@ processes or Dask, resumable).  :mod:`study.stats` aggregates the seeds (IQM, me
 with stratified bootstrap intervals, probability of improvement; Agarwal et al. 2021) and
 :mod:`study.report` writes the tidy table and ``study.md`` with its plots.
 
-Nothing here imports Zenoh: a study is the pure core driven in-process; the command line
-(``deploy.commands.study``) is its only shell.
+Nothing here imports Zenoh: a study is the pure core driven in-process.  Its command line,
+:mod:`study.command` (``wolfpack study``), lives here too: the study package stands on the
+floor above ``deploy`` (it uses the spec, the local trainer and the evaluation), so the CLI
+(``deploy.cli``) does not import it but finds it through the ``wolfpack.commands`` entry
+point that pyproject.toml declares (``docs/layout.md``).
 """

@@ -18,7 +18,9 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("world", "learner", "agents", "approximator", "bus", "storage", "viewer", "deploy")
+PACKAGES = (
+    "world", "learner", "agents", "approximator", "bus", "storage", "viewer", "deploy", "study",
+)  # fmt: skip
 
 # Import cycles allowed for now: none.  (A cycle the tick refactor of issue 15 has still to
 # remove would be listed here, as the set of its modules, with why it is there.)
@@ -38,6 +40,9 @@ FLOORS: tuple[tuple[str, ...], ...] = (
     ("world",),  # the worlds and their lockstep; world.server wraps them in the bus
     ("agents", "approximator", "viewer"),  # the robot, the approximators, the drawings
     ("deploy",),  # the entry points: everything below
+    ("study",),  # experiments of many runs: specs, the local trainer and the evaluation;
+    # its command (study.command) reaches the CLI as an entry point (pyproject.toml), so
+    # deploy.cli names it without importing it
 )
 FLOOR = {pkg: level for level, pkgs in enumerate(FLOORS) for pkg in pkgs}
 
@@ -304,3 +309,26 @@ def test_nothing_outside_the_ros2_edge_needs_the_extra_to_be_imported():
     bad = sorted(m for m in needs if not _within(m, ROS_EDGE) or _within(m, ROS_PURE))
     assert not bad, f"modules that cannot be imported without the ros2 extra: {bad}"
     assert "world.config" not in needs and "deploy.cli" not in needs
+
+
+def test_commands_above_deploy_reach_the_cli_as_entry_points_not_imports():
+    import argparse
+    import tomllib
+    from importlib.metadata import entry_points
+
+    from deploy.cli import PLUGIN_GROUP, build_parser, plugin_commands
+    from study.command import add_study
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    declared = project["entry-points"][PLUGIN_GROUP]
+    assert declared == {"study": "study.command:add_study"}
+    installed = {ep.name: ep.value for ep in entry_points(group=PLUGIN_GROUP)}
+    assert installed == declared, "stale installed metadata: `make lint` re-syncs the venv"
+    assert plugin_commands() == [add_study]
+    (sub,) = (a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert "study" in sub.choices
+    # the CLI names the study package nowhere: no arrow from deploy up to it
+    assert not [
+        t for m in EDGES if _within(m, ("deploy",)) for t in EDGES[m] if t.startswith("study")
+    ]
+    assert "deploy.spec" in EDGES["study.design"]  # ... while study stands on deploy

@@ -1,5 +1,9 @@
 """``wolfpack study``: one experiment, one file (:mod:`study`): its runs in worker processes or
-on Dask, resumable, then the tidy table and ``study.md`` with its plots."""
+on Dask, resumable, then the tidy table and ``study.md`` with its plots.
+
+Registered with the CLI as the entry point ``study`` of group ``wolfpack.commands``
+(pyproject.toml): :func:`add_study` adds the subcommand to ``deploy.cli``'s parser, which
+never imports this package (it stands on the floor above ``deploy``)."""
 
 from __future__ import annotations
 
