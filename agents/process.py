@@ -25,13 +25,14 @@ the agent stays.  The world's ``evaluate`` query on ``agent/<id>/control`` is an
 ``evaluating`` once the final snapshot is on disk and published (the approximator fits on
 it); from then on every ``obs`` of the evaluation (``method`` set: the pass) is answered
 with an ``act``: the greedy action of eq. 26 in every lane (:class:`agents.policy.Greedy`,
-learning nothing), where the table does not know the state the answer of
-``approximator/act`` (through the injected ``make_ask``, one query a tick, at most the
-``evaluate``'s timeout), the table's own where that query fails, counted by reason in the
-stats.  Training and evaluation ticks, of one lane or many, take the same path: the policy
-(:class:`agents.policy.Learning` in training) answers every lane.  Evaluation ticks are
-handled on the main thread (a query may wait), not in the subscriber's callback.  The agent
-leaves on ``world/evaluation``.
+learning nothing; or, as the ``evaluate`` says, a sample of pi or epsilon-greedy over it:
+:class:`agents.choice.Choosing`, seeded by its ``seed``), where the table does not know the
+state the answer of ``approximator/act`` (through the injected ``make_ask``, one query a
+tick, at most the ``evaluate``'s timeout), the table's own where that query fails, counted by
+reason in the stats.  Training and evaluation ticks, of one lane or many, take the same
+path: the policy (:class:`agents.policy.Learning` in training) answers every lane.
+Evaluation ticks are handled on the main thread (a query may wait), not in the subscriber's
+callback.  The agent leaves on ``world/evaluation``.
 """
 
 from __future__ import annotations
@@ -45,11 +46,12 @@ from collections.abc import Callable
 
 import zenoh
 
+from agents.choice import Choice, Choosing, evaluation_policy
 from agents.policy import Ask, Greedy, Learning, lane_states
 from agents.robot import Robot
 from bus.background import Background
 from bus.codec import M, MessageError
-from bus.control import Evaluate, Evaluating, Rollback, RolledBack
+from bus.control import Evaluate, Evaluating, Rollback, RolledBack, query_kind
 from bus.drops import DropCounter
 from bus.keys import Keys
 from bus.run import EpisodeEnd, EvaluationResult, SnapshotMsg
@@ -120,7 +122,7 @@ class AgentProcess:
         self._saved = 0  # the newest checkpoint on disk (episodes done); 0: the fresh start
         self._episodes = episodes
         self.replicas = replicas
-        self._policy: Learning | Greedy = Learning(robot)
+        self._policy: Learning | Greedy | Choosing = Learning(robot)
         self._writer = Background(f"agent {self.agent_id} snapshots", self._write_failed)
         self._stay = evaluation
         self.make_ask = make_ask
@@ -266,6 +268,9 @@ class AgentProcess:
 
     def _on_control(self, query: zenoh.Query) -> None:
         payload = payload_bytes(query)
+        if query_kind(payload) == Evaluate.kind:  # of any version: Evaluate.decode says
+            self._on_evaluate(query, payload)
+            return
         try:
             msg = Rollback.decode(payload)
         except MessageError as exc:
@@ -330,16 +335,21 @@ class AgentProcess:
                 asks = {}
                 if self.make_ask is not None:
                     asks = {m: self.make_ask(m, msg.timeout) for m in msg.methods if m != "qtable"}
-                self._policy = Greedy(self.robot, escape=msg.escape, asks=asks)
+                self._policy = evaluation_policy(
+                    Greedy(self.robot, escape=msg.escape, asks=asks),
+                    Choice(msg.policy, msg.epsilon),
+                    msg.seed,
+                )
                 self._expected_tick = msg.tick
                 self._last_tick, self._last_reply, self._last_obs = -1, None, None
                 self._eval_msg = msg
                 log.info(
-                    "agent %d: evaluating %s from %d %s starts (ask %s, timeout %g s)",
+                    "agent %d: evaluating %s from %d %s starts (%s, ask %s, timeout %g s)",
                     self.agent_id,
                     list(msg.methods),
                     msg.n_starts,
                     msg.starts,
+                    Choice(msg.policy, msg.epsilon).label,
                     msg.ask,
                     msg.timeout,
                 )

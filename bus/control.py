@@ -6,6 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+import msgpack
+
 from bus.codec import (
     MAX_LANES,
     Message,
@@ -22,6 +24,10 @@ from bus.ticks import EVAL_METHODS
 ASK_MODES = ("unvisited", "uninformed")
 """When a greedy robot asks the approximator: where its table has no row, or also where the
 row is still constant (nothing learned there)."""
+
+EVAL_POLICIES = ("greedy", "sample", "epsilon-greedy")
+"""How an evaluating robot chooses (``agents.choice``): eq. 26, a sample of its pi, or
+epsilon-greedy."""
 
 
 def _eval_methods(name: str, v: Any) -> tuple[str, ...]:
@@ -40,6 +46,20 @@ def _ask_mode(name: str, v: Any) -> str:
     if s not in ASK_MODES:
         raise MessageError("range", f"{name} {s!r} is not one of {list(ASK_MODES)}")
     return s
+
+
+def _eval_policy(name: str, v: Any) -> str:
+    s = string(name, v)
+    if s not in EVAL_POLICIES:
+        raise MessageError("range", f"{name} {s!r} is not one of {list(EVAL_POLICIES)}")
+    return s
+
+
+def _probability(name: str, v: Any) -> float:
+    p = number(name, v)
+    if not 0.0 <= p <= 1.0:
+        raise MessageError("range", f"{name} = {p} outside [0, 1]")
+    return p
 
 
 def _query_timeout(name: str, v: Any) -> float:
@@ -78,14 +98,21 @@ class RolledBack(Message):
 @dataclass(frozen=True)
 class Evaluate(Message):
     """world -> agent (the payload of a query on ``agent/<id>/control``): the run's training
-    is over and its evaluation begins.  The agent acts greedily (eq. 26) from its final
-    learner, learns nothing, expects ``tick`` next (an ``obs`` with ``method`` set) and
-    replies ``evaluating``; it asks ``approximator/act`` (each query waiting at most
-    ``timeout``) for the states its table does not know (``ask``).  Sent again, with a new
-    generation, when the world restarts a pass (an agent rejoined)."""
+    is over and its evaluation begins.  The agent acts from its final learner by the
+    evaluation ``policy`` (greedy eq. 26, a sample of pi, or epsilon-greedy: ``agents.choice``,
+    its draws seeded by ``seed``), learns nothing, expects ``tick`` next (an ``obs`` with
+    ``method`` set) and replies ``evaluating``; it asks ``approximator/act`` (each query
+    waiting at most ``timeout``) for the states its table does not know (``ask``).  Sent
+    again, with a new generation, when the world restarts a pass (an agent rejoined).
+    Version 2: the policy, its epsilon and seed."""
 
     kind: ClassVar[str] = "evaluate"
     max_bytes: ClassVar[int] = 4096
+    schema_version: ClassVar[int] = 2
+    retired: ClassVar[dict[int, str]] = {
+        1: "had no evaluation policy (the agent always played greedily); since version 2 "
+        "`policy`, `epsilon` and `seed` say how it chooses and seeds its draws"
+    }
     generation: int = field_of(uint, "the world's control counter (shared with rollback), +1 each")
     tick: int = field_of(uint, "the first evaluation tick the agent will be sent")
     starts: str = field_of(string, "the start set's name (the world's evaluation_starts)")
@@ -98,6 +125,9 @@ class Evaluate(Message):
     ask: str = field_of(_ask_mode, "when to ask the approximator: unvisited or uninformed states")
     escape: bool = field_of(boolean, "loop escape (not eq. 26): see `wolfpack eval --escape`")
     timeout: float = field_of(_query_timeout, "seconds an approximator/act query may take")
+    policy: str = field_of(_eval_policy, "how the agent chooses: greedy, sample, epsilon-greedy")
+    epsilon: float = field_of(_probability, "epsilon-greedy's probability of a random action")
+    seed: int = field_of(uint, "the run seed: the draws of sample and epsilon-greedy")
 
 
 @dataclass(frozen=True)
@@ -111,3 +141,17 @@ class Evaluating(Message):
     generation: int = field_of(uint, "echoed")
     episodes: int = field_of(uint, "episodes the learner it acts from has learned")
     states: int = field_of(uint, "states in its Q-table")
+
+
+def query_kind(payload: bytes | bytearray | memoryview) -> str | None:
+    """The ``kind`` a query on ``agent/<id>/control`` names, read without checking anything
+    else (the kind's own ``decode`` does: size, version, fields), so the agent hands it to the
+    right class whatever its version; None if the payload is not a msgpack map naming one."""
+    if len(payload) > max(Rollback.max_bytes, Evaluate.max_bytes):
+        return None
+    try:
+        body = msgpack.unpackb(payload, raw=False)
+    except Exception:  # msgpack raises many ValueError subclasses and more
+        return None
+    kind = body.get("kind") if isinstance(body, dict) else None
+    return kind if isinstance(kind, str) else None

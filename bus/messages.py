@@ -11,7 +11,7 @@
 
 Versions: ``obs`` and ``act`` are 3 (lanes; 1 and 2 and the evaluation's ``eval_obs`` and
 ``eval_act`` are retired and refused saying so), ``state`` is 2 (world-agnostic since the
-arena), every other kind is 1.
+arena), ``evaluate`` is 2 (the evaluation policy and its seed), every other kind is 1.
 """
 
 from __future__ import annotations

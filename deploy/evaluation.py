@@ -169,10 +169,16 @@ def evaluation_plan(
     escape: bool = False,
     lanes: int | None = None,
     timeout: float | None = None,
+    policy: str = "greedy",
 ):
     """The ``world.evaluation.EvaluationPlan`` of a run: the world's start set ``starts``
-    (ValueError naming the sets it has), the spec's ask and timeout unless given."""
+    (ValueError naming the sets it has), the spec's ask and timeout unless given;
+    ``policy``: the evaluation policy by name (``agents.choice.parse_choice``), its draws
+    seeded by the run seed."""
+    from agents.choice import parse_choice
     from world.evaluation import EvaluationPlan
+
+    choice = parse_choice(policy)
 
     chosen = tuple(start_set(env, starts, count=count, seed=spec.run.seed))
     if not chosen:
@@ -189,7 +195,17 @@ def evaluation_plan(
         escape=escape,
         timeout=spec.approximator.timeout if timeout is None else timeout,
         world=tuple(sorted(env.evaluation_overrides(starts).items())),
+        policy=choice.name,
+        epsilon=choice.epsilon,
+        seed=spec.run.seed,
     )
+
+
+def plan_choice(plan):
+    """The evaluation policy (``agents.choice.Choice``) a plan's robots play."""
+    from agents.choice import Choice
+
+    return Choice(plan.policy, plan.epsilon)
 
 
 def evaluation_worlds(spec, plan) -> list[World]:
@@ -224,9 +240,6 @@ def run_evaluation(
     ``runs/<run>/approximator/models/``, else they are fitted here with the default options.
     ``policy``: the evaluation policy by name (``agents.choice``: greedy, sample,
     epsilon-greedy[:EPSILON])."""
-    from agents.choice import parse_choice
-
-    choice = parse_choice(policy)
     from approximator.client import bus_ask
     from approximator.data import from_snapshots
     from approximator.models import build_model
@@ -244,7 +257,9 @@ def run_evaluation(
         escape=escape,
         lanes=lanes,
         timeout=timeout,
+        policy=policy,
     )
+    choice = plan_choice(plan)
     saved = ModelStore(run_dir.path / "approximator").load_models() if client is None else {}
     data = None
     asks: dict = {}
@@ -271,7 +286,7 @@ def run_evaluation(
         asks[method] = lambda agent_id, col, model=model: model_ask(model, col)
     robots = robots_from_snapshots(snaps, env, plan.ask)
     envs = evaluation_worlds(spec, plan)
-    loop = play_lanes(envs, robots, plan, asks, choice=choice, seed=spec.run.seed)
+    loop = play_lanes(envs, robots, plan, asks, choice=choice, seed=plan.seed)
     results = loop_results(loop, env, plan.starts)
     where = "robots in this process" + (", approximator over the bus" if client else "")
     return write_evaluation(

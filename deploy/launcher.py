@@ -20,13 +20,14 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agents.choice import parse_choice
 from agents.robot import Robot
 from bus.codec import MessageError
 from bus.keys import Keys
 from bus.net import free_port, wait_for_port
 from bus.run import EpisodeEnd
 from bus.session import make_config, open_session, payload_bytes
-from deploy.eval_report import evaluation_failure
+from deploy.eval_report import evaluation_failure, evaluation_name
 from deploy.local import build_report, write_run_report
 from deploy.progress import TrainingProgress
 from deploy.spec import RunSpec
@@ -166,6 +167,7 @@ def up(
     certs: Path | None = None,
     approximator: bool = True,
     evaluate: str | None = None,
+    policy: str | None = None,
     resume: bool = False,
     mode: str = "peer",
     viewer: bool = False,
@@ -186,7 +188,9 @@ def up(
     ``approximator``: also start the approximator service (it caches the snapshots as the
     agents publish them).  ``evaluate`` (a start set, e.g. ``bottom-row``): after training,
     the world has the service fit kernel and MLP and plays every method from those starts
-    with the agent processes, which ask ``approximator/act`` (``report["evaluation"]``).
+    with the agent processes, which ask ``approximator/act`` (``report["evaluation"]``);
+    ``policy``: how they choose in it (``agents.choice``; None: greedy, or what the run
+    was asked before when it resumes).
 
     ``viewer``: also start a viewer (``wolfpack viewer``) that records the run into
     ``runs/<run>/run.rrd``; the world starts once it listens, so the recording has every tick.
@@ -199,16 +203,20 @@ def up(
     run_dir = RunDir(runs_dir / run)
     if resume:
         evaluate = evaluate or _remembered(run_dir).get("evaluate")
-    else:
-        run_dir.write_json(UP_FILE, {"evaluate": evaluate})
+        policy = policy or _remembered(run_dir).get("policy")
+    policy = parse_choice(policy or "greedy").label  # a bad name fails before any process
+    if not resume:
+        run_dir.write_json(UP_FILE, {"evaluate": evaluate, "policy": policy})
+    # the evaluation's file: eval-<evaluated>.json (eval-<starts>-<policy>.json unless greedy)
+    evaluated = evaluation_name(evaluate, policy).removeprefix("eval-") if evaluate else None
     run_dir.write_spec(spec.to_toml())
     spec_file = str(run_dir.path / "spec.toml")
     configs: dict[str, list[str]] = {}
     if resume:
         check_resumable(run_dir, spec.world.agents)
-        if _nothing_left(spec, run_dir, evaluate):
+        if _nothing_left(spec, run_dir, evaluated):
             log.info("%s is complete: nothing to resume", run_dir.path)
-            return _finish(spec, run_dir, 0.0, evaluate, restarted=True)
+            return _finish(spec, run_dir, 0.0, evaluated, restarted=True)
     own = run_dir.path / "certs" / "certs.json"
     if resume and certs is None and own.is_file():
         if json.loads(own.read_text()).get("topology") == "peer":
@@ -265,7 +273,7 @@ def up(
                               "--connect", connect, log_level=log_level)  # fmt: skip
             bridge = sup.start("ros2-bridge", argv)
             _wait_for_viewer(bridge, connect, Keys(run), {}, write, ident="ros2")
-        evaluating = ["--evaluate", evaluate] if evaluate else []
+        evaluating = ["--evaluate", evaluate, "--policy", policy] if evaluate else []
         sup.start("world", child_argv("world", "--spec", spec_file, *common, *conf("world"),
                                       *resuming, *evaluating, log_level=log_level))  # fmt: skip
         for i in range(spec.world.agents):
@@ -303,7 +311,7 @@ def up(
     if restarts:
         run_dir.write_json("restarts.json", restarts)
     extra = {"left_after_training": left} if left else {}
-    return _finish(spec, run_dir, time.perf_counter() - t0, evaluate,
+    return _finish(spec, run_dir, time.perf_counter() - t0, evaluated,
                    restarted=bool(restarts) or resume, extra=extra)  # fmt: skip
 
 
@@ -323,7 +331,8 @@ def _bridge_args(run_dir: RunDir, ros2: str) -> list[str]:
 
 
 UP_FILE = "up.json"
-"""What ``up`` was asked to do after training (``evaluate``), so that ``--resume`` does it."""
+"""What ``up`` was asked to do after training (``evaluate``, ``policy``), so that ``--resume``
+does it."""
 
 
 def _remembered(run_dir: RunDir) -> dict:
@@ -415,9 +424,9 @@ def _read_evaluation(spec: RunSpec, run_dir: RunDir, starts: str) -> dict:
         ev = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise ChildFailed(f"the world left no evaluation ({path}: {exc})") from None
-    title = (f"evaluation of {spec.run.name} from {ev['n_starts']} {starts} starts (greedy "
-             f"Q-tables, approximator where a table does not know the state: {ev['ask']}; "
-             f"{ev['robots']})")  # fmt: skip
+    title = (f"evaluation of {spec.run.name} from {ev['n_starts']} {ev['starts']} starts "
+             f"({ev.get('policy', 'greedy')} Q-tables, approximator where a table does not know "
+             f"the state: {ev['ask']}; {ev['robots']})")  # fmt: skip
     ev["table"] = format_table(ev["methods"], title)
     png = run_dir.path / f"eval-{starts}.png"
     if png.is_file():

@@ -136,12 +136,15 @@ def run_world(
     resume: bool = False,
     history_limit: int = DEFAULT_HISTORY,
     evaluate: str | None = None,
+    policy: str = "greedy",
 ) -> dict:
     """The world of ``spec``.  ``resume``: continue the run in ``runs_dir`` from its newest
     consistent checkpoint (rolling back every agent to it), or from its start if it has none.
     ``evaluate`` (a start set): after training, fit kernel and MLP on the approximator
     service and play the evaluation phase with the agent processes (``eval-<starts>.json``,
-    what ``wolfpack eval`` writes)."""
+    what ``wolfpack eval`` writes); ``policy``: how the agents choose in it (``agents.choice``:
+    greedy, sample, epsilon-greedy[:E]; ``eval-<starts>-<policy>.json`` for a policy other
+    than greedy)."""
     keys = Keys(spec.run.name)
     worlds = spec.world.build_replicas(spec.world_seed())
     env = worlds[0]
@@ -156,7 +159,7 @@ def run_world(
     if evaluate is not None:
         from deploy.evaluation import evaluation_plan, evaluation_worlds
 
-        plan = evaluation_plan(spec, env, evaluate, ("qtable", "kernel", "mlp"))
+        plan = evaluation_plan(spec, env, evaluate, ("qtable", "kernel", "mlp"), policy=policy)
     with run_dir.episodes_writer(keep) as episodes, open_session(conf) as session:
         evaluation = None
         if plan is not None:
@@ -202,6 +205,7 @@ def _evaluation_hooks(spec: RunSpec, env, run_dir: RunDir, session, keys: Keys, 
     (over the world's session) before the passes, write ``eval-<starts>.json`` after them."""
     from approximator.client import ApproximatorClient, ServiceError
     from deploy.eval_report import loop_results, write_evaluation
+    from deploy.evaluation import plan_choice
 
     fits: list = []
 
@@ -238,8 +242,9 @@ def _evaluation_hooks(spec: RunSpec, env, run_dir: RunDir, session, keys: Keys, 
         results = loop_results(loop, env, plan.starts)
         extra = {"fits": fits, "seconds": round(seconds, 3), "error": error}
         return write_evaluation(
-            spec, run_dir, env, plan, results, where="agent processes", via_bus=True, extra=extra
-        )
+            spec, run_dir, env, plan, results, where="agent processes", via_bus=True,
+            extra=extra, policy=plan_choice(plan).label,
+        )  # fmt: skip
 
     return {"prepare": prepare, "finish": finish}
 

@@ -83,6 +83,23 @@ def cut_loops(env):
     return LoopCut(env) if env.kind == "grid" else env
 
 
+_OPTIMA: dict = {}
+"""(layout, agents) -> {start: exact optimum}: the grid solver's answers, kept for every run
+this process plays on that layout (:func:`known_optima`)."""
+
+
+def known_optima(env) -> dict:
+    """The exact optima by start already known for ``env``'s task, as a dict the caller fills
+    (``deploy.eval_report.method_result`` does): on the grid, one dict per layout and number
+    of agents shared by every run of this process (the solver's answer is a function of those
+    and the start alone, so a study's runs compute the 56 bottom-row optima once per worker,
+    not once a run: the solver was most of a second phase's CPU); elsewhere a fresh one."""
+    layout = getattr(env, "layout", None)
+    if env.kind != "grid" or layout is None:
+        return {}
+    return _OPTIMA.setdefault((layout, env.n_agents), {})
+
+
 def job_key(spec_text: str, seed: int, episodes: int, checks: dict) -> str:
     """What a run's result is a function of (a result file is reused only under its key)."""
     blob = json.dumps([spec_text, seed, episodes, checks], sort_keys=True)
@@ -136,7 +153,9 @@ def train(spec, first: dict | None):
         starts = [check_env.reference_start()]
     else:
         starts = start_set(check_env, first["starts"], seed=spec.run.seed)
-    optima = [check_env.optimal_steps(s) for s in starts]
+    known = known_optima(check_env)
+    optima = [known[s] if s in known else known.setdefault(s, check_env.optimal_steps(s))
+              for s in starts]  # fmt: skip
     curve: list[dict] = []
     done = [0, 0, 0]  # episodes, deliveries, steps
 
@@ -223,7 +242,7 @@ def second_phase(spec, trained, second: dict) -> list[dict]:
     data = None
     models: dict = {}
     fit_seconds: dict = {}
-    optima: dict = {}
+    optima = known_optima(env)
     rows = []
     for m in second["methods"]:
         model = None

@@ -77,11 +77,11 @@ class FirstEvalObs:
             self.seen.set()
 
 
-def in_process(run_dir: RunDir) -> dict:
+def in_process(run_dir: RunDir, policy: str = "greedy", methods=METHODS) -> dict:
     spec = load_spec(run_dir.path / "spec.toml")
     return run_evaluation(
-        spec, run_dir, methods=METHODS, starts="bottom-row", client=None, png=False,
-        log=lambda *_: None,
+        spec, run_dir, methods=methods, starts="bottom-row", client=None, png=False,
+        log=lambda *_: None, policy=policy,
     )  # fmt: skip
 
 
@@ -115,7 +115,7 @@ def test_up_evaluates_with_the_agent_processes_as_in_process_and_drops_bad_input
         z.put(act, msgpack.packb({"v": 1, "kind": "eval_act", "tick": 0, "action": [None]}))
         z.put(f"{root}/world/evaluation", b"\x92\x01")
         replies = list(z.get(f"{root}/agent/0/control",
-                             payload=msgpack.packb({"v": 1, "kind": "evaluate", "tick": -1}),
+                             payload=msgpack.packb({"v": 2, "kind": "evaluate", "tick": -1}),
                              timeout=5.0))  # fmt: skip
         assert replies and replies[0].err is not None
         assert up.finish(180) == 0, up.text()
@@ -267,3 +267,67 @@ def test_resume_of_a_run_stopped_during_its_evaluation_evaluates_without_retrain
     assert [f["method"] for f in dist["fits"]] == ["kernel", "mlp"]
     for got, want in zip(dist["methods"], in_process(rd)["methods"], strict=True):
         assert got == want, got["method"]
+
+
+def test_the_evaluate_message_carries_the_policy_and_its_seed():
+    """Version 2 of ``evaluate``: policy, epsilon and seed (an agent of version 1 would have
+    played greedily whatever it was asked, so version 1 is refused saying what changed)."""
+    from agents.choice import CHOICES
+    from bus.codec import MessageError
+    from bus.control import EVAL_POLICIES, Evaluate, query_kind
+
+    assert EVAL_POLICIES == CHOICES
+    msg = Evaluate(generation=1, tick=40, starts="bottom-row", n_starts=56, lanes=56,
+                   methods=("qtable",), ask="unvisited", escape=False, timeout=0.1,
+                   policy="epsilon-greedy", epsilon=0.05, seed=2**62)  # fmt: skip
+    assert Evaluate.decode(msg.encode()) == msg
+    body = msgpack.unpackb(msg.encode())
+    assert body["v"] == 2
+    for changes, reason, words in (
+        ({"v": 1}, "version", "since version 2 `policy`"),
+        ({"policy": "boltzmann"}, "range", "policy 'boltzmann'"),
+        ({"epsilon": 1.5}, "range", "epsilon = 1.5"),
+        ({"seed": -1}, "range", "seed = -1"),
+    ):
+        with pytest.raises(MessageError) as err:
+            Evaluate.decode(msgpack.packb({**body, **changes}))
+        assert err.value.reason == reason and words in str(err.value), err.value
+    del body["policy"]
+    with pytest.raises(MessageError):
+        Evaluate.decode(msgpack.packb(body))
+    # the agent dispatches its control queries by kind, whatever their version
+    assert query_kind(msgpack.packb({**body, "v": 1})) == "evaluate"
+    assert query_kind(b"\xc1") is None and query_kind(msgpack.packb([1])) is None
+
+
+@pytest.mark.timeout(600)  # a run, its evaluation over the bus and two in process
+def test_up_evaluates_a_sampled_policy_as_eval_does_in_process(tmp_path):
+    """`wolfpack up --evaluate bottom-row --policy sample`: the world's evaluate carries the
+    policy and the run seed, the agent processes sample their pi from the evaluation's own
+    generators, and every start's outcome equals `wolfpack eval --policy sample` in process
+    on the same run (the service's saved models, the final snapshots); greedy differs."""
+    run = "evalsample"
+    spec = spec_with_timeout(tmp_path, 5.0)
+    up = Up(tmp_path, run, "--spec", str(spec), "--episodes", "30", "--seed", "3",
+            "--evaluate", "bottom-row", "--policy", "sample")  # fmt: skip
+    assert up.finish(240) == 0, up.text()
+    assert "(sample Q-tables" in up.text()
+    rd = RunDir(tmp_path / run)
+    assert json.loads((rd.path / "up.json").read_text())["policy"] == "sample"
+    assert not (rd.path / "eval-bottom-row.json").exists()
+    dist = json.loads((rd.path / "eval-bottom-row-sample.json").read_text())
+    assert dist["robots"] == "agent processes" and dist["error"] is None
+    assert dist["policy"] == "sample"
+    local = in_process(rd, "sample")
+    assert local["policy"] == "sample"
+    assert [m["method"] for m in dist["methods"]] == METHODS
+    for got, want in zip(dist["methods"], local["methods"], strict=True):
+        assert got["delivered_by_start"] == want["delivered_by_start"], got["method"]
+        assert got["steps_by_start"] == want["steps_by_start"], got["method"]
+        assert got == want, (got["method"], got, want)
+    (greedy,) = in_process(rd, "greedy", ["qtable"])["methods"]  # the policy reached them
+    assert dist["methods"][0]["steps_by_start"] != greedy["steps_by_start"]
+    agents = [json.loads((rd.path / f"agent-{i}.stats.json").read_text()) for i in (0, 1)]
+    assert all(a["evaluation"]["fallbacks"] == {} for a in agents)
+    print("\nsampled evaluation over the bus: " + ", ".join(
+        f"{m['method']} {m['delivered']}/{m['starts']}" for m in dist["methods"]))  # fmt: skip

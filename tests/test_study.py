@@ -265,3 +265,32 @@ def test_the_package_imports_no_zenoh():
             "for m in sys.modules), sorted(m for m in sys.modules if 'zenoh' in m)")  # fmt: skip
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_the_grid_studys_q_and_hysteretic_cells_differ_only_by_beta(tmp_path):
+    """studies/grid-learners.toml's `q` and `hysteretic` give the same figures (docs/studies.md
+    says why: on that task every negative TD error is a small discount drift); this holds
+    that it is not the override: the hysteretic cell keeps its beta (0.01) and the shared
+    keys of Table 1, and its learner moves by beta on a negative TD error where `q` moves by
+    alpha."""
+    from learner.registry import build_learner
+
+    study = load_study(ROOT / "studies" / "grid-learners.toml")
+    specs = {}
+    for kind in ("q", "hysteretic"):
+        p = tmp_path / f"{kind}.toml"
+        p.write_text(study.cell(f"learner.kind={kind}").spec_text)
+        specs[kind] = load_spec(p).learner
+    q, h = specs["q"], specs["hysteretic"]
+    assert type(h).__name__ == "HystereticConfig" and h.beta == 0.01
+    shared = ("alpha", "gamma", "epsilon", "epsilon_decay", "epsilon_min", "trace_lambda")
+    assert [getattr(q, k) for k in shared] == [getattr(h, k) for k in shared]
+    assert [getattr(q, k) for k in shared] == [0.1, 0.98, 0.7, 0.5, 0.0, 0.5]
+    moved = {}
+    for kind, config in specs.items():
+        learner = build_learner(4, config, seed=0)
+        learner.update(0, 1, 1.0, 1, True)  # Q(0, 1): 0 -> alpha * 1 = 0.1 (delta >= 0)
+        learner.update(0, 1, 0.0, 1, True)  # delta = -0.1: alpha for q, beta for hysteretic
+        moved[kind] = learner.q_values(0)[1]
+    assert moved["q"] == pytest.approx(0.1 - 0.1 * 0.1)
+    assert moved["hysteretic"] == pytest.approx(0.1 - 0.01 * 0.1)

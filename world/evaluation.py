@@ -44,7 +44,9 @@ class EvaluationPlan:
     ``lanes`` of them at a time; how robots ask the approximator (``ask``, ``timeout``) and
     whether they use the loop escape (``escape``, not eq. 26); ``world``: ``[world]``
     settings the lanes' worlds play with instead of the run's (``World.evaluation_overrides``:
-    the arena's ``*-noisy`` sets add sensor noise), as (key, value) pairs."""
+    the arena's ``*-noisy`` sets add sensor noise), as (key, value) pairs; ``policy``: how
+    the robots choose (``agents.choice``: greedy, sample, epsilon-greedy with ``epsilon``),
+    their draws seeded by ``seed`` (the run's)."""
 
     starts_name: str
     starts: tuple[Start, ...]
@@ -54,6 +56,9 @@ class EvaluationPlan:
     escape: bool = False
     timeout: float = 0.1
     world: tuple[tuple[str, float], ...] = ()
+    policy: str = "greedy"
+    epsilon: float = 0.0
+    seed: int = 0
 
     def __post_init__(self) -> None:
         if not self.starts:

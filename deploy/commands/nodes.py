@@ -66,6 +66,14 @@ def add_world(sub: argparse._SubParsersAction) -> None:
         "every method from this start set (e.g. bottom-row) with the agent processes, which "
         "stay for it; writes eval-<STARTS>.json",
     )
+    p.add_argument(
+        "--policy",
+        default="greedy",
+        metavar="NAME",
+        help="with --evaluate: how the agents choose (greedy, eq. 26, the default; sample; "
+        "epsilon-greedy[:EPSILON]), as wolfpack eval --policy; not greedy: "
+        "eval-<STARTS>-<NAME>.json",
+    )
     p.set_defaults(func=cmd_world)
 
 
@@ -133,6 +141,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         resume=args.resume,
         history_limit=args.history_episodes,
         evaluate=args.evaluate,
+        policy=args.policy,
     )
     return 0
 

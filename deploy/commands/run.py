@@ -108,6 +108,12 @@ def add_up(sub: argparse._SubParsersAction) -> None:
         "ask approximator/act for the states their tables never visited (the whole paper "
         "pipeline)",
     )
+    p.add_argument(
+        "--policy",
+        metavar="NAME",
+        help="with --evaluate: how the agents choose (greedy, eq. 26, the default; sample; "
+        "epsilon-greedy[:EPSILON]), as wolfpack eval --policy",
+    )
     p.set_defaults(func=cmd_up)
 
 
@@ -163,6 +169,7 @@ def up_from_args(args: argparse.Namespace) -> int:
             viewer=getattr(args, "viewer", False),
             ros2=getattr(args, "ros2", None),
             evaluate=getattr(args, "evaluate", None),
+            policy=getattr(args, "policy", None),
             resume=resume is not None,
             mode=getattr(args, "mode", None) or "peer",
         )

@@ -99,6 +99,9 @@ class EvaluationPhase:
                     ask=plan.ask,
                     escape=plan.escape,
                     timeout=plan.timeout,
+                    policy=plan.policy,
+                    epsilon=plan.epsilon,
+                    seed=plan.seed,
                 )
             )
             if ev.prepare is not None:
