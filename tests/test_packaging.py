@@ -72,3 +72,7 @@ def test_the_wheel_installs_and_runs_a_builtin_spec_from_another_directory(tmp_p
     r = subprocess.run([wolfpack, "layout", "paper"], cwd=elsewhere, capture_output=True,
                        text=True, env=env, timeout=60)  # fmt: skip
     assert r.returncode == 0 and "exact optimum" in r.stdout, r.stderr
+    # a command of a package above deploy reaches the CLI through the wheel's entry points
+    r = subprocess.run([wolfpack, "study", "--help"], cwd=elsewhere, capture_output=True,
+                       text=True, env=env, timeout=60)  # fmt: skip
+    assert r.returncode == 0 and "--resume" in r.stdout, r.stdout + r.stderr
