@@ -180,6 +180,7 @@ def test_a_run_trains_as_train_local_and_measures_its_checks(tmp_path):
 
 def test_processes_and_dask_give_the_same_table(tmp_path):
     import dask.distributed  # noqa: F401  the study extra, installed by make: a failure, not a skip
+
     study = load_study(_write(tmp_path, TINY.format(episodes=3)))
     a, info_a = run_study(study, tmp_path / "a", jobs=2, progress=False)
     b, info_b = run_study(study, tmp_path / "b", jobs=2, engine="dask", progress=False)
