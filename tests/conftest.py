@@ -25,6 +25,13 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "specs" / "grid-paper.toml"
 
 
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``netns`` build namespaces of one pattern and subnet: one worker runs them."""
+    for item in items:
+        if item.get_closest_marker("netns") is not None:
+            item.add_marker(pytest.mark.xdist_group("netns"))
+
+
 def wolfpack_argv(*args: str) -> list[str]:
     return [sys.executable, "-m", "deploy.cli", *args]
 

@@ -20,8 +20,10 @@ import zenoh
 from bus.approximation import Answer
 from bus.keys import Keys
 from bus.net import free_port
-from bus.run import EpisodeEnd, SnapshotMsg, StateBatch, WorldState
-from deploy.local import train_local
+from bus.run import EpisodeEnd, History, Scene, SnapshotMsg, StateBatch, WorldState
+from deploy.local import make_robots, train_local
+from deploy.nodes import world_info
+from deploy.progress import PLAIN_EVERY
 from deploy.spec import load_spec
 from storage.rundir import RunDir
 from viewer import draw
@@ -196,24 +198,188 @@ def test_a_draws_states_are_checked_at_once_and_bad_ones_dropped_one_by_one(tmp_
     assert got["/viewer/missed_ticks"].column("Scalars:scalars") == [[4.0], [5.0]]
 
 
+def test_in_a_replicated_run_only_lane_0s_ticks_can_be_missed(tmp_path):
+    """world/states carries lane 0's states; where lane 0 waits (at a checkpoint, or once
+    the run has no episode left for it) there is nothing to draw: the viewer's count at the
+    run's end is of lane 0's ticks (read from its episode summaries), not of every tick."""
+    spec = load_spec(PAPER).with_overrides(episodes=2)
+    env = spec.world.build(spec.world_seed())
+    states = rollout(env, 2)[:20]
+    rec = rr.RecordingStream("wolfpack", recording_id="lanes")
+    rec.set_sinks(rr.FileSink(str(tmp_path / "lanes.rrd")))
+    bridge = ViewerBridge(None, Keys("lanes"), rec)  # its draw loop only: no session
+    bridge.agents, bridge.state_space, bridge._episodes_total = [0, 1], env.state_space, 4
+    bridge.drawing = drawing_for("grid", env.layout.to_dict(), [0, 1], env.observation_space)
+    bridge.stats.from_tick = 0
+    good = [st.encode() for st in states]
+    bridge._take_states([StateBatch.pack(good[:5]), StateBatch.pack(good[8:])])  # 5-7 lost
+    # lane 0 plays ticks 0-9 and 10-19, lane 1 ticks 0-14 and 15-30, the run's last
+    ends = [(0, 9, 9, False), (1, 14, 14, False), (0, 19, 9, False), (1, 30, 15, True)]
+    records = tuple(EpisodeEnd(e, steps, (0.0, 0.0), False, tick, final, lane)
+                    for e, (lane, tick, steps, final) in enumerate(ends))  # fmt: skip
+    bridge._episodes(History((0, 1), 4, 4, 30, 0, 0, records))
+    assert bridge._complete() is False  # the final snapshots have not come
+    bridge._account_end()
+    st = bridge.stats
+    assert (st.ticks, st.missed, st.to_tick, st.last_tick) == (17, 3, 30, 19)
+    rec.flush()
+    rec.disconnect()
+
+
+class ScriptedWorld:
+    """What a viewer reads of a world, played from this test on a real Zenoh session:
+    world/info, world/scene and world/history answered, world/states and world/history
+    published, the world's bus/ messages; which states reach the viewer is the test's
+    choice, as a lossy link's (DROP) or a late one's would be."""
+
+    def __init__(self, z: zenoh.Session, keys: Keys, episodes: int) -> None:
+        spec = load_spec(PAPER).with_overrides(episodes=episodes)
+        self.env = spec.world.build(spec.world_seed())
+        self.states = rollout(self.env, episodes)
+        ends = [i for i, st in enumerate(self.states) if i + 1 == len(self.states)
+                or self.states[i + 1].episode != st.episode]  # fmt: skip
+        self.records = [EpisodeEnd(e, self.states[i].step, (1.0, -1.0), False, self.states[i].tick,
+                                   e == episodes - 1).encode()
+                        for e, i in enumerate(ends)]  # fmt: skip
+        robots = make_robots(spec, self.env.n_actions, self.env.observation_space)
+        self.snapshots = [SnapshotMsg(r.agent_id, episodes, 1, r.snapshot()) for r in robots]
+        self.z, self.keys, self.episodes = z, keys, episodes
+        self.finished, self.tick = 0, 0
+        info = world_info(spec, self.env).encode()
+        scene = Scene(run=keys.run, world="grid", agents=(0, 1),
+                      state_space=self.env.state_space.to_dict(),
+                      scene=self.env.scene()).encode()  # fmt: skip
+        z.declare_queryable(keys.world_info, lambda q: q.reply(keys.world_info, info))
+        z.declare_queryable(keys.world_scene, lambda q: q.reply(keys.world_scene, scene))
+        z.declare_queryable(keys.world_history, self._on_history)
+        self.token = z.liveliness().declare_token(keys.alive("world", 0))
+        self.states_pub = z.declare_publisher(keys.world_states)
+
+    def _page(self, first: int, upto: int) -> bytes:
+        return History.pack(agents=[0, 1], episodes=self.episodes, finished=upto,
+                            tick=self.tick, retained_from=0, first=first,
+                            records=self.records[first:upto])  # fmt: skip
+
+    def _on_history(self, q: zenoh.Query) -> None:
+        since = min(int(q.parameters.get("since", "0")), self.finished)
+        q.reply(self.keys.world_history, self._page(since, self.finished))
+
+    def publish(self, ticks: range) -> None:
+        """The states of ``ticks`` in one world/states batch, then the summaries of the
+        episodes they end, as the world sends them."""
+        self.tick = ticks[-1]
+        self.states_pub.put(StateBatch.pack([self.states[t].encode() for t in ticks]))
+        while (
+            self.finished < self.episodes
+            and EpisodeEnd.decode(self.records[self.finished]).tick <= ticks[-1]
+        ):
+            self.finished += 1
+            self.z.put(self.keys.world_history, self._page(self.finished - 1, self.finished))
+
+    def snapshot_all(self) -> None:
+        for msg in self.snapshots:
+            self.z.put(self.keys.snapshot(msg.agent), msg.encode())
+
+
+def until(what, timeout: float = 60.0, step: float = 0.05) -> None:
+    deadline = time.monotonic() + timeout
+    while not what():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(step)
+
+
+@pytest.mark.multiprocess
+@pytest.mark.parametrize("tail", ["late", "lost"])
+def test_a_viewer_started_with_the_run_draws_every_tick_or_counts_it_missed(tmp_path, router, tail):
+    """Ticks lost at the start, in the middle and at the end of a run (a DROP publication
+    the router or a full queue threw away) are counted missed, and the final ticks still in
+    flight when the viewer is stopped (``wolfpack up`` stops it once the world has left) are
+    waited for and drawn: ticks drawn + missed == the run's ticks, whenever its states come."""
+    keys, episodes = Keys(f"acct-{tail}"), 3
+    rec = rr.RecordingStream("wolfpack", recording_id=tail)
+    rec.set_sinks(rr.FileSink(str(tmp_path / "acct.rrd")))
+    with client_session(router) as z, client_session(router) as zv:
+        world = ScriptedWorld(z, keys, episodes)
+        n = len(world.states)
+        bridge = ViewerBridge(zv, keys, rec, ident=tail, exit_at_end=False,
+                              grace=30.0 if tail == "late" else 1.0)  # fmt: skip
+        stop = threading.Event()
+        viewer = threading.Thread(target=bridge.run, args=(stop,))
+        viewer.start()
+        try:
+            until(
+                lambda: (
+                    bridge.stats.from_tick is not None and world.states_pub.matching_status.matching
+                )
+            )
+            assert bridge.stats.from_tick == 0  # attached before the first tick
+            batches = [range(a, min(a + 20, n)) for a in range(0, n, 20)]
+            lost = {0, len(batches) // 2}  # the first batch, one in the middle ...
+            lost |= {len(batches) - 1} if tail == "lost" else set()  # ... and the last
+            for k, ticks in enumerate(batches[:-1]):
+                if k in lost:
+                    world.tick = ticks[-1]  # the world went on; its states never came
+                    continue
+                world.publish(ticks)
+            world.snapshot_all()
+            drawn_before = batches[-2][-1]
+            until(lambda: bridge.stats.last_tick == drawn_before and bridge.stats.snapshots == 2)
+            final = batches[-1]  # the final summary comes, its states late or never
+            world.tick, world.finished = final[-1], episodes - 1
+            z.put(keys.world_history, world._page(episodes - 1, episodes))
+            until(lambda: bridge.stats.episodes == episodes)
+            stop.set()  # as `up` stops its viewer: the world has left
+            if tail == "late":
+                time.sleep(0.3)
+                world.states_pub.put(StateBatch.pack([world.states[t].encode() for t in final]))
+            viewer.join(60)
+            assert not viewer.is_alive()
+        finally:
+            stop.set()
+            viewer.join(60)
+    rec.flush()
+    rec.disconnect()
+    st = bridge.stats
+    missed = sum(len(batches[k]) for k in lost)
+    assert st.ticks + st.missed == n, (st.ticks, st.missed, n)
+    assert (st.from_tick, st.to_tick, st.episodes) == (0, n - 1, episodes)
+    assert st.missed == missed and st.first_tick == batches[1][0]
+    assert st.last_tick == (batches[-2][-1] if tail == "lost" else n - 1)
+    got = rrd.read(tmp_path / "acct.rrd")
+    assert len(got["/world/agents"].column("Points2D:positions")) == st.ticks
+    assert got["/viewer/missed_ticks"].column("Scalars:scalars")[-1] == [float(missed)]
+
+
 @pytest.mark.multiprocess
 def test_up_with_viewer_records_every_tick_and_writes_the_report(tmp_path):
+    """`make demo`'s command (`up --viewer`, progress on) with its output through pipes, as
+    a CI log captures it: the recording accounts for every tick, the progress is plain
+    lines, a few, not a bar redrawn before every child's log line."""
     t0 = time.monotonic()
     port = free_port()
     r = run_wolfpack(
         "up", "--spec", str(PAPER), "--episodes", "20", "--seed", "4", "--run", "rec",
-        "--runs-dir", str(tmp_path), "--listen", f"tcp/127.0.0.1:{port}", "--no-progress",
+        "--runs-dir", str(tmp_path), "--listen", f"tcp/127.0.0.1:{port}",
         "--no-approximator", "--viewer", cwd=tmp_path,
     )  # fmt: skip
+    elapsed = time.monotonic() - t0
     assert r.returncode == 0, r.stdout + r.stderr
-    print(f"up --viewer: {time.monotonic() - t0:.1f} s")
+    print(f"up --viewer: {elapsed:.1f} s")
+    progress = [ln for ln in r.stderr.splitlines() if ln.startswith("rec: ")]
+    assert "\r" not in r.stderr and "\x1b" not in r.stderr, r.stderr[-2000:]
+    assert progress and progress[-1].startswith("rec: 20/20 ep (100%), ret "), r.stderr
+    assert len(progress) <= 2 + elapsed / PLAIN_EVERY, progress
+    children = [ln for ln in r.stdout.splitlines() if ln.startswith(("[world]", "[agent-"))]
+    assert len(children) > 2 * len(progress), r.stdout
     run = RunDir(tmp_path / "rec")
     assert_same_snapshots(run, train_locally(tmp_path, "rec-local", 20, 4))  # unchanged
     report = json.loads((run.path / "report.json").read_text())
     stats = json.loads((run.path / "viewer-0.stats.json").read_text())
     ticks = report["bus"]["ticks"]
-    assert stats["first_tick"] == 0 and stats["last_tick"] == ticks - 1  # started before tick 0
-    assert stats["missed"] == 0 and stats["ticks"] == ticks and stats["episodes"] == 20
+    # started before tick 0, it answers for every tick of the run: drawn, or counted missed
+    assert (stats["from_tick"], stats["to_tick"]) == (0, ticks - 1)
+    assert stats["ticks"] + stats["missed"] == ticks and stats["ticks"] > 0, stats
+    assert stats["episodes"] == 20
     assert stats["snapshots"] == 4 and stats["drops"] == {}
     out = run.path / "run.rrd"
     assert rrd.verify(out).returncode == 0

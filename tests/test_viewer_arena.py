@@ -154,7 +154,9 @@ def test_up_with_viewer_records_an_arena_run(tmp_path):
     run = RunDir(tmp_path / "arena-rec")
     stats = json.loads((run.path / "viewer-0.stats.json").read_text())
     report = json.loads((run.path / "report.json").read_text())
-    assert stats["missed"] == 0 and stats["ticks"] == report["bus"]["ticks"]
+    ticks = report["bus"]["ticks"]  # every one drawn, or counted missed
+    assert (stats["from_tick"], stats["to_tick"]) == (0, ticks - 1)
+    assert stats["ticks"] + stats["missed"] == ticks and stats["ticks"] > 0, stats
     assert stats["drops"] == {}
     got = rrd.read(run.path / "run.rrd")
     assert len(got["/world/agents"].column("tick")) == stats["ticks"] > 0

@@ -9,10 +9,17 @@ It never slows or changes training.  What it takes from the bus, and how:
   the service).  They land in bounded ring channels (``zenoh.handlers.RingChannel``), so a
   viewer that draws slowly loses the oldest messages instead of queueing without bound or
   holding up Zenoh's receive thread.  What it reads and cannot use is dropped and counted by
-  reason (``stats.drops``); what it never read it cannot count (a ring channel does not say
-  what it overwrote, nor a router what it dropped on the way): lost states show as missed
-  ticks, a lost history page is asked for again, and only each agent's newest snapshot is
-  drawn anyway.
+  reason (``stats.drops``); what it never read it cannot count as a message (a ring channel
+  does not say what it overwrote, nor a router what it dropped on the way), but every tick
+  is accounted for: lost states are missed ticks, a lost history page is asked for again,
+  and only each agent's newest snapshot is drawn anyway.
+* **Every tick drawn or counted missed**: from the world's tick when the viewer attached
+  (``from_tick``; 0 for a viewer started before the run's first tick) to the run's last
+  (``to_tick``, the tick of its final episode summary), ``ticks + missed`` is the number of
+  ticks the world published a state for (every training tick of a one-lane run).  Lost
+  states between two drawn ticks count as they are seen, the ones before the first drawn at
+  the first draw, the ones after the last drawn at the end: a viewer that is stopped, or
+  sees the run end, first waits for the states still in flight, up to :data:`STOP_GRACE`.
 * ``world/episode`` and the lockstep's ``agent/*/obs|act`` are **not** subscribed to: they
   are published with BLOCK, and a stopped viewer (SIGSTOP) on their path would back-pressure
   the world through Zenoh's queues.  Episode summaries come on ``world/history`` instead;
@@ -57,7 +64,9 @@ log = logging.getLogger("wolfpack.viewer")
 STATE_RING = 256
 """world/states batches buffered between draws (20 a second: about 12 s)."""
 SNAPSHOT_RING = 8
-STOP_GRACE = 3.0  # seconds a viewer stopped after the run waits for what is in flight
+STOP_GRACE = 3.0
+"""Seconds a viewer that saw the run end (or was stopped after it) waits for the final
+ticks, episodes and snapshots still in flight; what has not come by then is counted missed."""
 HISTORY_RING = 1024
 ANSWER_RING = 1024
 SAFETY_POLL = 2.0
@@ -70,9 +79,11 @@ Q-table redraws it at once)."""
 @dataclass
 class ViewerStats:
     ticks: int = 0  # ticks drawn
-    missed: int = 0  # ticks between the first and the last drawn that were not drawn
-    first_tick: int | None = None
+    missed: int = 0  # ticks from from_tick to to_tick with a state that were not drawn
+    first_tick: int | None = None  # the first and last ticks drawn
     last_tick: int | None = None
+    from_tick: int | None = None  # the first tick this viewer answers for (its attach)
+    to_tick: int | None = None  # the run's last tick with a state, once its end is seen
     episodes: int = 0
     snapshots: int = 0
     answers: int = 0
@@ -87,7 +98,8 @@ class ViewerStats:
 
 
 class ViewerBridge:
-    """Draw run ``keys`` into ``rec`` until the run ends (``exit_at_end``) or ``stop`` is set."""
+    """Draw run ``keys`` into ``rec`` until the run ends (``exit_at_end``) or ``stop`` is set;
+    at the end, wait at most ``grace`` seconds for what is still in flight."""
 
     def __init__(
         self,
@@ -100,6 +112,7 @@ class ViewerBridge:
         draw_every: float = 0.25,
         join_timeout: float = 120.0,
         exit_at_end: bool = True,
+        grace: float = STOP_GRACE,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -109,6 +122,7 @@ class ViewerBridge:
         self.draw_every = draw_every
         self.join_timeout = join_timeout
         self.exit_at_end = exit_at_end
+        self.grace = grace
         self.drops = DropCounter(log)
         self.stats = ViewerStats()
         self._results: queue.Queue = queue.Queue()
@@ -118,6 +132,8 @@ class ViewerBridge:
         self._finished = 0
         self._episodes_total: int | None = None
         self._episode_ticks: dict[int, int] = {}
+        self._lane0: dict[int, tuple[int, int]] = {}  # replicated runs: lane 0's (tick, steps)
+        self._replicated = False
         self._snapshot_versions: dict[int, int] = {}
         self._snapshot_episodes: dict[int, int] = {}  # per agent, of its newest drawn snapshot
         self._gap = threading.Event()
@@ -211,6 +227,9 @@ class ViewerBridge:
         first = self._history(0)
         if first is None:
             raise TimeoutError(f"no valid reply on {self.keys.world_history}")
+        # this viewer subscribed to world/states before it asked: it answers for every tick
+        # after the world's tick now (for all of them before the run's first tick)
+        self.stats.from_tick = first.tick + 1 if first.tick > 0 or first.finished else 0
         self.rec.send_blueprint(blueprint(self.drawing))
         self.drawing.log_static(self.rec)
         draw.log_series_styles(self.rec, self.agents)
@@ -289,6 +308,12 @@ class ViewerBridge:
         draw.log_episodes(self.rec, self.agents, records)
         for r in records:
             self._episode_ticks[r.episode] = r.tick
+            if r.replica is not None:
+                self._replicated = True
+                if r.replica == 0:
+                    self._lane0[r.episode] = (r.tick, r.steps)
+            if r.final:
+                self.stats.to_tick = r.tick
         self.stats.episodes += len(records)
 
     # -- snapshots: subscribed (DROP) -----------------------------------------------------------
@@ -409,8 +434,11 @@ class ViewerBridge:
         st = self.stats
         first, last = int(cols.tick[0]), int(cols.tick[-1])
         missed = last - first + 1 - len(cols)
-        if st.last_tick is None:
+        if st.last_tick is None:  # the ticks from the attach on that never came
             st.first_tick = first
+            if st.from_tick is None or first < st.from_tick:
+                st.from_tick = first
+            missed += first - st.from_tick
         else:
             missed += first - st.last_tick - 1
         draw.log_states(self.rec, self.drawing, cols, arrays)
@@ -462,47 +490,94 @@ class ViewerBridge:
             self.stats.answers += len(answers)
 
     def _loop(self, stop: threading.Event, subs: dict) -> None:
-        end_seen_at = None
+        end_seen_at, told = None, False
         while True:
             t_draw = time.monotonic()
             self._drain(subs)
             if stop.is_set():
                 if self._world_gone.is_set() or self._run_over():
                     self._await_the_end(subs)
-                self._refresh_values(force=True)
+                self._end()
                 log.info("viewer %s: stopped; %s", self.ident, self._summary())
                 return
-            over = self._episodes_total is not None and self._finished >= self._episodes_total
-            if not self.exit_at_end and (over or self._world_gone.is_set()) and not end_seen_at:
+            over, gone = self._run_over(), self._world_gone.is_set()
+            if (over or gone) and end_seen_at is None:
                 end_seen_at = time.monotonic()
+            # at the end, the final ticks, episodes and snapshots still in flight first
+            settled = end_seen_at is not None and (
+                (over and self._complete())
+                or time.monotonic() - end_seen_at > (self.grace if over else 1.0)
+            )
+            if settled and self.exit_at_end:
+                self._catch_up()
+                self._drain(subs)
+                self._end()
+                why = "the run is over" if over else "the world left"
+                log.info("viewer %s: %s; %s", self.ident, why, self._summary())
+                return
+            if settled and not told:
+                told = True
+                self._account_end()
                 log.info("viewer %s: the run is over (%s); still serving until stopped",
                          self.ident, self._summary())  # fmt: skip
-            if self.exit_at_end and (over or self._world_gone.is_set()):
-                # let the last ticks and snapshots in flight arrive, then stop
-                end_seen_at = end_seen_at or time.monotonic()
-                if time.monotonic() - end_seen_at > 1.0:
-                    self._catch_up()
-                    self._drain(subs)
-                    self._refresh_values(force=True)
-                    why = "the run is over" if over else "the world left"
-                    log.info("viewer %s: %s; %s", self.ident, why, self._summary())
-                    return
             stop.wait(max(0.0, self.draw_every - (time.monotonic() - t_draw)))
 
     def _run_over(self) -> bool:
         return self._episodes_total is not None and self._finished >= self._episodes_total
 
-    def _await_the_end(self, subs: dict, grace: float = STOP_GRACE) -> None:
+    def _complete(self) -> bool:
+        """Whether everything of the run's end is drawn: every episode summary, the states up
+        to the last tick that has one, every agent's final snapshot."""
+        total, st = self._episodes_total, self.stats
+        if not self._run_over() or self._next_episode < self._finished or st.to_tick is None:
+            return False
+        end = self._last_state_tick()
+        if end is not None and end >= (st.from_tick or 0) and (st.last_tick or -1) < end:
+            return False
+        return all(self._snapshot_episodes.get(a) == total for a in self.agents)
+
+    def _last_state_tick(self) -> int | None:
+        """The run's last tick with a state on world/states: its final tick, or in a
+        replicated run the end of lane 0's last episode (None: not known)."""
+        if not self._replicated:
+            return self.stats.to_tick
+        return max((t for t, _ in self._lane0.values()), default=None)
+
+    def _published(self, lo: int, hi: int) -> int | None:
+        """How many ticks from ``lo`` to ``hi`` have a state on world/states: every one in a
+        one-lane run; in a replicated run those where lane 0 played an episode (ticks
+        ``tick - steps`` to ``tick`` of each of its summaries; None without all of them)."""
+        if not self._replicated:
+            return max(0, hi - lo + 1)
+        if self._next_episode < (self._episodes_total or 0) or self.stats.retained_from:
+            return None
+        return sum(max(0, min(t, hi) - max(t - n, lo) + 1) for t, n in self._lane0.values())
+
+    def _account_end(self) -> None:
+        """The run is over: every tick from ``from_tick`` to ``to_tick`` with a state that was
+        not drawn is missed (the ones after the last drawn tick, too)."""
+        st = self.stats
+        if st.to_tick is None or st.from_tick is None:
+            return  # the run's end is not known (the world left without it)
+        published = self._published(st.from_tick, st.to_tick)
+        if published is None or published - st.ticks == st.missed:
+            return
+        st.missed = published - st.ticks
+        draw.log_missed(self.rec, st.to_tick, self._next_episode - 1, st.missed)
+
+    def _end(self) -> None:
+        self._account_end()
+        self._refresh_values(force=True)
+
+    def _await_the_end(self, subs: dict) -> None:
         """Stopped once the run has ended (``wolfpack up`` stops its viewer as soon as the
-        world and agents exit): let the final episodes and snapshots still in flight arrive,
-        for at most ``grace`` seconds, so a loaded machine does not cut the recording short."""
-        deadline = time.monotonic() + grace
-        while time.monotonic() < deadline:
-            total = self._episodes_total
-            if self._run_over() and all(
-                self._snapshot_episodes.get(a) == total for a in self.agents
-            ):
-                return
+        world and agents exit): let the final states, episodes and snapshots still in flight
+        arrive, for at most ``grace`` seconds, so a loaded machine does not cut the recording
+        short (what has not come by then is counted missed)."""
+        deadline = time.monotonic() + self.grace
+        if self._next_episode < self._finished:
+            self._catch_up()
+        while time.monotonic() < deadline and not self._complete():
             time.sleep(0.05)
             self._drain(subs)
 

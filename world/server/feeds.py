@@ -151,7 +151,11 @@ class Feeds:
     # -- episodes ----------------------------------------------------------------------------
     def episode(self, summary: EpisodeSummary, done: int, tick: int, final: bool) -> None:
         """A training episode finished (the run's ``done``-th): world/episode, and the
-        history (numbered as episodes finish: lanes finish them out of order)."""
+        history (numbered as episodes finish: lanes finish them out of order).  The run's
+        final one goes out after the run's last states (a viewer that has its summary has
+        its states too, unless they were dropped on the way)."""
+        if final:
+            self.flush_states()
         msg = EpisodeEnd(
             summary.episode,
             summary.steps,
