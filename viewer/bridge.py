@@ -137,6 +137,7 @@ class ViewerBridge:
         self._snapshot_versions: dict[int, int] = {}
         self._snapshot_episodes: dict[int, int] = {}  # per agent, of its newest drawn snapshot
         self._gap = threading.Event()
+        self._ask_snapshots = threading.Event()  # the run is over: ask for the final ones
         self._learners: dict[int, QTable] = {}
         self._values_at: dict[int, float] = {}
         self._values_drawn: dict[int, tuple] = {}
@@ -236,9 +237,8 @@ class ViewerBridge:
         self._episodes(first)
         if first.first + len(first.records) < first.finished:
             self._gap.set()  # more pages to fetch: the poller does it
-        for reply in self.session.get(self.keys.all_snapshots, timeout=2.0):
-            if reply.ok is not None:  # the latest snapshot of each agent, if any yet
-                self._snapshot(payload_bytes(reply.ok))
+        for payload in self._latest_snapshots():  # of each agent, if any yet
+            self._snapshot(payload)
         log.info(
             "viewer %s: %s world, agents %s, %d of %d episodes done",
             self.ident, scene.world, self.agents, first.finished, info.episodes,
@@ -264,12 +264,27 @@ class ViewerBridge:
         self.stats.history_failures += 1
         return None
 
+    def _latest_snapshots(self) -> list[bytes]:
+        """Each agent's latest snapshot, from its ``agent/<id>/snapshot`` queryable."""
+        try:
+            replies = list(self.session.get(self.keys.all_snapshots, timeout=2.0))
+        except Exception as exc:  # the session is closing
+            log.debug("snapshot query failed: %s", exc)
+            return []
+        return [payload_bytes(r.ok) for r in replies if r.ok is not None]
+
     def _poll(self, stop: threading.Event) -> None:
         """Poller thread: when the draw loop saw a gap (and every SAFETY_POLL seconds), ask
-        world/history for what this viewer has not drawn; hand the pages to the draw loop."""
+        world/history for what this viewer has not drawn; once the run is over, ask the
+        agents for a final snapshot that did not come (a snapshot is large, and published
+        with DROP); hand what comes to the draw loop."""
         while not stop.is_set():
             self._gap.wait(self.poll)
             self._gap.clear()
+            if self._ask_snapshots.is_set():
+                self._ask_snapshots.clear()
+                for payload in self._latest_snapshots():
+                    self._results.put(payload)
             since = self._next_episode
             while not stop.is_set() and not self._world_gone.is_set():
                 page = self._history(since)
@@ -314,6 +329,9 @@ class ViewerBridge:
                     self._lane0[r.episode] = (r.tick, r.steps)
             if r.final:
                 self.stats.to_tick = r.tick
+                if not self._final_snapshots():  # the agents are about to leave: ask now
+                    self._ask_snapshots.set()
+                    self._gap.set()
         self.stats.episodes += len(records)
 
     # -- snapshots: subscribed (DROP) -----------------------------------------------------------
@@ -469,15 +487,19 @@ class ViewerBridge:
                 pages.append(History.decode(payload_bytes(sample)))
             except MessageError as exc:
                 self.drops.drop("history", exc.reason, exc)
+        asked = []  # snapshots the poller asked the agents for
         while True:
             try:
-                pages.append(self._results.get_nowait())
+                item = self._results.get_nowait()
             except queue.Empty:
                 break
+            (pages if isinstance(item, History) else asked).append(item)
         if pages:
             self._episodes(*pages)
         while (sample := subs["snapshot"].try_recv()) is not None:
             self._snapshot(payload_bytes(sample))
+        for payload in asked:
+            self._snapshot(payload)
         answers = []
         while (sample := subs["answer"].try_recv()) is not None:
             try:
@@ -528,12 +550,17 @@ class ViewerBridge:
     def _complete(self) -> bool:
         """Whether everything of the run's end is drawn: every episode summary, the states up
         to the last tick that has one, every agent's final snapshot."""
-        total, st = self._episodes_total, self.stats
+        st = self.stats
         if not self._run_over() or self._next_episode < self._finished or st.to_tick is None:
             return False
         end = self._last_state_tick()
         if end is not None and end >= (st.from_tick or 0) and (st.last_tick or -1) < end:
             return False
+        return self._final_snapshots()
+
+    def _final_snapshots(self) -> bool:
+        """Whether every agent's snapshot at the run's end is drawn."""
+        total = self._episodes_total
         return all(self._snapshot_episodes.get(a) == total for a in self.agents)
 
     def _last_state_tick(self) -> int | None:
@@ -577,6 +604,9 @@ class ViewerBridge:
         deadline = time.monotonic() + self.grace
         if self._next_episode < self._finished:
             self._catch_up()
+        if self._run_over() and not self._final_snapshots():  # agents may still be there
+            for payload in self._latest_snapshots():
+                self._snapshot(payload)
         while time.monotonic() < deadline and not self._complete():
             time.sleep(0.05)
             self._drain(subs)
