@@ -39,7 +39,7 @@ chromium:
 test: $(STAMP) chromium
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -72,7 +72,7 @@ test-latest: chromium
 	  -e '.[dev,nn,viewer,arena]'
 	VIRTUAL_ENV=$(LATEST) $(LATEST)/bin/uv pip list --format freeze | \
 	  grep -iE '^(eclipse-zenoh|numpy|torch|msgpack|pymunk|rerun-sdk|pettingzoo|matplotlib)=='
-	$(LATEST)/bin/python -m pytest -q -p no:cacheprovider
+	$(LATEST)/bin/python -m pytest -q -n auto --dist loadgroup -p no:cacheprovider
 
 bench: $(STAMP)
 	$(BIN)/python bench/train_throughput.py

@@ -25,11 +25,33 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "deploy" / "specs" / "grid-paper.toml"
 
 
+# -- the suite in parallel ---------------------------------------------------------------------
+# `make test` runs `pytest -n auto --dist loadgroup` (pytest-xdist): one worker process per
+# core, each test on whichever worker is free, so tests run side by side.  A test must not
+# rely on the machine being quiet: ports from bus.net.free_port(), waits that poll for what
+# they wait for (with a generous deadline), never a fixed sleep standing in for "long
+# enough".  What cannot run beside another test gets a group: all tests of one
+# xdist_group run on one worker, one after another (docs/dependencies.md#the-test-suite).
+#
+#   marker                     group      why
+#   netns                      "netns"    namespaces of one name pattern and subnet, root
+#   @pytest.mark.xdist_group(name)        anything else that must not overlap with itself
+#                                         (a fixed port, a shared file, a ROS_DOMAIN_ID)
+#
+# A new kind of shared resource: a marker in pyproject.toml's [tool.pytest.ini_options] and
+# a line in GROUPS.  The tests that start real processes (marker multiprocess, the long ones)
+# are handed out first, so the run does not end with one long test on one worker while the
+# other waits.
+GROUPS = {"netns": "netns"}
+
+
 def pytest_collection_modifyitems(config, items):
-    """Tests marked ``netns`` build namespaces of one pattern and subnet: one worker runs them."""
     for item in items:
-        if item.get_closest_marker("netns") is not None:
-            item.add_marker(pytest.mark.xdist_group("netns"))
+        for marker, group in GROUPS.items():
+            if item.get_closest_marker(marker) is not None:
+                item.add_marker(pytest.mark.xdist_group(group))
+    # stable: within each kind, the files' own order
+    items.sort(key=lambda item: item.get_closest_marker("multiprocess") is None)
 
 
 def wolfpack_argv(*args: str) -> list[str]:

@@ -73,12 +73,15 @@ def screenshot_when_drawn(
             )
             try:
                 page = browser.new_page(viewport={"width": size[0], "height": size[1]})
-                page.goto(url, timeout=60_000)
+                page.goto(url, timeout=120_000)
                 counts: dict[str, int] = {}
                 drawn_at = None
                 while time.monotonic() - t0 < timeout:
                     page.wait_for_timeout(2500)
-                    png = page.screenshot(timeout=90_000)
+                    # a frame of software WebGL on a loaded machine can take a minute: the
+                    # budget left, not a fixed timeout
+                    left = max(30.0, timeout - (time.monotonic() - t0))
+                    png = page.screenshot(timeout=left * 1000)
                     counts = colour_counts(png)
                     if shows_the_run(counts):
                         drawn_at = time.monotonic() - t0
