@@ -20,6 +20,8 @@ import pytest
 import zenoh
 
 from bus.net import free_port, wait_for_port
+from deploy.local import train_local
+from deploy.spec import load_spec
 from storage.rundir import RunDir
 
 from conftest import PAPER, run_wolfpack, sigint_default, wolfpack_argv
@@ -34,13 +36,13 @@ def client_session(endpoint: str) -> zenoh.Session:
 
 
 def train_locally(tmp_path, name, episodes, seed):
-    r = run_wolfpack(
-        "train", "--local", "--spec", str(PAPER), "--episodes", str(episodes),
-        "--seed", str(seed), "--run", name, "--runs-dir", str(tmp_path), "--no-progress",
-        cwd=tmp_path,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    return RunDir(tmp_path / name)
+    """The run directory `wolfpack train --local --spec PAPER --episodes N --seed S --run NAME`
+    leaves, made by the function it calls, in this process (no interpreter to start: 1.5 s of
+    CPU less each; the command itself is test_training.py's)."""
+    spec = load_spec(PAPER).with_overrides(episodes=episodes, seed=seed, name=name)
+    run_dir = RunDir(tmp_path / name)
+    train_local(spec, run_dir)
+    return run_dir
 
 
 def assert_same_snapshots(a: RunDir, b: RunDir, agents: int = 2) -> None:

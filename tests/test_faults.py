@@ -46,6 +46,13 @@ class Up:
         p = self.run.path / "episodes.jsonl"
         return len(p.read_text().splitlines()) if p.is_file() else 0
 
+    def episodes_at_the_fault(self) -> int:
+        """Episodes done when the child just killed stopped the run (a killed agent or world
+        completes no tick; one in flight is written within moments): on a loaded machine
+        the run may have gone on for a few episodes between the wait and the kill."""
+        time.sleep(0.2)
+        return self.episodes()
+
     def wait_episodes(self, n: int, timeout: float = 60) -> None:
         deadline = time.monotonic() + timeout
         while self.episodes() < n:
@@ -92,7 +99,7 @@ def test_crashes_and_hangs_during_a_run_give_the_clean_runs_snapshots(tmp_path):
     time.sleep(0.05)  # mid-episode
     killed = time.monotonic()
     up.child("agent-1").send_signal(signal.SIGKILL)
-    table["agent killed"] = ("agent 1 rejoined", killed, 13)
+    table["agent killed"] = ("agent 1 rejoined", killed, up.episodes_at_the_fault())
 
     up.wait_episodes(17)
     agent0 = up.child("agent-0")
@@ -106,7 +113,7 @@ def test_crashes_and_hangs_during_a_run_give_the_clean_runs_snapshots(tmp_path):
     time.sleep(0.05)
     killed = time.monotonic()
     up.child("world").send_signal(signal.SIGKILL)
-    table["world killed"] = ("resume", killed, 25)
+    table["world killed"] = ("resume", killed, up.episodes_at_the_fault())
 
     up.wait_episodes(33)
     killed = time.monotonic()
@@ -129,8 +136,9 @@ def test_crashes_and_hangs_during_a_run_give_the_clean_runs_snapshots(tmp_path):
         assert ev is not None, (cause, events)
         detected = f"{ev['lost_at'] - at:.3f} s" if ev["lost_at"] else "on restart"
         redone = episode - ev["to_episode"] if episode is not None else 0
-        if episode is not None:
-            assert ev["to_episode"] == 10 * (episode // 10), ev
+        if episode is not None:  # the newest checkpoint (every 10) before the fault
+            ok = {10 * (episode // 10)} | ({episode - 10} if episode % 10 == 0 else set())
+            assert ev["to_episode"] in ok, (episode, ev)
         print(f"{fault} | {detected} | {ev['resumed_at'] - at:.3f} s | {redone}")
     print(f"router killed | at once (child exit) | listening again after {router_back:.3f} s | 0")
 

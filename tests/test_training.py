@@ -139,6 +139,16 @@ def test_cli_train_local(tmp_path):
     assert "exact optimum 11" in r.stdout
     rd = RunDir(tmp_path / "cli")
     assert len(rd.read_episodes()) == 5 and rd.read_snapshot(0)
+    # what the command leaves is train_local's, byte for byte (the tests that compare a
+    # distributed run with local training call train_local in their own process)
+    same = RunDir(tmp_path / "same")
+    train_local(load_spec(PAPER).with_overrides(episodes=5, name="cli"), same)
+    for i in (0, 1):
+        files = sorted(p.name for p in rd.agent_dir(i).glob("snapshot*.msgpack"))
+        assert files == sorted(p.name for p in same.agent_dir(i).glob("snapshot*.msgpack"))
+        for f in files:
+            assert (rd.agent_dir(i) / f).read_bytes() == (same.agent_dir(i) / f).read_bytes()
+    assert rd.read_episodes() == same.read_episodes()
 
 
 def test_cli_errors_and_help(tmp_path):

@@ -430,8 +430,9 @@ def _burst(z: zenoh.Session, run: str) -> None:
 
 
 def slow_spec(tmp_path):
-    """The paper's grid with epsilon kept at 0.7: episodes stay long (about 350 steps), so a
-    100-episode run lasts long enough (about 17 s here) to stop and kill viewers."""
+    """The paper's grid with epsilon kept at 0.7: episodes stay long (about 350 steps), so
+    viewers can be stopped and killed between episodes (the late viewer's checks hold the
+    run as long as they need)."""
     text = PAPER.read_text().replace("epsilon_decay = 0.5", "epsilon_decay = 1.0")
     text = text.replace("every = 10 ", "every = 5 ")
     assert "epsilon_decay = 1.0" in text and "every = 5 " in text
@@ -488,7 +489,7 @@ def logged(procs, name: str, texts) -> bool:
 
 @pytest.mark.multiprocess
 def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs, router):
-    run, episodes, seed = "watched", 100, 5
+    run, episodes, seed = "watched", 40, 5  # the checks are done by episode 12 or so
     spec = str(slow_spec(tmp_path))
     common = ["--run", run, "--runs-dir", str(tmp_path), "--connect", router]
     stopped = _viewer(procs, "stopped", run, router, tmp_path, "--exit-at-end")
