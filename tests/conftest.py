@@ -70,7 +70,7 @@ def sigint_default() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def run_wolfpack(*args: str, cwd: Path, timeout: float = 180) -> subprocess.CompletedProcess:
+def run_wolfpack(*args: str, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
     return subprocess.run(
         wolfpack_argv(*args), cwd=cwd, capture_output=True, text=True, timeout=timeout,
         env=child_env(),

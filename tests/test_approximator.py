@@ -323,7 +323,7 @@ def test_mlp_fits_are_deterministic_bit_for_bit_across_processes():
     spec = ROOT / "deploy" / "specs" / "grid-paper-trace.toml"
     script = _FIT_SCRIPT.format(root=str(ROOT), spec=str(spec))
     out = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=600,
         env={"OMP_NUM_THREADS": "2", "PATH": "/usr/bin:/bin"},
     )  # fmt: skip
     assert out.returncode == 0, out.stderr

@@ -41,7 +41,7 @@ from world.arena import (
 from world.base import DELIVERED, STEP_LIMIT
 
 from conftest import ROOT, run_wolfpack
-from test_distributed import assert_same_snapshots, strip_greedy
+from test_distributed import assert_clean_world, assert_same_snapshots, strip_greedy
 
 R = ROBOT_RADIUS
 # An empty 1.8 m room with a wide box (two robots fit below it side by side) and the goal
@@ -532,7 +532,8 @@ def test_up_with_the_arena_gives_the_same_snapshots_as_local_training(tmp_path, 
     assert {rec["outcome"] for rec in records} <= {"collision", "delivered", "step-limit"}
     assert all(("shaped_returns" in rec) == (name == "arena-learn") for rec in records)
     info = json.loads((dist.path / "report.json").read_text())
-    assert info["bus"]["drops"] == {} and info["agents"] == 2
+    assert info["agents"] == 2  # and no drop but the answers to the world's own resends
+    assert_clean_world(json.loads((dist.path / "world-0.stats.json").read_text()))
 
 
 def test_the_fast_queries_agree_with_pymunks_public_api():

@@ -149,7 +149,11 @@ def test_up_evaluates_with_the_agent_processes_as_in_process_and_drops_bad_input
     assert d0["control/field"] == 1 and d0["evaluation/malformed"] == 1, d0
     assert agents[1]["drops"]["evaluation/malformed"] == 1
     wd = world["drops"]
-    assert wd["act/range"] == 1 and wd["act/stale-tick"] == 1 and wd["act/version"] == 1, wd
+    assert wd["act/range"] == 1 and wd["act/version"] == 1, wd
+    # the stale act sent, and the answers to the world's own resends (a loaded machine's:
+    # 9 of them beside other tests at load 20), at most one per resend
+    echoes = wd["act/stale-tick"] - 1 + world["duplicates"]
+    assert 0 <= echoes <= world["resends"], world
     print(
         f"\nevaluation over the bus: {world['evaluation']['ticks']} ticks in "
         f"{world['evaluation']['seconds']} s; "

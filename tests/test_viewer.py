@@ -473,7 +473,9 @@ def hold_until(agent, moved: threading.Event, done, timeout: float, on_stop=None
         moved.wait(10.0)
 
 
-def wait_token(z, key: str, timeout: float = 30) -> None:
+def wait_token(z, key: str, timeout: float = 180) -> None:
+    """Until the liveliness token ``key`` is there (a viewer loading Rerun beside other tests
+    on two loaded cores took over 30 s to declare its own)."""
     deadline = time.monotonic() + timeout
     while not any(r.ok is not None for r in z.liveliness().get(key, timeout=1.0)):
         assert time.monotonic() < deadline, f"no {key}"
