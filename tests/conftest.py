@@ -33,16 +33,17 @@ PAPER = ROOT / "deploy" / "specs" / "grid-paper.toml"
 # enough".  What cannot run beside another test gets a group: all tests of one
 # xdist_group run on one worker, one after another (docs/dependencies.md#the-test-suite).
 #
-#   marker                     group      why
-#   netns                      "netns"    namespaces of one name pattern and subnet, root
-#   @pytest.mark.xdist_group(name)        anything else that must not overlap with itself
-#                                         (a fixed port, a shared file, a ROS_DOMAIN_ID)
+#   marker                     group         why
+#   netns                      "netns"       namespaces of one name pattern and subnet, root
+#   fixed_port                 "fixed-port"  a port that is not free_port()'s
+#   @pytest.mark.xdist_group(name)           anything else that must not overlap with itself
+#                                            (a shared file, one ROS_DOMAIN_ID for several)
 #
 # A new kind of shared resource: a marker in pyproject.toml's [tool.pytest.ini_options] and
 # a line in GROUPS.  The tests that start real processes (marker multiprocess, the long ones)
 # are handed out first, so the run does not end with one long test on one worker while the
 # other waits.
-GROUPS = {"netns": "netns"}
+GROUPS = {"netns": "netns", "fixed_port": "fixed-port"}
 
 
 def pytest_collection_modifyitems(config, items):
