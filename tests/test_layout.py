@@ -4,8 +4,8 @@ inside a function is an arrow all the same, only a later one).
 
 * no import cycles between the project's modules;
 * the pure core never imports Zenoh, not even through another project module;
-* no arrows up: ``storage/`` and ``learner/`` import nothing above them, ``bus/`` nothing of
-  the packages built on it.
+* no arrows up: every package stands on a floor of the house (:data:`FLOORS`) and imports
+  only packages of the floors below its own.
 
 A module's edges go to the project modules it names; importing ``a.b.c`` also runs the
 packages ``a`` and ``a.b`` first, which is not counted (a package's ``__init__`` may import
@@ -29,12 +29,17 @@ PURE_CORE_EXCEPT = {"world.server", "approximator.service", "approximator.client
 PURE_CORE_PACKAGES = ("world", "learner", "approximator", "storage")
 PURE_CORE_MODULES = {"agents.robot", "agents.evaluate"}
 
-# package -> the packages it must not import
-NOT_ABOVE = {
-    "storage": {"world", "agents", "approximator", "bus", "viewer", "deploy"},
-    "learner": {"world", "agents", "approximator", "bus", "viewer", "deploy", "storage"},
-    "bus": {"world", "agents", "approximator", "viewer", "deploy"},
-}
+# The house, floor by floor from the ground: a package imports only packages of lower floors
+# (none of its own floor, none above).
+FLOORS: tuple[tuple[str, ...], ...] = (
+    ("learner",),  # WoLF-PHC and its snapshots: plain Python and numpy
+    ("storage",),  # the run directory (reads snapshots)
+    ("bus",),  # the wire contract (and the errors both sides of it raise)
+    ("world",),  # the worlds and their lockstep; world.server wraps them in the bus
+    ("agents", "approximator", "viewer"),  # the robot, the approximators, the drawings
+    ("deploy",),  # the entry points: everything below
+)
+FLOOR = {pkg: level for level, pkgs in enumerate(FLOORS) for pkg in pkgs}
 
 
 def _modules() -> dict[str, Path]:
@@ -203,11 +208,99 @@ def test_the_pure_core_never_imports_zenoh():
     assert not bad, "\n".join(bad)
 
 
-def test_no_arrows_up():
-    bad = [
-        f"{m} imports {t}"
-        for m in sorted(EDGES)
-        for t in sorted(EDGES[m])
-        if _within(t, NOT_ABOVE.get(m.split(".")[0], ()))
+def _arrows_up(edges: dict[str, set[str]]) -> list[str]:
+    """Every import of a package of the importer's own floor or above (within a package
+    anything goes)."""
+    bad = []
+    for m in sorted(edges):
+        pkg = m.split(".")[0]
+        for t in sorted(edges[m]):
+            target = t.split(".")[0]
+            if target != pkg and FLOOR[target] >= FLOOR[pkg]:
+                bad.append(f"{m} imports {t} (floor {FLOOR[pkg]} -> {FLOOR[target]})")
+    return bad
+
+
+def test_every_package_has_a_floor_and_an_arrow_up_is_caught():
+    assert sorted(FLOOR) == sorted(PACKAGES)
+    # the arrow issue 21 found: an import inside a function of approximator/client.py
+    toy = {"approximator.client": {"agents.policy", "bus.errors"}, "bus.errors": set()}
+    assert _arrows_up(toy) == ["approximator.client imports agents.policy (floor 4 -> 4)"]
+    assert _arrows_up({"bus.ticks": {"world.lanes"}, "world.lanes": {"world.base"}}) == [
+        "bus.ticks imports world.lanes (floor 2 -> 3)"
     ]
+
+
+def test_no_arrows_up():
+    bad = _arrows_up(EDGES)
     assert not bad, "\n".join(bad)
+
+
+# ROS 2 (the ros2 extra) is reached at the edge only: these import rclpy, the message
+# packages or rosbags; nothing else does, and nothing else imports them at module level, so
+# every other module runs without the extra (world.config and the CLI import them lazily).
+ROS_PACKAGES = (
+    "rclpy",
+    "rosbags",
+    "builtin_interfaces",
+    "geometry_msgs",
+    "nav_msgs",
+    "rosgraph_msgs",
+    "sensor_msgs",
+    "std_msgs",
+    "std_srvs",
+    "visualization_msgs",
+)
+ROS_EDGE = ("world.ros2", "viewer.ros2")
+ROS_PURE = ("world.ros2.observe",)  # eq. 25 from readings: no rclpy
+
+
+def _top_level_imports(name: str, path: Path) -> list[str]:
+    """What ``name`` imports when it is imported: its module-level statements (and those
+    under a module-level ``if``/``try``), not its functions'."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out: list[str] = []
+    todo = list(ast.parse(path.read_text(), str(path)).body)
+    while todo:
+        node = todo.pop()
+        if isinstance(node, ast.Import):
+            out += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join([*up, base] if base else up)
+            out += [f"{base}.{a.name}" for a in node.names] + [base]
+        elif isinstance(node, ast.If | ast.Try):
+            todo += [*node.body, *node.orelse, *getattr(node, "handlers", ()),
+                     *getattr(node, "finalbody", ())]  # fmt: skip
+        elif isinstance(node, ast.ExceptHandler):
+            todo += node.body
+    return out
+
+
+def _ros(names) -> bool:
+    return any(n.split(".")[0] in ROS_PACKAGES for n in names)
+
+
+def test_rclpy_is_imported_at_the_ros2_edge_only():
+    direct = {m for m, p in MODULES.items() if _ros(_imports(m, p))}
+    assert {"world.ros2.contract", "world.ros2.link", "world.ros2.sim"} <= direct
+    bad = sorted(m for m in direct if not _within(m, ROS_EDGE) or _within(m, ROS_PURE))
+    assert not bad, f"modules importing ROS 2 outside the edge: {bad}"
+
+
+def test_nothing_outside_the_ros2_edge_needs_the_extra_to_be_imported():
+    top = {
+        m: {t for t in map(_project_module, _top_level_imports(m, p)) if t and t != m}
+        for m, p in MODULES.items()
+    }
+    needs = {m for m, p in MODULES.items() if _ros(_top_level_imports(m, p))}
+    changed = True
+    while changed:  # whatever imports a module that needs the extra needs it too
+        more = {m for m, ts in top.items() if ts & needs} - needs
+        changed = bool(more)
+        needs |= more
+    bad = sorted(m for m in needs if not _within(m, ROS_EDGE) or _within(m, ROS_PURE))
+    assert not bad, f"modules that cannot be imported without the ros2 extra: {bad}"
+    assert "world.config" not in needs and "deploy.cli" not in needs
