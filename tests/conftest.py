@@ -40,10 +40,32 @@ PAPER = ROOT / "deploy" / "specs" / "grid-paper.toml"
 #                                            (a shared file, one ROS_DOMAIN_ID for several)
 #
 # A new kind of shared resource: a marker in pyproject.toml's [tool.pytest.ini_options] and
-# a line in GROUPS.  The tests that start real processes (marker multiprocess, the long ones)
-# are handed out first, so the run does not end with one long test on one worker while the
-# other waits.
+# a line in GROUPS.  The longest tests are handed out first (LONGEST, then the other tests
+# that start real processes, marker multiprocess, then the rest), so the run does not end
+# with one long test on one worker while the other waits.
 GROUPS = {"netns": "netns", "fixed_port": "fixed-port"}
+
+LONGEST = (  # the slowest tests of a -n auto run (pytest --durations=40), slowest first
+    "test_browser.py::test_the_web_viewer_draws_a_real_run_in_chromium",
+    "test_viewer.py::test_late_stopped_killed_and_flooded_viewers_change_nothing",
+    "test_security.py::test_a_secure_evaluation_gives_the_plain_runs_figures",
+    "test_evaluation_bus.py::test_resume_of_a_run_stopped_during_its_evaluation_evaluates",
+    "test_viewer.py::test_up_with_viewer_records_every_tick_and_writes_the_report",
+    "test_approximator.py::test_wolfpack_eval_on_a_local_run",
+    "test_approximator.py::test_mlp_fits_are_deterministic_bit_for_bit_across_processes",
+    "test_arena.py::test_wolfpack_eval_runs_table_2s_tests_with_every_method",
+    "test_approximator.py::test_a_state_has_the_same_actions_alone_and_in_any_batch",
+    "test_study.py::test_a_study_stopped_with_ctrl_c_and_resumed",
+    "test_arena.py::test_up_evaluates_arena_learn_on_a_held_out_noisy_set_as_in_process",
+)
+
+
+def _order(item) -> tuple[int, int]:
+    name = item.nodeid.rpartition("/")[2]
+    for rank, prefix in enumerate(LONGEST):
+        if name.startswith(prefix):
+            return 0, rank
+    return (1 if item.get_closest_marker("multiprocess") is not None else 2), 0
 
 
 def pytest_collection_modifyitems(config, items):
@@ -51,8 +73,7 @@ def pytest_collection_modifyitems(config, items):
         for marker, group in GROUPS.items():
             if item.get_closest_marker(marker) is not None:
                 item.add_marker(pytest.mark.xdist_group(group))
-    # stable: within each kind, the files' own order
-    items.sort(key=lambda item: item.get_closest_marker("multiprocess") is None)
+    items.sort(key=_order)  # stable: within each kind, the files' own order
 
 
 def wolfpack_argv(*args: str) -> list[str]:

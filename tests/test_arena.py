@@ -552,7 +552,7 @@ def test_training_start_sets_random_with_clearance_tests_and_mix():
         spec_from_dict({"world": {"kind": "arena", "tests_share": 0.5}})
     with pytest.raises(SpecError, match="start_clearance applies"):
         spec_from_dict({"world": {"kind": "arena", "starts": "tests", "start_clearance": 40}})
-    with pytest.raises(SpecError, match="applies to kind 'arena' only"):
+    with pytest.raises(SpecError, match="start_clearance applies to kind 'arena' or 'ros2' only"):
         spec_from_dict({"world": {"kind": "grid", "start_clearance": 40}})
 
 
@@ -797,13 +797,16 @@ def test_arena_paper_learns_exactly_what_it_learned_before_shaping_existed():
 def test_up_evaluates_arena_learn_on_a_held_out_noisy_set_as_in_process(tmp_path):
     """``wolfpack up --spec arena-learn --evaluate perturbed-noisy``: the world drives the agent
     processes over the 30 perturbed tests in noisy worlds; every method's figures equal the
-    in-process evaluation of the same run (the service's saved models)."""
+    in-process evaluation of the same run (the service's saved models).  Episodes of at most
+    300 steps, not 2,000: after 20 episodes of training hardly a start is delivered, so each
+    of the 3 x 30 evaluation episodes on each side ran to the limit (250 s at load 12)."""
     from deploy.evaluation import run_evaluation
 
     text = (ROOT / "deploy" / "specs" / "arena-learn.toml").read_text()
-    assert "timeout = 0.1\n" in text
+    assert "timeout = 0.1\n" in text and "max_steps = 2000 " in text
     spec = tmp_path / "arena-learn.toml"  # a loaded machine must not turn answers into fallbacks
-    spec.write_text(text.replace("timeout = 0.1\n", "timeout = 5.0\n", 1))
+    text = text.replace("timeout = 0.1\n", "timeout = 5.0\n", 1)
+    spec.write_text(text.replace("max_steps = 2000 ", "max_steps = 300 ", 1))
     r = run_wolfpack("up", "--spec", str(spec), "--episodes", "20", "--seed", "3",
                      "--runs-dir", str(tmp_path), "--run", "heldout", "--no-progress",
                      "--evaluate", "perturbed-noisy",

@@ -247,24 +247,33 @@ def _kill_writer_at(tmp_path: Path, path: Path, at: float) -> int | None:
 
 def kill_after_the_last_episode(up: Up, agent: int) -> None:
     """SIGKILL agent ``agent`` after the run's last episode, before its process exits: as soon
-    as the world announces the final episode on world/episode (every last answer is in)."""
+    as the world announces the final episode on world/episode (every last answer is in).
+    The agent leaves on that same message, so the kill is sent from the subscriber's callback
+    to a process found beforehand (found after the message, on a loaded machine the agent
+    had sometimes exited already)."""
     final = threading.Event()
+    deadline = time.monotonic() + 150
+    while True:  # the agent process, while it is surely running
+        with contextlib.suppress(AssertionError, psutil.Error):
+            child = up.child(f"agent-{agent}")
+            break
+        assert up.proc.poll() is None, up.text()
+        assert time.monotonic() < deadline, f"no agent-{agent} after 150 s"
+        time.sleep(0.05)
 
     def on_episode(sample) -> None:
         with contextlib.suppress(ValueError):
-            if msgpack.unpackb(sample.payload.to_bytes()).get("final"):
+            if msgpack.unpackb(sample.payload.to_bytes()).get("final") and not final.is_set():
+                child.send_signal(signal.SIGKILL)
                 final.set()
 
     conf = make_config(mode="client", connect=[f"tcp/127.0.0.1:{up.port}"])
     wait_for_port(up.port)
     with zenoh.open(conf) as z:
         z.declare_subscriber(f"wolfpack/{up.run.path.name}/world/episode", on_episode)
-        deadline = time.monotonic() + 150
         while not final.wait(0.1):
             assert up.proc.poll() is None, up.text()
             assert time.monotonic() < deadline, "no final episode after 150 s"
-    child = up.child(f"agent-{agent}")  # AssertionError if it is already gone: missed window
-    child.send_signal(signal.SIGKILL)
 
 
 @pytest.mark.multiprocess
