@@ -14,6 +14,7 @@ import pytest
 from test_faults import Up
 
 from bus.net import free_port, wait_for_port
+from deploy.local import train_local as train_locally
 from deploy.spec import load_spec
 from learner import KINDS, load_learner, with_kind
 from learner.snapshot import snapshot_format
@@ -42,10 +43,17 @@ def learner_spec(tmp_path: Path, base: str, name: str, *, every: int = 10, **wor
 
 
 def train_local(tmp_path: Path, spec: Path, run: str, *args: str) -> RunDir:
-    r = run_wolfpack("train", "--local", "--spec", str(spec), *args, "--run", run,
-                     "--runs-dir", str(tmp_path), "--no-progress", cwd=tmp_path)  # fmt: skip
-    assert r.returncode == 0, r.stdout + r.stderr
-    return RunDir(tmp_path / run)
+    """The run directory `wolfpack train --local --spec SPEC ARGS --run RUN` leaves (ARGS:
+    ``--episodes``, ``--seed``), made by the function the command calls, in this process (no
+    interpreter to start; test_training.py's test_cli_train_local holds the command to it)."""
+    opts = dict(zip(args[::2], map(int, args[1::2]), strict=True))
+    assert set(opts) <= {"--episodes", "--seed"}, args
+    loaded = load_spec(spec).with_overrides(
+        episodes=opts.get("--episodes"), seed=opts.get("--seed"), name=run
+    )
+    run_dir = RunDir(tmp_path / run)
+    train_locally(loaded, run_dir)
+    return run_dir
 
 
 def without_greedy(records: list[dict]) -> list[dict]:
