@@ -154,8 +154,18 @@ def test_a_plain_rclpy_node_reads_the_robots_and_drives_one(tmp_path, procs, mon
                             ("/box/pose", PoseStamped)):  # fmt: skip
             node.create_subscription(kind, topic, keep(topic), reliable)
         cmd = node.create_publisher(Twist, "/robot_0/cmd_vel", reliable)
+        # until every topic read below has come, and is known to the graph (discovery of
+        # a publisher whose messages this node does not take lags on a loaded machine: at
+        # load 11 /arena/markers was not yet listed when the five readings had come)
+        listed = ("/robot_0/odom", "/robot_0/sonar_4", "/robot_0/cmd_vel", "/arena/markers")
+
+        def ready() -> bool:
+            if len(got) < 5 or cmd.get_subscription_count() == 0:
+                return False
+            return set(listed) <= set(dict(node.get_topic_names_and_types()))
+
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and (len(got) < 5 or cmd.get_subscription_count() == 0):
+        while time.monotonic() < deadline and not ready():
             ex.spin_once(timeout_sec=0.1)
         assert len(got) == 5, (sorted(got), procs.log("sim"))
         types = dict(node.get_topic_names_and_types())
