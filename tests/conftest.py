@@ -56,7 +56,10 @@ LONGEST = (  # the slowest tests of a -n auto run (pytest --durations=40), slowe
     "test_arena.py::test_wolfpack_eval_runs_table_2s_tests_with_every_method",
     "test_approximator.py::test_a_state_has_the_same_actions_alone_and_in_any_batch",
     "test_study.py::test_a_study_stopped_with_ctrl_c_and_resumed",
-    "test_arena.py::test_up_evaluates_arena_learn_on_a_held_out_noisy_set_as_in_process",
+    "test_faults.py::test_a_failing_disk_is_named_and_loses_nothing_earlier",
+    "test_security.py::test_an_evaluation_whose_models_cannot_be_fitted_fails_the_run",
+    "test_approximator_service.py::test_service_fits_after_the_agents_left_and_answers_a",
+    "test_evaluation_bus.py::test_approximator_killed_during_the_evaluation_agents_use",
 )
 
 
