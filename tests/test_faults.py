@@ -46,6 +46,13 @@ class Up:
         p = self.run.path / "episodes.jsonl"
         return len(p.read_text().splitlines()) if p.is_file() else 0
 
+    def episodes_at_the_fault(self) -> int:
+        """Episodes done when the child just killed stopped the run (a killed agent or world
+        completes no tick; one in flight is written within moments): on a loaded machine
+        the run may have gone on for a few episodes between the wait and the kill."""
+        time.sleep(0.2)
+        return self.episodes()
+
     def wait_episodes(self, n: int, timeout: float = 60) -> None:
         deadline = time.monotonic() + timeout
         while self.episodes() < n:
@@ -92,7 +99,7 @@ def test_crashes_and_hangs_during_a_run_give_the_clean_runs_snapshots(tmp_path):
     time.sleep(0.05)  # mid-episode
     killed = time.monotonic()
     up.child("agent-1").send_signal(signal.SIGKILL)
-    table["agent killed"] = ("agent 1 rejoined", killed, 13)
+    table["agent killed"] = ("agent 1 rejoined", killed, up.episodes_at_the_fault())
 
     up.wait_episodes(17)
     agent0 = up.child("agent-0")
@@ -106,7 +113,7 @@ def test_crashes_and_hangs_during_a_run_give_the_clean_runs_snapshots(tmp_path):
     time.sleep(0.05)
     killed = time.monotonic()
     up.child("world").send_signal(signal.SIGKILL)
-    table["world killed"] = ("resume", killed, 25)
+    table["world killed"] = ("resume", killed, up.episodes_at_the_fault())
 
     up.wait_episodes(33)
     killed = time.monotonic()
@@ -129,8 +136,9 @@ def test_crashes_and_hangs_during_a_run_give_the_clean_runs_snapshots(tmp_path):
         assert ev is not None, (cause, events)
         detected = f"{ev['lost_at'] - at:.3f} s" if ev["lost_at"] else "on restart"
         redone = episode - ev["to_episode"] if episode is not None else 0
-        if episode is not None:
-            assert ev["to_episode"] == 10 * (episode // 10), ev
+        if episode is not None:  # the newest checkpoint (every 10) before the fault
+            ok = {10 * (episode // 10)} | ({episode - 10} if episode % 10 == 0 else set())
+            assert ev["to_episode"] in ok, (episode, ev)
         print(f"{fault} | {detected} | {ev['resumed_at'] - at:.3f} s | {redone}")
     print(f"router killed | at once (child exit) | listening again after {router_back:.3f} s | 0")
 
@@ -239,24 +247,33 @@ def _kill_writer_at(tmp_path: Path, path: Path, at: float) -> int | None:
 
 def kill_after_the_last_episode(up: Up, agent: int) -> None:
     """SIGKILL agent ``agent`` after the run's last episode, before its process exits: as soon
-    as the world announces the final episode on world/episode (every last answer is in)."""
+    as the world announces the final episode on world/episode (every last answer is in).
+    The agent leaves on that same message, so the kill is sent from the subscriber's callback
+    to a process found beforehand (found after the message, on a loaded machine the agent
+    had sometimes exited already)."""
     final = threading.Event()
+    deadline = time.monotonic() + 150
+    while True:  # the agent process, while it is surely running
+        with contextlib.suppress(AssertionError, psutil.Error):
+            child = up.child(f"agent-{agent}")
+            break
+        assert up.proc.poll() is None, up.text()
+        assert time.monotonic() < deadline, f"no agent-{agent} after 150 s"
+        time.sleep(0.05)
 
     def on_episode(sample) -> None:
         with contextlib.suppress(ValueError):
-            if msgpack.unpackb(sample.payload.to_bytes()).get("final"):
+            if msgpack.unpackb(sample.payload.to_bytes()).get("final") and not final.is_set():
+                child.send_signal(signal.SIGKILL)
                 final.set()
 
     conf = make_config(mode="client", connect=[f"tcp/127.0.0.1:{up.port}"])
     wait_for_port(up.port)
     with zenoh.open(conf) as z:
         z.declare_subscriber(f"wolfpack/{up.run.path.name}/world/episode", on_episode)
-        deadline = time.monotonic() + 150
         while not final.wait(0.1):
             assert up.proc.poll() is None, up.text()
             assert time.monotonic() < deadline, "no final episode after 150 s"
-    child = up.child(f"agent-{agent}")  # AssertionError if it is already gone: missed window
-    child.send_signal(signal.SIGKILL)
 
 
 @pytest.mark.multiprocess
