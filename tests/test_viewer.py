@@ -324,6 +324,12 @@ def test_a_viewer_started_with_the_run_draws_every_tick_or_counts_it_missed(tmp_
             world.snapshot_all()
             drawn_before = batches[-2][-1]
             until(lambda: bridge.stats.last_tick == drawn_before and bridge.stats.snapshots == 2)
+            # agent 0's next snapshot lost on the way: the one after it shows the jump
+            third = world.snapshots[0]
+            third = SnapshotMsg(third.agent, third.episode, 3, third.data)
+            z.put(keys.snapshot(third.agent), third.encode())
+            until(lambda: bridge.stats.snapshots == 3)
+            assert bridge.stats.snapshots_missed == 1
             final = batches[-1]  # the final summary comes, its states late or never
             world.tick, world.finished = final[-1], episodes - 1
             z.put(keys.world_history, world._page(episodes - 1, episodes))
@@ -380,7 +386,9 @@ def test_up_with_viewer_records_every_tick_and_writes_the_report(tmp_path):
     assert (stats["from_tick"], stats["to_tick"]) == (0, ticks - 1)
     assert stats["ticks"] + stats["missed"] == ticks and stats["ticks"] > 0, stats
     assert stats["episodes"] == 20
-    assert stats["snapshots"] == 4 and stats["drops"] == {}
+    # two agents' snapshots after episodes 10 and 20 (published with DROP, one of the middle
+    # ones may be lost under load: counted missed; the final ones are asked for again)
+    assert stats["snapshots"] + stats["snapshots_missed"] == 4 and stats["drops"] == {}
     out = run.path / "run.rrd"
     assert rrd.verify(out).returncode == 0
     got = rrd.read(out)
@@ -388,10 +396,14 @@ def test_up_with_viewer_records_every_tick_and_writes_the_report(tmp_path):
     assert got["/episode/steps"].column("Scalars:scalars") == [
         [float(e["steps"])] for e in run.read_episodes()
     ]
+    drawn = 0
     for i in (0, 1):
         states = got[f"/learner/states/{i}"]  # snapshots after episodes 10 and 20
         # (the order of rows follows the file's chunks, which rrd merge may reorder)
-        assert sorted(states.column("episode")) == [9, 19]
+        episodes = sorted(states.column("episode"))
+        assert episodes in ([9, 19], [19]), episodes
+        drawn += len(episodes)
+    assert drawn == stats["snapshots"]
     md = (run.path / "report.md").read_text()
     for png in ("learning.png", "greedy-path.png"):
         assert f"]({png})" in md and (run.path / png).stat().st_size > 10_000

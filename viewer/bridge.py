@@ -85,7 +85,8 @@ class ViewerStats:
     from_tick: int | None = None  # the first tick this viewer answers for (its attach)
     to_tick: int | None = None  # the run's last tick with a state, once its end is seen
     episodes: int = 0
-    snapshots: int = 0
+    snapshots: int = 0  # snapshots drawn
+    snapshots_missed: int = 0  # versions skipped between two drawn snapshots of an agent
     answers: int = 0
     history_queries: int = 0
     history_failures: int = 0
@@ -351,6 +352,9 @@ class ViewerBridge:
         except SnapshotError as exc:
             self.drops.drop("snapshot", "malformed", f"agent {msg.agent}: {exc}")
             return
+        before = self._snapshot_versions.get(msg.agent)
+        if before is not None:  # versions count +1 a snapshot: a jump is snapshots lost (DROP)
+            self.stats.snapshots_missed += msg.snapshot_version - before - 1
         self._snapshot_versions[msg.agent] = msg.snapshot_version
         self._snapshot_episodes[msg.agent] = msg.episode
         self._learners[msg.agent] = learner
