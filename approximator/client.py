@@ -45,8 +45,11 @@ class ApproximatorClient:
             try:
                 err = ErrorReply.decode(payload_bytes(reply.err))
                 last = ServiceError(err.reason, err.message)
-            except MessageError:
-                last = ServiceError("error", payload_bytes(reply.err).decode(errors="replace"))
+            except MessageError:  # not the service's: Zenoh's own (a router's query timeout
+                # comes as an error reply "Timeout", not as the end of the replies)
+                text = payload_bytes(reply.err).decode(errors="replace")
+                reason = "timeout" if text.strip().strip('"') == "Timeout" else "error"
+                last = ServiceError(reason, f"{key}: {text}")
         raise last
 
     def fit(

@@ -245,3 +245,21 @@ def test_service_fits_after_the_agents_left_and_answers_a_foreign_client(tmp_pat
                         fallback_factory=lambda a, c: over_bus(a, c, 0.05))  # fmt: skip
         assert lost.failures["timeout"] > 0 and lost.answered == 0
         assert [p for p in lost.paths] == [p for p in alone.paths]
+
+
+def test_a_service_that_holds_a_query_past_the_timeout_counts_as_a_timeout(router):
+    """Zenoh ends a query its queryable holds past the timeout with an error reply of its
+    own ("Timeout"), not the service's ErrorReply: the client reports it as a timeout, as it
+    does when no reply comes at all (an evaluation counts fallbacks by that reason)."""
+    keys = Keys("held")
+    held = []  # the queries a stuck service took and never answered
+    with client(router) as zs, client(router) as zc:
+        zs.declare_queryable(keys.approximator_act, held.append)
+        fallback = BusFallback(ApproximatorClient(zc, keys), 0, "kernel", timeout=0.3)
+        deadline = time.monotonic() + 20
+        while not held and time.monotonic() < deadline:  # until the route is known
+            assert fallback([0, 0, 1, 1, 0, 0, 0]) is None
+        assert held, "the query never reached the held queryable"
+        assert fallback([0, 0, 1, 1, 0, 0, 0]) is None
+        assert set(fallback.failures) == {"timeout"}, fallback.failures
+        assert fallback.answered == 0
