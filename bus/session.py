@@ -140,13 +140,99 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     )
 
 
-def open_session(conf: zenoh.Config) -> zenoh.Session:
-    """``with open_session(conf) as session:`` (zenoh sessions are context managers)."""
+LINK_WAIT = 5.0
+"""Seconds a new session waits for a link to one of its ``connect`` endpoints."""
+REFUSED_FOR = 2.0
+"""Seconds every TCP endpoint refuses connections before a new session gives up on them."""
+
+
+def open_session(conf: zenoh.Config, *, link_wait: float = LINK_WAIT) -> zenoh.Session:
+    """``with open_session(conf) as session:`` (zenoh sessions are context managers).
+
+    A session told to connect somewhere (a client or peer with ``connect`` endpoints) must
+    reach one of them: a client fails at once, a peer once every endpoint has refused
+    connections for ``REFUSED_FOR`` seconds or none linked within ``link_wait``, with a
+    ConnectionError naming the endpoints (Zenoh itself would have a peer wait alone)."""
+    endpoints = connect_endpoints(conf)
     try:
-        return zenoh.open(conf)
+        session = zenoh.open(conf)
     except Exception as exc:
         why = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(exc)).strip()  # Rust's source location
+        if endpoints and "Unable to connect to any of" in why:
+            raise ConnectionError(unreachable(endpoints)) from exc
         raise ConnectionError(f"could not open a Zenoh session: {why}") from exc
+    if endpoints and _mode(conf) != "router":
+        waited = _wait_for_link(session, endpoints, link_wait)
+        if waited is not None:
+            session.close()
+            raise ConnectionError(unreachable(endpoints, waited))
+    return session
+
+
+def unreachable(endpoints: Sequence[str], after: float | None = None) -> str:
+    """The error of a session that reached none of ``endpoints``."""
+    within = f" within {after:g}s" if after is not None else ""
+    return (
+        f"could not open a Zenoh session: cannot reach {', '.join(endpoints)}{within}: nothing "
+        "answers there (is the router up there, and --connect right?)"
+    )
+
+
+def connect_endpoints(conf: zenoh.Config) -> list[str]:
+    """The endpoints ``conf`` connects to (this mode's, where a config gives them per mode)."""
+    try:
+        found = json.loads(conf.get_json("connect/endpoints"))
+    except (ValueError, TypeError):
+        return []
+    if isinstance(found, dict):  # per-mode endpoints: {"router": [...], "peer": [...], ...}
+        found = found.get(_mode(conf) or "peer", [])
+    return [str(e) for e in found] if isinstance(found, list) else []
+
+
+def _mode(conf: zenoh.Config) -> str | None:
+    try:
+        return json.loads(conf.get_json("mode"))
+    except (ValueError, TypeError):
+        return None
+
+
+def _wait_for_link(session: zenoh.Session, endpoints: Sequence[str], timeout: float):
+    """None once ``session`` links to a router or peer; else the seconds it waited (every
+    endpoint refused connections for REFUSED_FOR seconds, or ``timeout`` passed)."""
+    import time
+
+    t0 = time.monotonic()
+    refusing = True  # every endpoint refuses (a TCP probe says so), as far as we know yet
+    while True:
+        info = session.info
+        if list(info.routers_zid()) or list(info.peers_zid()):
+            return None
+        now = time.monotonic()
+        if now - t0 >= timeout:
+            return round(now - t0, 1)
+        if refusing:
+            if not all(_refuses(e) for e in endpoints):
+                refusing = False  # something listens, or we cannot tell: Zenoh decides
+            elif now - t0 >= REFUSED_FOR:
+                return round(now - t0, 1)
+        time.sleep(0.1)
+
+
+def _refuses(endpoint: str) -> bool | None:
+    """Whether a TCP-based endpoint refuses connections now (None: not one we can probe)."""
+    import socket
+
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.split("#")[0].rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return None
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
+            return False
+    except ConnectionRefusedError:
+        return True
+    except OSError:  # unreachable, timed out, a name that does not resolve: Zenoh decides
+        return None
 
 
 def payload_bytes(sample_or_query) -> bytes:

@@ -225,6 +225,7 @@ def make_certs(
     router_endpoint: str | None = None,
     days: int = 365,
     peers: dict[str, str] | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Path]:
     """Write ``ca.pem``/``ca.key``, ``<identity>.pem``/``.key`` and ``<identity>.json5`` for
     every identity of run ``run`` into ``out``; returns the config path of each identity.
@@ -233,8 +234,16 @@ def make_certs(
     must name them); ``router_endpoint`` defaults to ``tls/<first host>:7447``.  ``peers``
     (the peer topology): each identity's own ``tls/HOST:PORT`` listen endpoint, where the
     others dial it (its certificate names HOST); identities not in it listen on
-    ``tls/<first host>:<7448 + their index>``.  Without it every process is a client."""
+    ``tls/<first host>:<7448 + their index>``.  Without it every process is a client.
+    A directory that holds a CA already is refused (its keys would be replaced, and every
+    certificate it signed with them) unless ``overwrite``."""
     check_run(run)
+    held = [p.name for p in (out / "ca.pem", out / "ca.key") if p.exists()]
+    if held and not overwrite:
+        raise ValueError(
+            f"{out} holds a CA already ({', '.join(held)}): making certificates there would "
+            "replace it and every key it signed; give another --out, or --overwrite"
+        )
     if not hosts:
         raise ValueError("give at least one router host name or address")
     idents = identity_names(agents)

@@ -13,7 +13,9 @@ import argparse
 import logging
 import signal
 import sys
+import threading
 
+from deploy import lifeline
 from deploy.commands import certs, evaluate, layout, nodes, run, service, viewer
 from deploy.spec import SpecError
 
@@ -42,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Distributed multi-robot learning over Zenoh: WoLF-PHC robots learn to "
         "carry a target home together (Luviano Cruz and Yu).",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     parser.add_argument(
         "--log-level",
         default="INFO",
@@ -54,9 +57,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def version() -> str:
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as installed
+
+    try:
+        return installed("wolfpack")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        return "(not installed)"
+
+
 def main(argv: list[str] | None = None) -> int:
+    lifeline.follow_parent()  # a child of `wolfpack up` ends with it
+    if threading.current_thread() is threading.main_thread():
+        lifeline.install()
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(values_of(sys.argv[1:] if argv is None else argv))
     logging.basicConfig(
         level=getattr(logging, args.log_level),
         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
@@ -73,7 +89,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wolfpack: error: {exc}", file=sys.stderr)
         return 2
     except (RuntimeError, ConnectionError, TimeoutError) as exc:
-        log.error("%s", exc)
+        print(f"wolfpack: error: {exc}", file=sys.stderr)  # once: not logged as well
+        return getattr(exc, "exit_code", 1)
+    except lifeline.Stranded as exc:
         print(f"wolfpack: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
@@ -81,6 +99,25 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Terminated:
         return 143
+
+
+VALUE_FLAGS = ("--state",)
+"""Flags whose value may start with a minus sign (``--state -1,1,0,...``)."""
+
+
+def values_of(argv: list[str]) -> list[str]:
+    """``argv`` with ``--state -1,...`` as ``--state=-1,...``: argparse takes a value that
+    starts with ``-`` (and is not one number) for an option."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if a in VALUE_FLAGS and i + 1 < len(argv) and argv[i + 1][:2].lstrip("-")[:1].isdigit():
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
 
 
 def _reader_gone() -> int:

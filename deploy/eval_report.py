@@ -24,6 +24,27 @@ class MethodResult:
     paths: list[tuple[tuple[int, ...], ...]] = field(default_factory=list)
     outcomes: list[bool] = field(default_factory=list)
     episode_steps: list[int] = field(default_factory=list)  # per start, delivered or not
+    has_optimum: bool | None = None  # the world knows the optimum (the grid), once asked
+
+    def add(
+        self, env: World, start, steps: int, delivered: bool, path, n_agents: int, optima: dict
+    ) -> None:
+        """One episode from ``start`` (``path``: its observations, or the arena's frames),
+        its ratio to the exact optimum where the world has one (``optima``: a cache)."""
+        self.agent_steps += steps * n_agents
+        self.paths.append(path)
+        self.outcomes.append(delivered)
+        self.episode_steps.append(steps)
+        if self.has_optimum is None or delivered:
+            if start not in optima:
+                optima[start] = env.optimal_steps(start)
+            if self.has_optimum is None:
+                self.has_optimum = optima[start] is not None
+        if delivered:
+            self.delivered += 1
+            self.steps.append(steps)
+            if optima[start]:
+                self.ratios.append(steps / optima[start])
 
     def to_dict(self) -> dict:
         return {
@@ -34,8 +55,8 @@ class MethodResult:
             "mean_steps": round(statistics.mean(self.steps), 2) if self.steps else None,
             "mean_ratio": round(statistics.mean(self.ratios), 4) if self.ratios else None,
             "within_2x": round(sum(1 for x in self.ratios if x <= 2.0) / self.starts, 4)
-            if self.starts
-            else None,
+            if self.starts and self.has_optimum is not False
+            else None,  # no optimum to compare with (the arena's): not 0 %
             "approximator_share": round(self.answered / self.agent_steps, 4)
             if self.agent_steps
             else 0.0,
@@ -62,18 +83,8 @@ def method_result(
     optima = {} if optima is None else optima
     frames = env.kind != "grid"  # the arena's paths are where its robots went
     for ep in episodes:
-        s = starts[ep.start]
-        res.agent_steps += ep.steps * n_agents
-        res.paths.append(ep.frames if frames else ep.path)
-        res.outcomes.append(ep.delivered)
-        res.episode_steps.append(ep.steps)
-        if ep.delivered:
-            res.delivered += 1
-            res.steps.append(ep.steps)
-            if s not in optima:
-                optima[s] = env.optimal_steps(s)
-            if optima[s]:
-                res.ratios.append(ep.steps / optima[s])
+        path = ep.frames if frames else ep.path
+        res.add(env, starts[ep.start], ep.steps, ep.delivered, path, n_agents, optima)
     return res
 
 
@@ -99,14 +110,16 @@ def loop_results(loop, env: World, starts: Sequence) -> list[MethodResult]:
 def evaluation_failure(ev: dict) -> str | None:
     """Why an evaluation's figures are not what was asked for (it stopped early, or the
     approximator fitted no models, so its rows are the tables' own), or None."""
-    if ev.get("error"):
-        return f"it stopped early: {ev['error']}"
     unfit = [f for f in ev.get("fits", []) if "error" in f]
     if unfit:
-        return (
-            f"the approximator fitted no models ({unfit[0]['error']}); the kernel and MLP rows "
-            "are the Q-tables' own"
+        played = [m["method"] for m in ev.get("methods", []) if m.get("method") != "qtable"]
+        return f"the approximator fitted no models ({unfit[0]['error']}); " + (
+            "the kernel and MLP rows are the Q-tables' own"  # an evaluation of an older build
+            if played
+            else "no pass was played without them"
         )
+    if ev.get("error"):
+        return f"it stopped early: {ev['error']}"
     return None
 
 
@@ -122,12 +135,13 @@ def format_table(results: Sequence, title: str) -> str:
         d = r if isinstance(r, dict) else r.to_dict()
         steps = f"{d['mean_steps']:.1f}" if d["mean_steps"] is not None else "-"
         ratio = f"{d['mean_ratio']:.2f}" if d["mean_ratio"] is not None else "-"
+        within = f"{100 * d['within_2x']:15.1f} %" if d["within_2x"] is not None else f"{'-':>17s}"
         fails = sum(d["fallback_failures"].values())
         extra = f" ({fails} fallbacks to the table)" if fails else ""
         lines.append(
             f"  {d['method']:7s}  {d['delivered']:3d}/{d['starts']:<3d} "
             f"({100 * d['success_rate']:5.1f} %)"
-            f"  {100 * d['within_2x']:15.1f} %  {steps:>10s}  {ratio:>10s}  "
+            f"  {within}  {steps:>10s}  {ratio:>10s}  "
             f"{100 * d['approximator_share']:5.1f} %{extra}"
         )
     return "\n".join(lines)

@@ -89,17 +89,8 @@ def evaluate(
     frames = env.kind != "grid"  # the arena's paths are where its robots went
     for s in starts:
         roll = greedy_rollout(env, robots, s, frames=frames, escape=escape)
-        res.agent_steps += roll.steps * len(robots)
-        res.paths.append(roll.frames if frames else roll.observations)
-        res.outcomes.append(roll.delivered)
-        res.episode_steps.append(roll.steps)
-        if roll.delivered:
-            res.delivered += 1
-            res.steps.append(roll.steps)
-            if s not in optima:
-                optima[s] = env.optimal_steps(s)
-            if optima[s]:
-                res.ratios.append(roll.steps / optima[s])
+        path = roll.frames if frames else roll.observations
+        res.add(env, s, roll.steps, roll.delivered, path, len(robots), optima)
     for r in robots:
         fb = r.fallback
         if fb is not None:

@@ -1,180 +1,66 @@
 """``wolfpack up``: a whole distributed run on this machine.
 
-Starts a router, the world and one process per agent as children, streams their logs with
-a ``[name]`` prefix, shows training progress from the bus (``world/episode``), stops
+Starts a router, the world and one process per agent (and the approximator service and a
+viewer when asked) as children of a :class:`deploy.supervisor.Supervisor`, streams their logs
+with a ``[name]`` prefix, shows training progress from the bus (``world/episode``), stops
 everything on completion or Ctrl-C, and exits non-zero naming the child that failed.  The
-children are the same commands a user would start by hand on several machines.
+children are the same commands a user would start by hand on several machines, and they end
+when ``up`` ends, however it ends.  ``up`` holds its run directory's lock for the whole run
+(the world it starts writes under the same lock) and writes the resolved spec once, when it
+creates the run; the children read it from there.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
-import os
 import signal
 import subprocess
-import sys
-import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from agents.robot import Robot
 from bus.codec import MessageError
 from bus.keys import Keys
-from bus.net import free_port, wait_for_port
+from bus.net import free_port, port_taken
 from bus.run import EpisodeEnd
 from bus.session import make_config, open_session, payload_bytes
 from deploy.eval_report import evaluation_failure
 from deploy.local import build_report, write_run_report
 from deploy.progress import TrainingProgress
-from deploy.spec import RunSpec
+from deploy.rundirs import claim_run
+from deploy.spec import RunSpec, SpecError
+from deploy.supervisor import (
+    EVALUATION_FAILED,
+    Child,
+    ChildFailed,
+    Restarts,
+    Supervisor,
+    child_argv,
+    wait_until_listening,
+)
 from learner.wolf_phc import WoLFPHC
+from storage.lock import WriterLock
 from storage.rundir import RunDir
+
+__all__ = ["DEFAULT_LISTEN", "ChildFailed", "UpOptions", "report_from_run", "up"]
 
 log = logging.getLogger("wolfpack.up")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 
-class ChildFailed(RuntimeError):
-    pass
+@dataclass(frozen=True)
+class UpOptions:
+    """How ``up`` runs a spec (the spec says what the run is; these, how it is served).
 
-
-@dataclass
-class Child:
-    name: str
-    argv: list[str]
-    proc: subprocess.Popen | None = None
-    tail: deque = field(default_factory=lambda: deque(maxlen=30))
-    reader: threading.Thread | None = None
-    restarts: int = 0
-
-
-def _connect_endpoint(listen: str) -> str:
-    """Where local children connect for a router listening on ``listen``."""
-    proto, _, addr = listen.partition("/")
-    host, _, port = addr.rpartition(":")
-    if host in ("0.0.0.0", "[::]", ""):
-        host = "127.0.0.1"
-    return f"{proto}/{host}:{port}"
-
-
-def _wait_for_port(endpoint: str, timeout: float, child: Child) -> None:
-    _, _, addr = endpoint.partition("/")
-    host, _, port = addr.rpartition(":")
-
-    def exited() -> int | None:
-        return child.proc.poll() if child.proc is not None else None
-
-    try:
-        wait_for_port(int(port), host=host.strip("[]"), timeout=timeout, exited=exited)
-    except ChildProcessError:
-        raise ChildFailed(f"{child.name} exited with code {child.proc.returncode}") from None
-    except TimeoutError:
-        raise ChildFailed(f"{child.name} is not listening on {endpoint} after {timeout}s") from None
-
-
-class Supervisor:
-    """Child processes with prefixed log streaming and clean shutdown."""
-
-    def __init__(self, write=print) -> None:
-        self.children: list[Child] = []
-        self._write = write
-        self._lock = threading.Lock()
-
-    def start(self, name: str, argv: list[str]) -> Child:
-        child = Child(name, argv)
-        self._spawn(child)
-        self.children.append(child)
-        return child
-
-    def restart(self, child: Child, argv: list[str]) -> None:
-        """Start ``child`` again (it has exited), with ``argv``."""
-        if child.reader is not None:
-            child.reader.join(timeout=2.0)
-        child.argv = argv
-        child.restarts += 1
-        self._spawn(child)
-
-    def _spawn(self, child: Child) -> None:
-        argv = child.argv
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        child.proc = subprocess.Popen(
-            argv,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            text=True,
-            bufsize=1,
-            env=env,
-        )
-        child.reader = threading.Thread(target=self._pump, args=(child,), daemon=True)
-        child.reader.start()
-
-    def _pump(self, child: Child) -> None:
-        assert child.proc is not None and child.proc.stdout is not None
-        for line in child.proc.stdout:
-            line = line.rstrip("\n")
-            child.tail.append(line)
-            with self._lock:
-                self._write(f"[{child.name}] {line}")
-
-    def failed(self, names: set[str] | None = None) -> Child | None:
-        for c in self.children:
-            if names is not None and c.name not in names:
-                continue
-            rc = c.proc.poll() if c.proc else None
-            if rc is not None and rc != 0:
-                return c
-        return None
-
-    def all_exited(self, names: set[str]) -> bool:
-        return all(c.proc.poll() is not None for c in self.children if c.name in names)
-
-    def stop(self, timeout: float = 10.0) -> None:
-        """SIGTERM every live child, SIGKILL what is still alive after ``timeout``."""
-        live = [c for c in self.children if c.proc and c.proc.poll() is None]
-        for c in live:
-            c.proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout
-        for c in live:
-            try:
-                c.proc.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                self._write(f"[{c.name}] did not stop in {timeout}s; killing it")
-                c.proc.kill()
-                c.proc.wait()
-        for c in self.children:
-            if c.reader is not None:
-                c.reader.join(timeout=2.0)
-
-
-def child_argv(role: str, *args: str, log_level: str) -> list[str]:
-    return [sys.executable, "-m", "deploy.cli", "--log-level", log_level, role, *args]
-
-
-def up(
-    spec: RunSpec,
-    runs_dir: Path,
-    *,
-    listen: str = DEFAULT_LISTEN,
-    progress: bool = True,
-    log_level: str = "INFO",
-    secure: bool = False,
-    certs: Path | None = None,
-    approximator: bool = True,
-    evaluate: str | None = None,
-    resume: bool = False,
-    mode: str = "peer",
-    viewer: bool = False,
-) -> dict:
-    """Run ``spec`` distributed on this machine; returns the report (also written).
-
-    ``mode``: the Zenoh mode of world, agents and approximator: ``peer`` (they link directly
-    once the router introduced them) or ``client`` (everything through the router, as on a
-    robot network that only reaches the router).
+    ``listen``: the endpoint of the router ``up`` starts (its port must be free: ``up``
+    never joins a router it did not start).  ``mode``: the Zenoh mode of world, agents and
+    approximator: ``peer`` (they link directly once the router introduced them) or
+    ``client`` (everything through the router, as on a robot network that only reaches it).
 
     ``secure``: every process gets its own certificate and Zenoh config (mutual TLS, access
     control by certificate, see :mod:`deploy.certs`), from ``certs`` (made by ``wolfpack
@@ -188,115 +74,229 @@ def up(
     with the agent processes, which ask ``approximator/act`` (``report["evaluation"]``).
 
     ``viewer``: also start a viewer (``wolfpack viewer``) that records the run into
-    ``runs/<run>/run.rrd``; the world starts once it listens, so the recording has every tick.
-    A viewer that fails never fails the run (it is reported)."""
-    run = spec.run.name
-    run_dir = RunDir(runs_dir / run)
-    if resume:
-        evaluate = evaluate or _remembered(run_dir).get("evaluate")
-    else:
-        run_dir.write_json(UP_FILE, {"evaluate": evaluate})
-    run_dir.write_spec(spec.to_toml())
-    spec_file = str(run_dir.path / "spec.toml")
-    configs: dict[str, list[str]] = {}
-    if resume:
-        check_resumable(run_dir, spec.world.agents)
-        if _nothing_left(spec, run_dir, evaluate):
-            log.info("%s is complete: nothing to resume", run_dir.path)
-            return _finish(spec, run_dir, 0.0, evaluate, restarted=True)
-    own = run_dir.path / "certs" / "certs.json"
-    if resume and certs is None and own.is_file():
-        if json.loads(own.read_text()).get("topology") == "peer":
-            # peers of up's own making listen on ports that were free then: new certificates
-            # (and ports) for the same identities and topology
-            secure, mode = True, "peer"
-        else:
-            certs = run_dir.path / "certs"  # a secure run resumes with its own certificates
-    if secure or certs is not None:
-        listen = _tls_endpoint(listen)
-        configs = _secure_configs(spec, run_dir, listen, certs, mode)
-    connect = _connect_endpoint(listen)
-    if mode not in ("peer", "client"):
-        raise ValueError(f"up runs its processes as Zenoh peers or clients, not {mode!r}")
-    common = ["--run", run, "--runs-dir", str(runs_dir), "--connect", connect]
-    if mode == "client" and not configs:  # a secure run's configs give their own mode
-        common += ["--mode", "client"]
+    ``runs/<run>/run.rrd``; the world starts once it listens, so the recording has every
+    tick.  A viewer that fails never fails the run (it is reported).
 
-    def conf(identity: str) -> list[str]:
-        return configs.get(identity, [])
+    ``resume``: continue the run in ``runs_dir/<run>`` from its newest checkpoint (the spec
+    must be the run's own); ``overwrite``: clear a run of that name first.  Without either,
+    a run name already used is refused."""
 
-    bar = TrainingProgress(spec.run.episodes, spec.run.name) if progress else None
-    write = bar.write if bar is not None else print
-    sup = Supervisor(write)
-    t0 = time.perf_counter()
-    try:
-        router = sup.start(
-            "router",
-            child_argv(
-                "router",
-                "--listen",
-                listen,
-                "--run",
-                run,
-                "--runs-dir",
-                str(runs_dir),
-                *conf("router"),
-                log_level=log_level,
-            ),
+    runs_dir: Path = Path("runs")
+    listen: str = DEFAULT_LISTEN
+    mode: str = "peer"
+    secure: bool = False
+    certs: Path | None = None
+    approximator: bool = True
+    evaluate: str | None = None
+    viewer: bool = False
+    resume: bool = False
+    overwrite: bool = False
+    progress: bool = True
+    log_level: str = "INFO"
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client"):
+            raise SpecError(f"up runs its processes as Zenoh peers or clients, not {self.mode!r}")
+        if self.evaluate and not self.approximator:
+            raise SpecError(
+                "--evaluate needs the approximator service (it fits kernel and MLP for the "
+                "evaluation): leave out --no-approximator"
+            )
+        if self.resume and self.overwrite:
+            raise SpecError("--resume continues a run and --overwrite starts it again: give one")
+        if self.certs is not None and not self.secure:
+            raise SpecError("--certs is for a secure run: give --secure too")
+        if self.log_level not in LOG_LEVELS:
+            raise SpecError(f"log level {self.log_level!r} is not one of {LOG_LEVELS}")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, *, resume: bool) -> UpOptions:
+        """The options of ``wolfpack up`` (or ``train`` without ``--local``: the same flags)."""
+        return cls(
+            runs_dir=args.runs_dir,
+            listen=args.listen[0] if args.listen else DEFAULT_LISTEN,
+            mode=args.mode,
+            secure=args.secure,
+            certs=args.certs,
+            approximator=not args.no_approximator,
+            evaluate=args.evaluate,
+            viewer=args.viewer,
+            resume=resume,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+            log_level=args.child_log_level,
         )
-        _wait_for_port(connect, 15.0, router)
-        if approximator or evaluate:
-            argv = child_argv("approximator", *common, *conf("approximator"), log_level=log_level)
-            sup.start("approximator", argv)
-        resuming = ["--resume"] if resume else []
-        if viewer:
-            argv = child_argv(
-                "viewer", "--id", "0", "--save", str(run_dir.path / "run.rrd"), "--no-exit-at-end",
-                *common, *conf("viewer"), log_level=log_level,
-            )  # fmt: skip
-            _wait_for_viewer(sup.start("viewer", argv), connect, Keys(run), configs, write)
-        evaluating = ["--evaluate", evaluate] if evaluate else []
-        sup.start("world", child_argv("world", "--spec", spec_file, *common, *conf("world"),
-                                      *resuming, *evaluating, log_level=log_level))  # fmt: skip
-        for i in range(spec.world.agents):
-            sup.start(
-                f"agent-{i}",
-                child_argv("agent", "--id", str(i), "--spec", spec_file, *common,
-                           *conf(f"agent-{i}"), log_level=log_level),
-            )  # fmt: skip
-        workers = {"world"} | {f"agent-{i}" for i in range(spec.world.agents)}
-        viewer_conf = configs.get("viewer", [None, None])[1]
-        left: dict[str, int] = {}  # workers that exited after training was over
-        with _Progress(connect, Keys(run), bar, viewer_conf) as watch:
 
-            def over() -> bool:
-                return watch.final_seen or _training_complete(spec, run_dir)
 
-            while not sup.all_exited(workers):
-                bad = sup.failed({c.name for c in sup.children} - {"viewer"} - set(left))
-                if bad is not None:
-                    _restart_or_fail(sup, bad, spec, write, over, left)
-                time.sleep(0.1)
-            while (bad := sup.failed(workers - set(left))) is not None:
-                if not (bad.name.startswith("agent-") and over()):
-                    raise ChildFailed(f"{bad.name} exited with code {bad.proc.returncode}")
-                _restart_or_fail(sup, bad, spec, write, over, left)  # not restarted: recorded
+def up(spec: RunSpec, options: UpOptions = UpOptions()) -> dict:
+    """Run ``spec`` distributed on this machine as ``options`` say; returns the report (also
+    written).  A resumed run with nothing left to do returns its report as it is and
+    writes nothing (``report["unchanged"]`` is then True)."""
+    run_dir = RunDir(options.runs_dir / spec.run.name)
+    lock = claim_run(run_dir, resume=options.resume, overwrite=options.overwrite,
+                     command=f"wolfpack up --run {spec.run.name}")  # fmt: skip
+    try:
+        return _Launch(spec, options, run_dir, lock).run()
     finally:
-        if bar is not None:
-            bar.close()
-        if viewer:
-            _stop_viewer(sup, write)
-        sup.stop()
-    restarts = {c.name: c.restarts for c in sup.children if c.restarts}
-    if restarts:
-        run_dir.write_json("restarts.json", restarts)
-    extra = {"left_after_training": left} if left else {}
-    return _finish(spec, run_dir, time.perf_counter() - t0, evaluate,
-                   restarted=bool(restarts) or resume, extra=extra)  # fmt: skip
+        lock.release()
 
 
 UP_FILE = "up.json"
 """What ``up`` was asked to do after training (``evaluate``), so that ``--resume`` does it."""
+
+
+class _Launch:
+    """One ``up``: what it decided before the children start, the children, the end."""
+
+    def __init__(self, spec: RunSpec, options: UpOptions, run_dir: RunDir, lock: WriterLock):
+        self.spec, self.options, self.run_dir, self.lock = spec, options, run_dir, lock
+        self.evaluate = options.evaluate
+        self.listen, self.mode = options.listen, options.mode
+        self.configs: dict[str, list[str]] = {}
+        self.bar = TrainingProgress(spec.run.episodes, spec.run.name) if options.progress else None
+        self.write = self.bar.write if self.bar is not None else print
+        self.sup = Supervisor(self.write)
+
+    def run(self) -> dict:
+        spec, run_dir = self.spec, self.run_dir
+        if self.options.resume:
+            self.evaluate = self.evaluate or _remembered(run_dir).get("evaluate")
+            check_resumable(run_dir, spec.world.agents)
+            if _nothing_left(spec, run_dir, self.evaluate):
+                log.info("%s is complete: nothing to resume", run_dir.path)
+                return self._unchanged()
+        _check_port_free(self.listen)
+        if not self.options.resume:  # this up creates the run: its spec, written once
+            run_dir.write_json(UP_FILE, {"evaluate": self.evaluate})
+            run_dir.write_spec(spec.to_toml())
+        self._secure()
+        t0 = time.perf_counter()
+        try:
+            self._start()
+            left = self._watch()
+        finally:
+            if self.bar is not None:
+                self.bar.close()
+            if self.options.viewer:
+                _stop_viewer(self.sup, self.write)
+            self.sup.stop()
+        restarts = {c.name: c.restarts for c in self.sup.children if c.restarts}
+        if restarts:
+            run_dir.write_json("restarts.json", restarts)
+        extra = {"left_after_training": left} if left else {}
+        return _finish(spec, run_dir, time.perf_counter() - t0, self.evaluate, extra=extra)
+
+    def _unchanged(self) -> dict:
+        report = json.loads((self.run_dir.path / "report.json").read_text())
+        if self.evaluate:
+            report["evaluation"] = _read_evaluation(self.spec, self.run_dir, self.evaluate)
+        report["unchanged"] = True
+        return report
+
+    def _secure(self) -> None:
+        """The Zenoh configs of a secure run (the certificates of a resumed one, or new)."""
+        opts, certs, secure = self.options, self.options.certs, self.options.secure
+        own = self.run_dir.path / "certs" / "certs.json"
+        if opts.resume and certs is None and own.is_file():
+            if json.loads(own.read_text()).get("topology") == "peer":
+                # peers of up's own making listen on ports that were free then: new
+                # certificates (and ports) for the same identities and topology
+                secure, self.mode = True, "peer"
+            else:
+                certs = self.run_dir.path / "certs"  # resumes with its own certificates
+        if secure or certs is not None:
+            self.listen = _tls_endpoint(self.listen)
+            self.configs = _secure_configs(self.spec, self.run_dir, self.listen, certs, self.mode)
+
+    def _argv(self, role: str, *args: str) -> list[str]:
+        return child_argv(role, *args, *self.configs.get(role, []),
+                          log_level=self.options.log_level)  # fmt: skip
+
+    def _start(self) -> None:
+        spec, run, sup = self.spec, self.spec.run.name, self.sup
+        connect = _connect_endpoint(self.listen)
+        runs_dir = str(self.options.runs_dir)
+        common = ["--run", run, "--runs-dir", runs_dir, "--connect", connect]
+        if self.mode == "client" and not self.configs:  # a secure run's configs say
+            common += ["--mode", "client"]
+        router = sup.start("router", self._argv("router", "--listen", self.listen, "--run", run,
+                                                "--runs-dir", runs_dir))  # fmt: skip
+        wait_until_listening(router, connect, 15.0)
+        if self.options.approximator:
+            sup.start("approximator", self._argv("approximator", *common))
+        if self.options.viewer:
+            argv = self._argv("viewer", "--id", "0", "--save", str(self.run_dir.path / "run.rrd"),
+                              "--no-exit-at-end", *common)  # fmt: skip
+            _wait_for_viewer(sup.start("viewer", argv), connect, Keys(run), self.configs,
+                             self.write)  # fmt: skip
+        spec_file = str(self.run_dir.path / "spec.toml")
+        world = ["--spec", spec_file, *common]
+        world += ["--resume"] if self.options.resume else []
+        world += ["--evaluate", self.evaluate] if self.evaluate else []
+        # the world writes the run directory under up's lock, handed down to it
+        sup.start("world", self._argv("world", *world), pass_fds=[self.lock.fd],
+                  env=self.lock.handed_down())  # fmt: skip
+        for i in range(spec.world.agents):
+            argv = child_argv("agent", "--id", str(i), "--spec", spec_file, *common,
+                              *self.configs.get(f"agent-{i}", []),
+                              log_level=self.options.log_level)  # fmt: skip
+            sup.start(f"agent-{i}", argv)
+        self.connect = connect
+
+    def _watch(self) -> dict[str, int]:
+        """Until every worker (world, agents) has exited, restarting what crashed; returns
+        the agents that left after training (not restarted)."""
+        spec, sup = self.spec, self.sup
+        workers = {"world"} | {f"agent-{i}" for i in range(spec.world.agents)}
+        viewer_conf = self.configs.get("viewer", [None, None])[1]
+        with _Progress(self.connect, Keys(spec.run.name), self.bar, viewer_conf) as watch:
+            rules = Restarts(
+                spec.supervision.restarts, spec.supervision.backoff, self.write,
+                over=lambda: watch.final_seen or _training_complete(spec, self.run_dir),
+            )  # fmt: skip
+
+            def watched(among: set[str]) -> set[str]:
+                # not the viewer (it never fails a run), nor what left after training, nor a
+                # world whose evaluation failed (training is over; the report says why)
+                world = sup.children[[c.name for c in sup.children].index("world")]
+                done = {"world"} if world.returncode == EVALUATION_FAILED else set()
+                return among - {"viewer"} - set(rules.left) - done
+
+            while not sup.all_exited(workers):
+                bad = sup.failed(watched({c.name for c in sup.children}))
+                if bad is not None:
+                    rules.handle(sup, bad)
+                time.sleep(0.1)
+            while (bad := sup.failed(watched(workers))) is not None:
+                if not (bad.name.startswith("agent-") and rules.over()):
+                    raise ChildFailed(f"{bad.name} exited with code {bad.returncode}")
+                rules.handle(sup, bad)  # not restarted: recorded
+        return rules.left
+
+
+def _connect_endpoint(listen: str) -> str:
+    """Where local children connect for a router listening on ``listen``."""
+    proto, _, addr = listen.partition("/")
+    host, _, port = addr.rpartition(":")
+    if host in ("0.0.0.0", "[::]", ""):
+        host = "127.0.0.1"
+    return f"{proto}/{host}:{port}"
+
+
+def _check_port_free(listen: str) -> None:
+    """``up`` starts its own router: SpecError if something listens on its port already
+    (another run's router, say), rather than running on what answers there."""
+    _, _, addr = listen.partition("/")
+    host, _, port = addr.rpartition(":")
+    if not port.isdigit() or int(port) == 0:
+        return
+    host = host.strip("[]")
+    probe = "127.0.0.1" if host in ("0.0.0.0", "") else "::1" if host == "::" else host
+    if port_taken(int(port), probe):
+        raise SpecError(
+            f"{listen} is taken: something listens there already (another run's router?); up "
+            "starts a router of its own: give --listen with a free port, or stop what listens"
+        )
 
 
 def _remembered(run_dir: RunDir) -> dict:
@@ -316,17 +316,25 @@ def _training_complete(spec: RunSpec, run_dir: RunDir) -> bool:
         return False
 
 
+def _local_complete(spec: RunSpec, run_dir: RunDir) -> bool:
+    """A finished ``train --local`` run (its report says so; it keeps no world checkpoints)."""
+    try:
+        report = json.loads((run_dir.path / "report.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return report.get("mode") == "local" and report.get("episodes") == spec.run.episodes
+
+
 def _nothing_left(spec: RunSpec, run_dir: RunDir, evaluate: str | None) -> bool:
-    return _training_complete(spec, run_dir) and (
-        not evaluate or (run_dir.path / f"eval-{evaluate}.json").is_file()
-    )
+    """Training is over, the evaluation asked for is written, and so is the report."""
+    trained = _training_complete(spec, run_dir) or _local_complete(spec, run_dir)
+    evaluated = not evaluate or (run_dir.path / f"eval-{evaluate}.json").is_file()
+    return trained and evaluated and (run_dir.path / "report.json").is_file()
 
 
-def _finish(
-    spec: RunSpec, run_dir: RunDir, seconds: float, evaluate, *, restarted, extra=None
-) -> dict:
+def _finish(spec: RunSpec, run_dir: RunDir, seconds: float, evaluate, *, extra=None) -> dict:
     """The report of the run as its processes left it on disk (also written)."""
-    report = report_from_run(spec, run_dir, seconds, whole_run_served=not restarted)
+    report = report_from_run(spec, run_dir, seconds)
     report.update(extra or {})
     if evaluate:
         report["evaluation"] = _read_evaluation(spec, run_dir, evaluate)
@@ -412,50 +420,11 @@ def check_resumable(run_dir: RunDir, agents: int) -> None:
              f"the checkpoint after episode {max(cps)}" if cps else "its start")  # fmt: skip
 
 
-def _restart_or_fail(
-    sup: Supervisor, child: Child, spec: RunSpec, write, over=lambda: False, left=None
-) -> None:
-    """Restart a crashed child (the world resumes from its newest checkpoint and rolls the
-    agents back to it; a restarted agent rejoins and the world rolls back), at most
-    ``supervision.restarts`` times each, after ``backoff`` seconds doubled each time.
-
-    Not an agent that exits once training is over (``over()``): its final snapshot is on
-    disk, and a new process cannot take up the evaluation in its place (the world ends the
-    evaluation with an error when an agent leaves it); it is recorded in ``left``."""
-    code = child.proc.returncode
-    if child.name.startswith("agent-") and left is not None and over():
-        write(f"[{child.name}] exited with code {code} after the run's last episode; not "
-              "restarted (its final snapshot is on disk)")  # fmt: skip
-        left[child.name] = code
-        return
-    limit = spec.supervision.restarts
-    if child.restarts >= limit or code == 2:  # 2: bad input or usage, a restart cannot help
-        raise ChildFailed(
-            f"{child.name} exited with code {code}"
-            + (f" after {child.restarts} restarts" if limit else "")
-            + "; its last lines:\n"
-            + "\n".join(f"  {line}" for line in child.tail)
-        )
-    delay = spec.supervision.backoff * 2**child.restarts
-    write(f"[{child.name}] exited with code {code}; restart {child.restarts + 1}/{limit} "
-          f"in {delay:.1f}s")  # fmt: skip
-    time.sleep(delay)
-    if child.name.startswith("agent-") and left is not None and over():
-        write(f"[{child.name}] not restarted after all: the run's last episode is over")
-        left[child.name] = code
-        return
-    argv = child.argv
-    if child.name == "world" and "--resume" not in argv:
-        argv = [*argv, "--resume"]
-    sup.restart(child, argv)
-
-
-def report_from_run(
-    spec: RunSpec, run_dir: RunDir, seconds: float, *, whole_run_served: bool = True
-) -> dict:
+def report_from_run(spec: RunSpec, run_dir: RunDir, seconds: float) -> dict:
     """The report of a finished distributed run, from what its processes left on disk;
-    ``seconds``: the wall clock of the whole ``up``; ``whole_run_served``: one world process
-    served every tick (no restart, no resume), so its stats time the training."""
+    ``seconds``: the wall clock of this ``up``.  Training speed and the bus figures are
+    those of every world process the run had (``whole_run`` of the world's stats: a resumed
+    or restarted run's too), not of this ``up`` alone."""
     env = spec.world.build(spec.world_seed())
     robots = [
         Robot(i, WoLFPHC.from_snapshot(run_dir.read_snapshot(i)), env.observation_space)
@@ -464,11 +433,13 @@ def report_from_run(
     records = run_dir.read_episodes()
     steps = sum(r["steps"] for r in records)
     world_stats = run_dir.path / "world-0.stats.json"
-    bus = json.loads(world_stats.read_text()) if world_stats.is_file() else None
-    # training speed over the world's serving time, not the whole of ``up`` (start-up,
-    # joining, fits, evaluation), unless that world's stats do not cover every tick
-    serving = bus.get("seconds") if bus and whole_run_served else None
-    training_seconds = serving or seconds
+    stats = json.loads(world_stats.read_text()) if world_stats.is_file() else None
+    bus = (stats.get("whole_run") or stats) if stats else None
+    if bus is not None:
+        bus = {k: v for k, v in bus.items() if k != "latency_histogram"}
+    # training speed over the worlds' serving time, not the whole of ``up`` (start-up,
+    # joining, fits, evaluation)
+    training_seconds = (bus.get("seconds") if bus else None) or seconds
     report = build_report(spec, env, robots, records, steps, training_seconds, mode="distributed")
     report["wall_seconds"] = round(seconds, 3)
     if bus is not None:
@@ -498,7 +469,7 @@ def _secure_configs(
             peers = {i: f"tls/127.0.0.1:{free_port()}" for i in identity_names(agents)[1:]}
         paths = make_certs(
             spec.run.name, run_dir.path / "certs", agents=agents, router_endpoint=listen,
-            peers=peers,
+            peers=peers, overwrite=True,
         )  # fmt: skip
         log.info("secure run (%s topology): certificates and Zenoh configs in %s", mode,
                  run_dir.path / "certs")  # fmt: skip

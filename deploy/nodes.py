@@ -9,6 +9,7 @@ leaves behind into the run directory.
 from __future__ import annotations
 
 import gc
+import json
 import logging
 import threading
 import time
@@ -20,13 +21,18 @@ from agents.process import AgentProcess
 from agents.robot import Robot
 from bus.keys import Keys
 from bus.run import WorldInfo
-from bus.session import open_session, query_one, wait_alive
+from bus.session import connect_endpoints, open_session, query_one, wait_alive
+from deploy.lifeline import watch_links
 from deploy.local import make_robot
+from deploy.rundirs import claim_run
 from deploy.spec import RunSpec, SpecError, spec_from_dict
+from deploy.supervisor import EVALUATION_FAILED
+from deploy.world_stats import whole_run
 from learner.wolf_phc import WoLFPHC
 from storage.rundir import RunDir
 from world.history import DEFAULT_LIMIT as DEFAULT_HISTORY
 from world.server import Evaluation, Timeouts, WorldServer
+from world.server.roster import PhaseStopped
 from world.spaces import MultiDiscrete
 
 log = logging.getLogger("wolfpack")
@@ -89,16 +95,20 @@ def run_router(
 
 class RunStore:
     """The world's run store (``world.server.RunStore``) in the run directory: the episode
-    log, the checkpoint file, the recoveries."""
+    log, the checkpoint file, the recoveries; ``on_checkpoint`` is called after each
+    checkpoint is recorded (off the tick)."""
 
-    def __init__(self, run_dir: RunDir, episodes) -> None:
+    def __init__(self, run_dir: RunDir, episodes, on_checkpoint=None) -> None:
         self.run_dir, self.episodes = run_dir, episodes
+        self.on_checkpoint = on_checkpoint
 
     def episode(self, summary) -> None:
         self.episodes.append(summary.to_dict())
 
     def checkpoint(self, episode: int, tick: int) -> None:
         self.run_dir.write_checkpoint(episode, tick)
+        if self.on_checkpoint is not None:
+            self.on_checkpoint()
 
     def checkpoints(self) -> dict[int, int]:
         return self.run_dir.read_checkpoints()
@@ -126,6 +136,25 @@ def world_info(spec: RunSpec, env, evaluation: dict | None = None) -> WorldInfo:
     )
 
 
+class EvaluationFailed(RuntimeError):
+    """Training is over and the evaluation after it failed (``eval-<starts>.json`` says
+    why): exit code 3, which ``up`` does not restart."""
+
+    exit_code = EVALUATION_FAILED
+
+
+class NoModels(PhaseStopped):
+    """The approximator service could not be reached or could not fit the evaluation's
+    models: the evaluation stops before its passes (rows equal to the tables' own would
+    pass for results)."""
+
+
+APPROXIMATOR_WAIT = 20.0
+"""Seconds the world waits for the approximator service before the evaluation's fits."""
+ALONE_FOR = 10.0
+"""Seconds a world or agent goes on with no router and no peer before it gives up."""
+
+
 def run_world(
     spec: RunSpec,
     conf: zenoh.Config,
@@ -133,42 +162,57 @@ def run_world(
     *,
     timeouts: Timeouts = Timeouts(),  # noqa: B008 (frozen)
     resume: bool = False,
+    overwrite: bool = False,
     history_limit: int = DEFAULT_HISTORY,
     evaluate: str | None = None,
+    approximator_wait: float = APPROXIMATOR_WAIT,
 ) -> dict:
-    """The world of ``spec``.  ``resume``: continue the run in ``runs_dir`` from its newest
-    consistent checkpoint (rolling back every agent to it), or from its start if it has none.
-    ``evaluate`` (a start set): after training, fit kernel and MLP on the approximator
-    service and play the evaluation phase with the agent processes (``eval-<starts>.json``,
-    what ``wolfpack eval`` writes)."""
+    """The world of ``spec``, writing its run directory under the directory's lock (its
+    own, or the one ``up`` handed down).  ``resume``: continue the run in ``runs_dir`` from
+    its newest consistent checkpoint (rolling back every agent to it), or from its start if
+    it has none; ``overwrite``: clear a run of that name first (a new run's name must be
+    free).  ``evaluate`` (a start set): after training, fit kernel and MLP on the
+    approximator service (waiting ``approximator_wait`` seconds for it) and play the
+    evaluation phase with the agent processes (``eval-<starts>.json``, what ``wolfpack
+    eval`` writes); EvaluationFailed if it could not be played."""
+    run_dir = RunDir(runs_dir / spec.run.name)
+    with claim_run(run_dir, resume=resume, overwrite=overwrite,
+                   command=f"wolfpack world --run {spec.run.name}") as lock:  # fmt: skip
+        if not resume and not lock.inherited:  # this world creates the run
+            run_dir.write_spec(spec.to_toml())
+        return _serve_world(spec, conf, run_dir, timeouts=timeouts, resume=resume,
+                            history_limit=history_limit, evaluate=evaluate,
+                            approximator_wait=approximator_wait)  # fmt: skip
+
+
+def _serve_world(spec, conf, run_dir: RunDir, *, timeouts, resume, history_limit, evaluate,
+                 approximator_wait) -> dict:  # fmt: skip
     keys = Keys(spec.run.name)
     worlds = spec.world.build_replicas(spec.world_seed())
     env = worlds[0]
-    run_dir = RunDir(runs_dir / spec.run.name)
     keep = 0
     if resume:
         cps = run_dir.read_checkpoints()  # a damaged file fails here, naming itself
         keep = max(cps, default=0)
         log.info("resuming %s: checkpoints at episodes %s", spec.run.name, sorted(cps) or "none")
-    run_dir.write_spec(spec.to_toml())
+    stats_file = _WorldStatsFile(run_dir, resume)
     plan = None
     if evaluate is not None:
         from deploy.evaluation import evaluation_plan, evaluation_worlds
 
         plan = evaluation_plan(spec, env, evaluate, ("qtable", "kernel", "mlp"))
     with run_dir.episodes_writer(keep) as episodes, open_session(conf) as session:
+        links = watch_links(session, connect_endpoints(conf), alone_for=ALONE_FOR, what="the world")
         evaluation = None
         if plan is not None:
-            evaluation = Evaluation(
-                plan, evaluation_worlds(spec, plan),
-                **_evaluation_hooks(spec, env, run_dir, session, keys, plan),
-            )  # fmt: skip
+            hooks = _evaluation_hooks(spec, env, run_dir, session, keys, plan, approximator_wait)
+            evaluation = Evaluation(plan, evaluation_worlds(spec, plan), **hooks)
         server = WorldServer(
             session,
             keys,
             worlds,
             world_info(spec, env, None if plan is None else plan.announcement()),
-            store=RunStore(run_dir, episodes),
+            store=RunStore(run_dir, episodes, on_checkpoint=lambda: stats_file.write(server)),
             timeouts=timeouts,
             checkpoint_every=spec.checkpoint_every,
             resume=resume,
@@ -180,8 +224,8 @@ def run_world(
             settle_heap()
             stats = server.run()
         finally:
-            extra = {"history_queries": server.history_queries, "peak_rss_kib": peak_rss_kib()}
-            run_dir.write_stats("world", 0, {**server.stats.to_dict(), **extra})
+            links.set()
+            stats_file.write(server, final=True)
     s = stats.to_dict()
     log.info(
         "run %s done: %d episodes, %d ticks, %.0f ticks/s, tick p50 %s us p99 %s us, "
@@ -189,16 +233,71 @@ def run_world(
         spec.run.name, s["episodes"], s["ticks"], s["ticks_per_second"] or 0,
         s["tick_latency_us"]["p50"], s["tick_latency_us"]["p99"], s["resends"], s["drops"] or 0,
     )  # fmt: skip
+    if plan is not None:
+        failed = _evaluation_failed(run_dir, plan.starts_name)
+        if failed:
+            raise EvaluationFailed(f"the evaluation failed: {failed}")
     return s
 
 
-APPROXIMATOR_WAIT = 60.0
-"""Seconds the world waits for the approximator service before the evaluation's fits."""
+def _evaluation_failed(run_dir: RunDir, starts: str) -> str | None:
+    from deploy.eval_report import evaluation_failure
+
+    path = run_dir.path / f"eval-{starts}.json"
+    try:
+        ev = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        return f"no evaluation was recorded ({path}: {exc})"
+    return evaluation_failure(ev)
 
 
-def _evaluation_hooks(spec: RunSpec, env, run_dir: RunDir, session, keys: Keys, plan) -> dict:
+class _WorldStatsFile:
+    """``world-0.stats.json``: this world's figures and the whole run's
+    (:mod:`deploy.world_stats`), rewritten at checkpoints (at most every ``every`` seconds)
+    and when the world stops."""
+
+    def __init__(self, run_dir: RunDir, resume: bool, every: float = 5.0) -> None:
+        self.run_dir, self.every = run_dir, every
+        self.earlier = _earlier_world_stats(run_dir) if resume else None
+        self._last = time.monotonic()
+
+    def write(self, server: WorldServer, *, final: bool = False) -> None:
+        now = time.monotonic()
+        if not final and now - self._last < self.every:
+            return
+        self._last = now
+        mine = server.stats.to_dict()
+        seconds = server.serving_seconds()
+        mine.update(
+            seconds=round(seconds, 3),
+            ticks_per_second=round(mine["ticks"] / seconds, 1) if seconds else None,
+            drops=server.drops.as_dict(),
+            history_queries=server.history_queries,
+            peak_rss_kib=peak_rss_kib(),
+        )
+        mine["whole_run"] = whole_run(mine, server.stats.tick_seconds[:], self.earlier)
+        self.run_dir.write_stats("world", 0, mine)
+
+
+def _earlier_world_stats(run_dir: RunDir) -> dict | None:
+    """The whole run's figures so far, from the stats file of the world this one resumes."""
+    p = run_dir.path / "world-0.stats.json"
+    try:
+        doc = json.loads(p.read_text())
+    except FileNotFoundError:
+        return None
+    except ValueError:
+        log.warning("%s is not JSON: the report will count this world's figures only", p)
+        return None
+    return doc.get("whole_run") or doc  # a file of a build before whole_run: one process
+
+
+def _evaluation_hooks(
+    spec: RunSpec, env, run_dir: RunDir, session, keys: Keys, plan, approximator_wait: float
+) -> dict:
     """The world's side of the evaluation: fit the plan's models on the approximator service
-    (over the world's session) before the passes, write ``eval-<starts>.json`` after them."""
+    (over the world's session) before the passes, write ``eval-<starts>.json`` after them.
+    A service that is not there, or cannot fit, stops the evaluation (NoModels)."""
     from approximator.client import ApproximatorClient, ServiceError
     from deploy.eval_report import loop_results, write_evaluation
 
@@ -208,20 +307,17 @@ def _evaluation_hooks(spec: RunSpec, env, run_dir: RunDir, session, keys: Keys, 
         methods = [m for m in plan.methods if m != "qtable"]
         try:
             # it may still be starting (a resumed run has no training to wait through)
-            if not wait_alive(session, keys.alive("approximator", 0), timeout=APPROXIMATOR_WAIT):
+            alive = keys.alive("approximator", 0)
+            if not wait_alive(session, alive, timeout=approximator_wait):
                 raise ServiceError(
-                    "no-service", f"no approximator service on {keys.root} "
-                    f"(alive/approximator/0) within {APPROXIMATOR_WAIT:.0f}s",
+                    "no-service", f"no approximator service on {keys.root} ({alive} "
+                    f"announced by no one within {approximator_wait:g}s; start `wolfpack "
+                    f"approximator --run {spec.run.name}`)",
                 )  # fmt: skip
             fit = ApproximatorClient(session, keys).fit(methods, timeout=300)
         except ServiceError as exc:
-            log.warning(
-                "no models for the evaluation (%s): the robots will use their own "
-                "tables where they ask",
-                exc,
-            )
             fits.append({"error": str(exc), "reason": exc.reason})
-            return
+            raise NoModels(f"the approximator fitted no models ({exc})") from None
         for m in fit.models:
             log.info(
                 "fitted %s v%d on %d samples in %.2f s (training accuracy %.3f)",
@@ -271,6 +367,8 @@ def run_agent(
 ) -> dict:
     keys = Keys(run)
     with open_session(conf) as session:
+        links = watch_links(session, connect_endpoints(conf), alone_for=ALONE_FOR,
+                            what=f"agent {agent_id}")  # fmt: skip
         log.info("agent %d: asking %s", agent_id, keys.world_info)
         info = query_one(session, keys.world_info, WorldInfo.decode, timeout=info_timeout)
         spec = resolve_agent_spec(info, spec)
@@ -304,6 +402,7 @@ def run_agent(
             settle_heap()
             stats = proc.run()
         finally:
+            links.set()
             run_dir.write_stats("agent", agent_id, {**proc.stats(), "peak_rss_kib": peak_rss_kib()})
     log.info(
         "agent %d done: %d episodes, %d states, %d snapshots, drops %s",
@@ -370,17 +469,26 @@ def run_viewer(
     """A viewer of ``run``: its recording goes to ``sinks`` (:class:`viewer.sinks.Sinks`);
     with ``runs_dir`` it leaves ``viewer-<ident>.stats.json`` in the run directory (ticks
     drawn and missed, drops, CPU seconds, peak RSS)."""
-    from viewer.bridge import ViewerBridge
-    from viewer.sinks import finalize_recording, open_recording
-
     keys = Keys(run)
     cpu0 = time.process_time()
-    rec, notes = open_recording(run, sinks)
+    bridge = None
+    # the bus first: an endpoint that cannot be reached is said before Rerun is even loaded
+    session = open_session(conf)
+    try:
+        from viewer.sinks import quiet_rerun_file_sink
+
+        quiet_rerun_file_sink()  # before rerun is imported
+        from viewer.bridge import ViewerBridge
+        from viewer.sinks import finalize_recording, open_recording
+
+        rec, notes = open_recording(run, sinks)
+    except BaseException:
+        session.close()
+        raise
     for note in notes:
         announce(f"viewer {ident}: {note}")
-    bridge = None
     try:
-        with open_session(conf) as session:
+        with session:
             bridge = ViewerBridge(
                 session, keys, rec, ident=ident, join_timeout=join_timeout, exit_at_end=exit_at_end
             )

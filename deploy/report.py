@@ -66,7 +66,7 @@ def format_report(report: dict, env: World | None = None) -> str:
     lines = [
         f"run {report['run']}  ({report['agents']} agents, {report['episodes']} episodes, "
         f"seed {report['seed']}, {report['mode']})",
-        f"  training steps           {t['steps']:,}  ({t['steps_per_second']:,.0f} steps/s"
+        f"  training steps           {t['steps']:,}  ({_rate(t['steps_per_second'])} steps/s"
         + (
             f" over {t['seconds']:.1f} s of training; {report['wall_seconds']:.1f} s in all)"
             if "wall_seconds" in report
@@ -102,6 +102,31 @@ def format_report(report: dict, env: World | None = None) -> str:
         lines.append(f"  greedy path ({caption}):")
         lines += ["      " + row for row in rows]
     return "\n".join(lines)
+
+
+def _rate(v) -> str:
+    return "-" if v is None else f"{v:,.0f}"
+
+
+def _us(v) -> str:
+    return "-" if v is None else f"{v} us"
+
+
+def bus_figures(bus: dict) -> str:
+    """The bus line of a report: ticks/s, tick latency, resends and drops of every world
+    process the run had (``whole_run``)."""
+    lat = bus.get("tick_latency_us") or {}
+    drops = sum((bus.get("drops") or {}).values())
+    worlds = bus.get("processes", 1)
+    over = f" (over {worlds} world processes)" if worlds > 1 else ""
+    return (
+        f"{_rate(bus.get('ticks_per_second'))} ticks/s, tick latency p50 {_us(lat.get('p50'))}, "
+        f"p99 {_us(lat.get('p99'))}, {bus.get('resends', 0)} resends, {drops} drops{over}"
+    )
+
+
+def format_bus(bus: dict) -> str:
+    return f"  bus                      {bus_figures(bus)}"
 
 
 # -- report.md ------------------------------------------------------------------------------
@@ -166,7 +191,7 @@ def _markdown(run_dir, report, records, pngs, evaluations) -> list[str]:
         "",
     ]
     rows = [
-        ("training steps", f"{t['steps']:,} ({t['steps_per_second']:,.0f} steps/s)"),
+        ("training steps", f"{t['steps']:,} ({_rate(t['steps_per_second'])} steps/s)"),
         ("deliveries in training", f"{t['deliveries']}/{report['episodes']}"),
     ]
     conv = report.get("convergence", {})
@@ -184,10 +209,7 @@ def _markdown(run_dir, report, records, pngs, evaluations) -> list[str]:
                                             for a in report["learners"])))  # fmt: skip
     bus = report.get("bus")
     if bus:
-        lat = bus["tick_latency_us"]
-        rows.append(("bus", f"{bus['ticks_per_second']:,.0f} ticks/s, tick p50 {lat['p50']} us, "
-                     f"p99 {lat['p99']} us, {bus['resends']} resends, "
-                     f"{sum(bus['drops'].values())} drops"))  # fmt: skip
+        rows.append(("bus", bus_figures(bus)))
     lines += [*_table(rows), ""]
     if "learning" in pngs:
         lines += ["## Learning curves", "", f"![learning curves]({pngs['learning']})", ""]

@@ -20,9 +20,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import tomllib
 import zlib
 from dataclasses import asdict, dataclass, field, fields, replace
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +33,8 @@ from bus.keys import check_run
 from learner.wolf_phc import WoLFPHCConfig
 from world.config import WorldConfig
 from world.shaping import SHAPINGS, PotentialShaping
+
+log = logging.getLogger("wolfpack.spec")
 
 
 class SpecError(ValueError):
@@ -265,27 +269,69 @@ def _type_ok(value: object, annotation: str) -> bool:
     return False
 
 
+def builtin_specs() -> list[str]:
+    """The names of the specs that ship with wolfpack (``deploy/specs/*.toml``)."""
+    d = resources.files("deploy") / "specs"
+    return sorted(p.name.removesuffix(".toml") for p in d.iterdir() if p.name.endswith(".toml"))
+
+
+def resolve_spec_path(name_or_path: str | Path) -> Path:
+    """A spec by path, or a built-in one by name (``grid-paper``); SpecError naming both
+    kinds if it is neither."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    if p.suffix != ".toml" and "/" not in str(name_or_path):
+        res = resources.files("deploy") / "specs" / f"{name_or_path}.toml"
+        if res.is_file():
+            return Path(str(res))
+    raise SpecError(
+        f"spec not found: {name_or_path} (give a path or a built-in name: "
+        f"{', '.join(builtin_specs())})"
+    )
+
+
 def load_spec(path: str | Path) -> RunSpec:
-    p = Path(path)
-    if not p.is_file():
-        raise SpecError(f"spec file not found: {p}")
+    """The spec in TOML file ``path``, or the built-in spec of that name (``grid-paper``,
+    see :func:`builtin_specs`).  A layout file it names by a relative path is read from the
+    spec file's directory; the resolved spec holds its absolute path."""
+    p = resolve_spec_path(path)
     try:
         data = tomllib.loads(p.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise SpecError(f"{p}: not valid TOML: {exc}") from exc
+    world = data.get("world")
+    if isinstance(world, dict) and isinstance(world.get("layout"), str):
+        world["layout"] = _layout_beside(world["layout"], p)
     spec = spec_from_dict(data, str(p))
-    _check_layout(spec, p)
-    return _coerce_floats(spec)
+    return _coerce_floats(_check_layout(spec, p))
 
 
-def _check_layout(spec: RunSpec, source: Path) -> None:
-    """A spec naming a layout file that cannot be used fails when it is loaded."""
+def _layout_beside(layout: str, spec_file: Path) -> str:
+    """A layout file named relative to the spec, as an absolute path (built-in names and
+    absolute paths as they are)."""
+    q = Path(layout)
+    if q.is_absolute() or not (q.suffix == ".toml" or "/" in layout):
+        return layout
+    return str((spec_file.parent / q).resolve())
+
+
+def _check_layout(spec: RunSpec, source: Path) -> RunSpec:
+    """A spec naming a layout file that cannot be used fails when it is loaded; its
+    ``obstacles`` (a random layout's count) is the layout file's own."""
     if spec.world.layout == "random":
-        return
+        return spec
     try:
-        spec.world.load_layout()
+        layout = spec.world.load_layout()
     except (ValueError, FileNotFoundError) as exc:
         raise SpecError(f"{source}: world.layout = {spec.world.layout!r}: {exc}") from None
+    count = spec.world.layout_obstacles(layout)
+    if count is None or spec.world.obstacles == count:
+        return spec
+    # specs resolved before obstacles followed the layout say 6 (the random layouts')
+    log.warning("%s: world.obstacles = %s is the layout's own, %d (obstacles sets a random "
+                "layout's count only)", source, spec.world.obstacles, count)  # fmt: skip
+    return replace(spec, world=replace(spec.world, obstacles=count))
 
 
 def _coerce_floats(spec: RunSpec) -> RunSpec:

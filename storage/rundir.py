@@ -17,13 +17,16 @@ before they acknowledge the episode's end, the world writes its entry after ever
 so the world's newest entry is one every agent holds (see the README's recovery contract).
 
 Every file is written atomically (temporary file, fsync, rename), so a reader never sees a
-half-written snapshot, even if the writer dies.
+half-written snapshot, even if the writer dies; with the mode of a file created by ``open``
+(0666 less the umask, 0644 usually).  One process writes a run directory at a time: the
+lock of :mod:`storage.lock`.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -44,6 +47,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp's is 0600: a file like any other
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -59,9 +63,50 @@ def _atomic_write(path: Path, data: bytes) -> None:
         os.close(dfd)
 
 
+def _umask() -> int:
+    """This process's umask, read without changing it (os.umask would, for every thread)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+RUN_MARKS = ("spec.toml", "episodes.jsonl", "world-0.checkpoints.json", "report.json")
+"""Files that make a directory a run (a service's cache or a lock file alone do not)."""
+
+
 class RunDir:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    def holds_a_run(self) -> bool:
+        """Whether a run has been written here (its spec, episodes, checkpoints, report or
+        snapshots), as opposed to a directory that is missing, empty or holds only a lock."""
+        if any((self.path / m).is_file() for m in RUN_MARKS):
+            return True
+        return any(self.path.glob("agent-*/snapshot*.msgpack"))
+
+    def clear(self, keep: tuple[str, ...] = ()) -> None:
+        """Remove everything in the directory but the names in ``keep`` (``--overwrite``)."""
+        if not self.path.is_dir():
+            return
+        for p in self.path.iterdir():
+            if p.name in keep:
+                continue
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
 
     def agent_dir(self, agent_id: int) -> Path:
         return self.path / f"agent-{agent_id}"

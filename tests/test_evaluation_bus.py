@@ -255,7 +255,7 @@ def test_resume_of_a_run_stopped_during_its_evaluation_evaluates_without_retrain
     episodes = (rd.path / "episodes.jsonl").read_bytes()
     snapshots = {p.name: p.read_bytes() for p in rd.agent_dir(0).glob("*.msgpack")}
 
-    resumed = Up(tmp_path, "unused", "--resume", str(rd.path))
+    resumed = Up(tmp_path, None, "--resume", str(rd.path))
     assert resumed.finish(180) == 0, resumed.text()
     out = resumed.text()
     assert "steps answered by the approximator" in out, out

@@ -30,13 +30,15 @@ from test_distributed import assert_same_snapshots, strip_greedy, train_locally
 class Up:
     """A background `wolfpack up` and handles on its children."""
 
-    def __init__(self, tmp_path: Path, run: str, *args: str) -> None:
+    def __init__(self, tmp_path: Path, run: str | None, *args: str) -> None:
+        """``run``: the run's name; None with ``--resume DIR`` in ``args`` (its own)."""
         self.port = free_port()
-        self.run = RunDir(tmp_path / run)
-        self.log = tmp_path / f"{run}.log"
+        self.run = RunDir(tmp_path / run if run else args[list(args).index("--resume") + 1])
+        self.log = tmp_path / (f"{run}.log" if run else f"{self.run.path.name}.resumed.log")
+        named = ("--run", run, "--runs-dir", str(tmp_path)) if run else ()
         self.proc = subprocess.Popen(
-            wolfpack_argv("up", "--run", run, "--runs-dir", str(tmp_path), "--listen",
-                          f"tcp/127.0.0.1:{self.port}", "--no-progress", *args),
+            wolfpack_argv("up", *named, "--listen", f"tcp/127.0.0.1:{self.port}",
+                          "--no-progress", *args),
             cwd=tmp_path, stdout=self.log.open("w"), stderr=subprocess.STDOUT,
             env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])}, start_new_session=True,
             preexec_fn=sigint_default,

@@ -365,7 +365,7 @@ def test_a_secure_evaluation_gives_the_plain_runs_figures(tmp_path):
 def test_an_evaluation_whose_models_cannot_be_fitted_fails_the_run(tmp_path):
     """The same secure run with a router whose rules deny the world's fit query (an ACL
     edited by hand, or a stale one): up says so first and exits 1, and report.md says so on
-    its first lines; the rows the approximator could not serve are the tables' own."""
+    its first lines; no pass is played without models (its rows would be the tables')."""
     certs = tmp_path / "certs"
     port = free_port()
     endpoint = f"tls/127.0.0.1:{port}"
@@ -393,8 +393,8 @@ def test_an_evaluation_whose_models_cannot_be_fitted_fails_the_run(tmp_path):
     assert up.returncode == 1, up.stdout + up.stderr
     assert "EVALUATION FAILED: the approximator fitted no models" in up.stdout, up.stdout
     assert "wolfpack up: the evaluation failed" in up.stderr
+    assert "[world] exited with code 3" not in up.stdout and "restart 1/" not in up.stdout
     report = (tmp_path / "denied" / "report.md").read_text().splitlines()
     assert report[2].startswith("**The evaluation `eval-bottom-row.json` failed"), report[:4]
     ev = json.loads((tmp_path / "denied" / "eval-bottom-row.json").read_text())
-    by = {m["method"]: m for m in ev["methods"]}
-    assert by["kernel"]["steps_by_start"] == by["qtable"]["steps_by_start"]
+    assert ev["methods"] == [], ev["methods"]  # no rows that are the tables' own

@@ -6,9 +6,11 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 from urllib.parse import quote
 
-import rerun as rr
+if TYPE_CHECKING:
+    import rerun as rr
 
 log = logging.getLogger("wolfpack.viewer")
 
@@ -35,9 +37,24 @@ class Sinks:
                 )
 
 
+QUIET_FILE_SINK = "re_log_encoding::rrd::file_sink=error"
+"""Rerun's log filter for its file sink: our recordings are streamed without a footer on
+purpose (finalize_recording adds it), so its warning that they have none is noise."""
+
+
+def quiet_rerun_file_sink() -> None:
+    """Before rerun is imported (its Rust logger reads RUST_LOG once): keep the file sink's
+    footer warning out of the output, unless the user set RUST_LOG."""
+    import os
+
+    os.environ.setdefault("RUST_LOG", f"warn,{QUIET_FILE_SINK}")
+
+
 def open_recording(run: str, sinks: Sinks) -> tuple[rr.RecordingStream, list[str]]:
     """A recording of run ``run`` streaming to every sink; returns it and what to tell the
     user (the web viewer's address, the file)."""
+    import rerun as rr  # here, not at import: `wolfpack viewer` checks its bus first
+
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=run)
     out, notes = [], []
     if sinks.save is not None:

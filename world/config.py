@@ -28,7 +28,7 @@ _ONLY = {
     "tests_share": "arena",
 }
 _DEFAULTS = {
-    "grid": {"max_steps": 500, "obstacles": 6},
+    "grid": {"max_steps": 500},
     "arena": {
         "max_steps": 2000,
         "observation": "joint",
@@ -40,6 +40,7 @@ _DEFAULTS = {
     },
 }
 _MAX_AGENTS = {"grid": MAX_AGENTS, "arena": 8}
+RANDOM_OBSTACLES = 6  # a random grid layout's, unless the spec says
 _FLOATS = ("sensor_noise", "bearing_noise", "collision_reward", "start_clearance", "tests_share")
 
 
@@ -50,8 +51,9 @@ class WorldConfig:
 
     ``layout`` is a built-in name (``paper``: ``world/layouts/paper.toml`` for the grid,
     ``world/arenas/paper.toml`` for the arena), a path to a layout TOML file, or (grid)
-    ``random``: a solvable random layout of ``obstacles`` obstacles drawn from
-    ``layout_seed``, or from the run seed if unset.  ``max_steps`` defaults to 500 (grid) and
+    ``random``: a solvable random layout of ``obstacles`` obstacles (default 6) drawn from
+    ``layout_seed``, or from the run seed if unset; with a layout file ``obstacles`` is that
+    file's count.  ``max_steps`` defaults to 500 (grid) and
     2,000 (arena).  Arena only: ``observation`` (``joint``: the 16 values of eq. 25;
     ``local``: a robot's own 8 and its teammates' grasp flags), ``starts`` (``random``,
     ``tests``, ``test1``..``test3``, or ``mix``: a share ``tests_share``, default 0.25, of the
@@ -90,6 +92,8 @@ class WorldConfig:
         for key, value in _DEFAULTS[self.kind].items():
             if getattr(self, key) is None:
                 object.__setattr__(self, key, value)
+        if self.kind == "grid" and self.obstacles is None:
+            object.__setattr__(self, "obstacles", self._default_obstacles())
         for key in _FLOATS:  # TOML writes 1 for 1.0: keep digests independent of that
             if getattr(self, key) is not None:
                 object.__setattr__(self, key, float(getattr(self, key)))
@@ -138,6 +142,23 @@ class WorldConfig:
         for key in ("sensor_noise", "bearing_noise"):
             if getattr(self, key) < 0:
                 raise ValueError(f"world.{key} must be >= 0, got {getattr(self, key)}")
+
+    def _default_obstacles(self) -> int | None:
+        """A random layout's count, or the layout file's own (None if it cannot be read:
+        loading the spec then says why)."""
+        if self.layout == "random":
+            return RANDOM_OBSTACLES
+        try:
+            return self.layout_obstacles(load_layout(self.layout))
+        except (ValueError, OSError):
+            return None
+
+    def layout_obstacles(self, layout) -> int | None:
+        """How many obstacles ``layout`` (this config's, loaded) has: the grid's; None for a
+        random layout (drawn from ``obstacles``) or another kind's."""
+        if self.kind != "grid" or self.layout == "random":
+            return None
+        return len(layout.obstacles)
 
     def load_layout(self) -> object:
         """The layout this config names (FileNotFoundError, ValueError if unusable)."""

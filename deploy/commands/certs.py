@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from deploy.commands.common import at_least
 from deploy.spec import check_run_name
 
 
@@ -22,7 +23,7 @@ def add_certs(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--run", required=True, metavar="NAME", help="the run the certificates are for")
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory")
-    p.add_argument("--agents", type=int, default=2, help="number of agents (default 2)")
+    p.add_argument("--agents", type=at_least(1), default=2, help="number of agents (default 2)")
     p.add_argument(
         "--host",
         action="append",
@@ -35,7 +36,12 @@ def add_certs(sub: argparse._SubParsersAction) -> None:
         metavar="tls/HOST:PORT",
         help="the router's endpoint in the configs (default tls/<first host>:7447)",
     )
-    p.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    p.add_argument("--days", type=at_least(1), default=365, help="validity in days (default 365)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="DIR holds a CA already: replace it and every key (refused without this)",
+    )
     p.add_argument(
         "--peer",
         action="store_true",
@@ -69,7 +75,7 @@ def cmd_certs(args: argparse.Namespace) -> int:
             peers[ident] = endpoint
     paths = make_certs(
         args.run, args.out, agents=agents, hosts=hosts, router_endpoint=args.endpoint,
-        days=args.days, peers=peers,
+        days=args.days, peers=peers, overwrite=args.overwrite,
     )  # fmt: skip
     print(f"CA and {len(paths)} identities of run {args.run} in {args.out} "
           f"({'peers' if peers is not None else 'clients of the router'}):")  # fmt: skip

@@ -7,8 +7,10 @@ import argparse
 from pathlib import Path
 
 from bus.session import add_session_args
+from deploy.commands.common import at_least
 from deploy.commands.service import open_client
-from deploy.spec import check_run_name, load_spec
+from deploy.eval_report import evaluation_failure
+from deploy.spec import load_spec
 
 
 def add_eval(sub: argparse._SubParsersAction) -> None:
@@ -23,7 +25,12 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
         "directory. Models: over the bus with --bus (approximator/act, the spec's timeout), "
         "else the service's saved models, else fitted in this process.",
     )
-    p.add_argument("--run", metavar="NAME", required=True)
+    p.add_argument(
+        "--run",
+        metavar="RUN",
+        required=True,
+        help="the run: its directory (e.g. runs/NAME) or its name in --runs-dir",
+    )
     p.add_argument("--runs-dir", default="runs", type=Path, help="run directories (default ./runs)")
     p.add_argument(
         "--starts",
@@ -31,8 +38,15 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
         "random and their -noisy variants, played with sensor noise) or, on the grid, "
         "random-free (default: bottom-row on the grid, tests in the arena)",
     )
-    p.add_argument("--count", type=int, default=100, help="random-free: how many starts")
-    p.add_argument("--method", choices=["qtable", "kernel", "mlp", "all"], default="all")
+    p.add_argument(
+        "--count", type=at_least(1), default=100, help="random-free: how many starts (default 100)"
+    )
+    p.add_argument(
+        "--method",
+        choices=["qtable", "kernel", "mlp", "all"],
+        default="all",
+        help="which methods to evaluate (default all: the tables alone, kernel, mlp)",
+    )
     p.add_argument(
         "--ask", choices=["unvisited", "uninformed"], help="when robots ask (default: the spec's)"
     )
@@ -43,26 +57,31 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
         help="loop escape: a robot that sees a joint state again for the k-th time in an "
         "episode shifts its greedy action by k (not the paper's policy; reported as such)",
     )
-    p.add_argument("--timeout", type=float, help="with --bus: seconds per query (spec's)")
+    p.add_argument(
+        "--timeout", type=float, metavar="SECONDS",
+        help="with --bus: seconds a robot waits for each answer (default: the spec's)",
+    )  # fmt: skip
     p.add_argument("--png", type=Path, help="where to draw the paths (default in the run dir)")
     add_session_args(p, default_mode="client")
     p.set_defaults(func=cmd_eval)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from deploy.evaluation import run_evaluation
-    from storage.rundir import RunDir
+    from deploy.rundirs import resolve_run
 
-    check_run_name(args.run)
-    run_dir = RunDir(args.runs_dir / args.run)
+    run_dir = resolve_run(args.run, args.runs_dir)
     spec = load_spec(run_dir.path / "spec.toml")
+    args.run = spec.run.name  # the bus's run name, for --bus
     methods = ["qtable", "kernel", "mlp"] if args.method == "all" else [args.method]
     if args.starts is None:
         args.starts = "tests" if spec.world.kind == "arena" else "bottom-row"
     session = client = None
     if args.bus:
         session, client = open_client(args)
+        _check_service(session, client, args)
     try:
+        from deploy.evaluation import run_evaluation  # after the bus: its errors come first
+
         report = run_evaluation(
             spec, run_dir, methods=methods, starts=args.starts, count=args.count,
             ask=args.ask, client=client, timeout=args.timeout,
@@ -71,6 +90,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     finally:
         if session is not None:
             session.close()
+    failed = evaluation_failure(report)
+    if failed:
+        report["table"] = f"EVALUATION FAILED: {failed}\n{report['table']}"
     print(report["table"])
     if "png" in report:
         print(f"  paths drawn in {report['png']}")
@@ -79,4 +101,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
         write_run_report(run_dir, spec.world.build(spec.world_seed()))
         print(f"  report                   {run_dir.path / 'report.md'}")
-    return 0
+    return 1 if failed else 0
+
+
+SERVICE_WAIT = 5.0
+"""Seconds ``eval --bus`` waits for the run's approximator service to be there."""
+
+
+def _check_service(session, client, args) -> None:
+    """``eval --bus`` needs the service: without it every answer would be the tables' own."""
+    from bus.session import wait_alive
+
+    alive = client.keys.alive("approximator", 0)
+    if not wait_alive(session, alive, timeout=SERVICE_WAIT):
+        session.close()
+        raise ConnectionError(
+            f"no approximator service serves {client.keys.root} (no {alive} within "
+            f"{SERVICE_WAIT:g}s): start `wolfpack approximator --run {args.run}` on the run's "
+            "bus, or evaluate without --bus"
+        )

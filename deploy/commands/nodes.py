@@ -7,8 +7,15 @@ import argparse
 from pathlib import Path
 
 from bus.session import add_session_args
-from deploy.commands.common import add_seconds, add_spec_args, spec_from_args
+from deploy.commands.common import (
+    add_seconds,
+    add_spec_args,
+    at_least,
+    resumed_spec,
+    spec_from_args,
+)
 from deploy.spec import SpecError, check_run_name
+from storage.rundir import RunDir
 
 
 def add_router(sub: argparse._SubParsersAction) -> None:
@@ -49,11 +56,18 @@ def add_world(sub: argparse._SubParsersAction) -> None:
         "--resume",
         action="store_true",
         help="continue the run in RUNS_DIR/NAME from its newest consistent checkpoint "
-        "(every agent is rolled back to it), or from the start if it has none",
+        "(every agent is rolled back to it), or from the start if it has none; the spec is "
+        "the run's own (spec.toml)",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="a run of this name exists: clear its directory and start it again (without "
+        "this, or --resume, an existing run name is refused)",
     )
     p.add_argument(
         "--history-episodes",
-        type=int,
+        type=at_least(1),
         default=50_000,
         metavar="N",
         help="episode summaries world/history keeps for late viewers (default 50000, "
@@ -64,8 +78,13 @@ def add_world(sub: argparse._SubParsersAction) -> None:
         metavar="STARTS",
         help="after training: fit kernel and MLP on the approximator service, then evaluate "
         "every method from this start set (e.g. bottom-row) with the agent processes, which "
-        "stay for it; writes eval-<STARTS>.json",
+        "stay for it; writes eval-<STARTS>.json; exits 3 if the evaluation could not be "
+        "played (no approximator service, no models, an agent lost)",
     )
+    from deploy.nodes import APPROXIMATOR_WAIT
+
+    add_seconds(p, "--approximator-timeout", APPROXIMATOR_WAIT,
+                "to wait for the approximator service before the evaluation's fits")  # fmt: skip
     p.set_defaults(func=cmd_world)
 
 
@@ -77,7 +96,7 @@ def add_agent(sub: argparse._SubParsersAction) -> None:
         "writes its snapshots to runs/<NAME>/agent-<ID>/. Without --spec it takes the "
         "world's spec (then --run is required).",
     )
-    p.add_argument("--id", type=int, required=True, help="agent id, 0..agents-1")
+    p.add_argument("--id", type=at_least(0), required=True, help="agent id, 0..agents-1")
     add_spec_args(p, dated=False, spec_default=None)
     add_session_args(p)
     add_seconds(p, "--join-timeout", 120, "to wait for the world to answer")
@@ -99,7 +118,7 @@ def add_approximator(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runs-dir", default="runs", type=Path, help="run directories (default ./runs)")
     p.add_argument(
         "--answer-cache",
-        type=int,
+        type=at_least(0),
         default=None,
         metavar="STATES",
         help="states whose answers are kept per method and model version (default 32768; "
@@ -124,15 +143,23 @@ def cmd_world(args: argparse.Namespace) -> int:
     from deploy.nodes import run_world
     from world.server import Timeouts
 
-    spec = spec_from_args(args, dated=False)
+    if args.resume:
+        name = args.run or (spec_from_args(args, dated=False).run.name if args.spec else None)
+        if name is None:
+            raise SpecError("with --resume, give --run NAME (the run in --runs-dir to continue)")
+        spec = resumed_spec(RunDir(args.runs_dir / name), args)
+    else:
+        spec = spec_from_args(args, dated=False)
     run_world(
         spec,
         config_from_args(args),
         args.runs_dir,
         timeouts=Timeouts(args.resend_after, args.join_timeout, args.agent_timeout),
         resume=args.resume,
+        overwrite=args.overwrite,
         history_limit=args.history_episodes,
         evaluate=args.evaluate,
+        approximator_wait=args.approximator_timeout,
     )
     return 0
 
@@ -165,8 +192,6 @@ def cmd_approximator(args: argparse.Namespace) -> int:
     from deploy.nodes import run_approximator
 
     check_run_name(args.run)
-    if args.answer_cache is not None and args.answer_cache < 0:
-        raise SpecError(f"--answer-cache must be >= 0, not {args.answer_cache}")
     run_approximator(
         args.run, config_from_args(args), args.runs_dir, cache_states=args.answer_cache
     )

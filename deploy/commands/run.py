@@ -1,6 +1,6 @@
 """``wolfpack train`` and ``wolfpack up``: a spec trained in this process (``train
 --local``) or distributed over Zenoh on this machine (``up``, and ``train`` without
-``--local``)."""
+``--local``: the same command, with the same flags)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,14 @@ import logging
 import sys
 from pathlib import Path
 
-from deploy.commands.common import add_spec_args, spec_from_args
-from deploy.spec import load_spec
+from deploy.commands.common import add_spec_args, resumed_spec, spec_from_args
+from deploy.spec import SpecError
 
 log = logging.getLogger("wolfpack")
+
+UP_ONLY = ("listen", "mode", "secure", "certs", "resume", "viewer", "no_approximator",
+           "evaluate")  # fmt: skip
+"""The flags of ``train`` that are ``up``'s: not for ``train --local``."""
 
 
 def add_train(sub: argparse._SubParsersAction) -> None:
@@ -20,14 +24,12 @@ def add_train(sub: argparse._SubParsersAction) -> None:
         "train",
         help="train a spec (in this process with --local)",
         description="Train a run spec. With --local everything runs in this "
-        "process; without it this is `wolfpack up`.",
+        "process; without it this is `wolfpack up` (and takes its flags).",
     )
     add_spec_args(p, dated=True)
     p.add_argument("--local", action="store_true", help="train in this process, no Zenoh")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--listen", action="append", help="without --local: the router's endpoint (see `up`)"
-    )
+    add_run_args(p)
+    add_up_args(p)
     p.set_defaults(func=cmd_train)
 
 
@@ -36,17 +38,36 @@ def add_up(sub: argparse._SubParsersAction) -> None:
         "up",
         help="run a spec distributed over Zenoh on this machine",
         description="Start a Zenoh router, the world and one process per agent on this "
-        "machine, stream their logs, show progress, and stop everything at the end. "
-        "Snapshots are byte-identical to `wolfpack train --local` with the same spec and seed.",
+        "machine, stream their logs, show progress, and stop everything at the end (the "
+        "children end with up, however it ends). Snapshots are byte-identical to `wolfpack "
+        "train --local` with the same spec and seed.",
     )
     add_spec_args(p, dated=True)
+    add_run_args(p)
+    add_up_args(p)
+    p.set_defaults(func=cmd_up)
+
+
+def add_run_args(p: argparse.ArgumentParser) -> None:
+    """What ``train --local`` and ``up`` share beyond the spec."""
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="a run of this name exists: clear its directory and start it again (without "
+        "this, or --resume, an existing run name is refused)",
+    )
+
+
+def add_up_args(p: argparse.ArgumentParser) -> None:
+    """``up``'s flags (also ``train``'s, which is ``up`` without ``--local``)."""
     p.add_argument(
         "--listen",
         action="append",
         metavar="ENDPOINT",
-        help="the router's listen endpoint (default tcp/127.0.0.1:7447)",
+        help="the endpoint of the router up starts (default tcp/127.0.0.1:7447; its port "
+        "must be free: up never joins a router it did not start)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "--mode",
         choices=["peer", "client"],
@@ -71,10 +92,10 @@ def add_up(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--resume",
-        type=Path,
-        metavar="RUN_DIR",
-        help="continue the run in RUN_DIR (e.g. runs/NAME) from the newest checkpoint that "
-        "every process has, with its own spec",
+        metavar="RUN",
+        help="continue a run from the newest checkpoint that every process has, with its own "
+        "spec: RUN is its directory (e.g. runs/NAME) or its name in --runs-dir; a finished "
+        "run is left as it is (its report is printed)",
     )
     p.add_argument(
         "--viewer",
@@ -99,7 +120,6 @@ def add_up(sub: argparse._SubParsersAction) -> None:
         "ask approximator/act for the states their tables never visited (the whole paper "
         "pipeline)",
     )
-    p.set_defaults(func=cmd_up)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -107,12 +127,20 @@ def cmd_train(args: argparse.Namespace) -> int:
         return up_from_args(args)
     from deploy.local import train_local
     from deploy.report import format_report
+    from deploy.rundirs import claim_run
     from storage.rundir import RunDir
 
+    given = [f"--{k.replace('_', '-')}" for k in UP_ONLY if getattr(args, k) not in
+             (None, False, "peer")]  # fmt: skip
+    if given:
+        raise SpecError(f"{', '.join(given)}: for `wolfpack up` (train without --local), "
+                        "not train --local")  # fmt: skip
     spec = spec_from_args(args, dated=True)
     run_dir = RunDir(args.runs_dir / spec.run.name)
-    log.info("training %s in-process -> %s", spec.run.name, run_dir.path)
-    result = train_local(spec, run_dir, progress=not args.no_progress)
+    with claim_run(run_dir, resume=False, overwrite=args.overwrite,
+                   command=f"wolfpack train --local --run {spec.run.name}"):  # fmt: skip
+        log.info("training %s in-process -> %s", spec.run.name, run_dir.path)
+        result = train_local(spec, run_dir, progress=not args.no_progress)
     print(format_report(result.report, spec.world.build(spec.world_seed())))
     print(f"  run directory            {run_dir.path}")
     if (run_dir.path / "report.md").is_file():
@@ -126,54 +154,34 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 def up_from_args(args: argparse.Namespace) -> int:
     from deploy.eval_report import evaluation_failure
-    from deploy.launcher import DEFAULT_LISTEN, ChildFailed, up
-    from deploy.report import format_report
-    from storage.rundir import RunDir
+    from deploy.launcher import ChildFailed, UpOptions, up
+    from deploy.report import format_bus, format_report
+    from deploy.rundirs import resolve_run
 
-    resume = getattr(args, "resume", None)
-    if resume is not None:
-        # the run's own resolved spec; its name is the directory's
-        spec = load_spec(resume / "spec.toml")
-        if spec.run.name != resume.name:
-            raise ValueError(f"{resume / 'spec.toml'}: run.name = {spec.run.name!r}, but the "
-                             f"run directory is {resume.name!r}")  # fmt: skip
-        args.runs_dir = resume.parent
+    if args.resume is not None:
+        run = resolve_run(args.resume, args.runs_dir)
+        spec = resumed_spec(run, args)  # the run's own: flags may not change it
+        args.runs_dir = run.path.parent
     else:
         spec = spec_from_args(args, dated=True)
-    listen = args.listen[0] if getattr(args, "listen", None) else DEFAULT_LISTEN
+    options = UpOptions.from_args(args, resume=args.resume is not None)
     try:
-        report = up(
-            spec,
-            args.runs_dir,
-            listen=listen,
-            progress=not getattr(args, "no_progress", False),
-            log_level=getattr(args, "child_log_level", "INFO"),
-            secure=getattr(args, "secure", False),
-            certs=getattr(args, "certs", None),
-            approximator=not getattr(args, "no_approximator", False),
-            viewer=getattr(args, "viewer", False),
-            evaluate=getattr(args, "evaluate", None),
-            resume=resume is not None,
-            mode=getattr(args, "mode", None) or "peer",
-        )
+        report = up(spec, options)
     except ChildFailed as exc:
         print(f"wolfpack up: {exc}", file=sys.stderr)
         return 1
+    run_path = options.runs_dir / spec.run.name
+    if report.get("unchanged"):
+        print(f"{run_path} is complete: nothing to resume; its report, unchanged:")
     print(format_report(report, spec.world.build(spec.world_seed())))
-    bus = report.get("bus", {})
+    bus = report.get("bus")
     if bus:
-        lat = bus["tick_latency_us"]
-        print(
-            f"  bus                      {bus['ticks_per_second']:,.0f} ticks/s, tick latency "
-            f"p50 {lat['p50']} us, p99 {lat['p99']} us, {bus['resends']} resends, "
-            f"{sum(bus['drops'].values())} drops"
-        )
+        print(format_bus(bus))
     ev = report.get("evaluation")
     if ev is not None:
         print(ev["table"])
         if "png" in ev:
             print(f"  paths drawn in {ev['png']}")
-    run_path = RunDir(args.runs_dir / spec.run.name).path
     print(f"  run directory            {run_path}")
     if (run_path / "report.md").is_file():
         print(f"  report                   {run_path / 'report.md'}")

@@ -104,6 +104,13 @@ class WorldServer:
         self._finished = False  # training is over
         self._complete = False  # resumed from the checkpoint of the run's end
         self._next_tick = 0  # the first tick after training
+        self._t_run: float | None = None  # when training's first tick went out
+
+    def serving_seconds(self) -> float:
+        """Seconds this world has served training so far (all of it once it is over)."""
+        if self._finished or self._t_run is None:
+            return self.stats.seconds
+        return time.perf_counter() - self._t_run
 
     @property
     def history_queries(self) -> int:
@@ -127,7 +134,8 @@ class WorldServer:
             self.phase.abort = f"agent {aid} left and rejoined during the evaluation"
 
     def _write_failed(self, exc: BaseException) -> None:
-        log.error("the world could not record a checkpoint: %s", exc)
+        # raised from the main thread as the process's one error line
+        log.debug("the world could not record a checkpoint: %s", exc)
         self.driver.fatal = exc
         self.driver.done.set()
 
@@ -195,7 +203,7 @@ class WorldServer:
         only resends what got no answer, watches the agents, rolls back, and waits for the
         end."""
         driver, recovery, timeouts = self.driver, self.recovery, self.timeouts
-        t_run = time.perf_counter()
+        self._t_run = t_run = time.perf_counter()
         self._started = True
         if self._resume:
             recovery.wanted = "resume"

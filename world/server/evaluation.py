@@ -25,7 +25,7 @@ from bus.run import EvaluationResult
 from world.base import World
 from world.evaluation import EvaluationLoop, EvaluationPlan
 from world.server.feeds import Feeds
-from world.server.roster import AgentLost, Roster
+from world.server.roster import AgentLost, PhaseStopped, Roster
 from world.server.ticks import TickDriver, WorldStats
 
 log = logging.getLogger("wolfpack.world")
@@ -120,9 +120,9 @@ class EvaluationPhase:
                     driver.resend()
             if driver.fatal is not None:
                 raise driver.fatal
-        except AgentLost as exc:
+        except PhaseStopped as exc:
             error = str(exc)
-            log.error("the evaluation stopped: %s", exc)
+            log.warning("the evaluation stopped: %s", exc)  # the process's error says it too
         finally:
             with driver.lock:
                 driver.stop()

@@ -19,7 +19,11 @@ from bus.session import payload_bytes
 log = logging.getLogger("wolfpack.world")
 
 
-class AgentLost(RuntimeError):
+class PhaseStopped(RuntimeError):
+    """A phase of the run (the evaluation) cannot go on; the message says why."""
+
+
+class AgentLost(PhaseStopped):
     """An expected agent did not join, or left the run and did not come back in time."""
 
 
