@@ -326,10 +326,20 @@ def _local_complete(spec: RunSpec, run_dir: RunDir) -> bool:
 
 
 def _nothing_left(spec: RunSpec, run_dir: RunDir, evaluate: str | None) -> bool:
-    """Training is over, the evaluation asked for is written, and so is the report."""
+    """Training is over, the evaluation asked for is written (and did not fail: a resume
+    plays a failed one again), and so is the report."""
     trained = _training_complete(spec, run_dir) or _local_complete(spec, run_dir)
-    evaluated = not evaluate or (run_dir.path / f"eval-{evaluate}.json").is_file()
-    return trained and evaluated and (run_dir.path / "report.json").is_file()
+    return trained and _evaluated(run_dir, evaluate) and (run_dir.path / "report.json").is_file()
+
+
+def _evaluated(run_dir: RunDir, starts: str | None) -> bool:
+    if not starts:
+        return True
+    try:
+        ev = json.loads((run_dir.path / f"eval-{starts}.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return evaluation_failure(ev) is None
 
 
 def _finish(spec: RunSpec, run_dir: RunDir, seconds: float, evaluate, *, extra=None) -> dict:

@@ -260,12 +260,18 @@ class _WorldStatsFile:
         self.run_dir, self.every = run_dir, every
         self.earlier = _earlier_world_stats(run_dir) if resume else None
         self._last = time.monotonic()
+        self._lock = threading.Lock()  # checkpoints write from the world's writer thread
+        self._closed = False
 
     def write(self, server: WorldServer, *, final: bool = False) -> None:
-        now = time.monotonic()
-        if not final and now - self._last < self.every:
-            return
-        self._last = now
+        with self._lock:
+            now = time.monotonic()
+            if self._closed or (not final and now - self._last < self.every):
+                return
+            self._last, self._closed = now, final
+            self._write(server)
+
+    def _write(self, server: WorldServer) -> None:
         mine = server.stats.to_dict()
         seconds = server.serving_seconds()
         mine.update(

@@ -6,6 +6,7 @@ free ports."""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -43,7 +44,11 @@ def kill_9(up: Up) -> tuple[list[psutil.Process], float]:
     t0 = time.monotonic()
     _, alive = psutil.wait_procs(children, timeout=5.0)
     gone_after = time.monotonic() - t0
-    assert not alive, f"still running 5 s after kill -9 of up: {[p.cmdline() for p in alive]}"
+    left = [" ".join(p.cmdline()[3:6]) for p in alive if p.is_running()]
+    for p in alive:  # orphans of a build that leaves them: the test's to end
+        with contextlib.suppress(psutil.NoSuchProcess):
+            p.kill()
+    assert not alive, f"still running 5 s after kill -9 of up: {left}"
     return children, gone_after
 
 

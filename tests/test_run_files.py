@@ -153,3 +153,32 @@ def test_a_free_port_is_not_taken_and_a_listening_one_is(procs):
     procs.start("router", "router", "--listen", f"tcp/127.0.0.1:{port}")
     wait_for_port(port)
     assert port_taken(port)
+
+
+def test_the_whole_runs_figures_add_every_world_process():
+    """Two world processes: ticks, seconds, resends and drops add up; the latency
+    percentiles are those of every tick (to within the histogram's 1 % bins)."""
+    from deploy.world_stats import whole_run
+
+    first = {"ticks": 1000, "episodes": 10, "resends": 2, "duplicates": 1, "seconds": 2.0,
+             "drops": {"act/stale-tick": 1}, "recoveries": []}  # fmt: skip
+    lat1 = [0.0003] * 1000  # 300 us
+    one = whole_run({**first, "tick_latency_us": {"p50": 300.0}}, lat1, None)
+    assert one["processes"] == 1 and one["tick_latency_us"] == {"p50": 300.0}
+    second = {
+        "ticks": 3000,
+        "episodes": 20,
+        "resends": 0,
+        "duplicates": 0,
+        "seconds": 4.0,
+        "drops": {"act/stale-tick": 2, "obs/range": 1},
+        "recoveries": [{"cause": "x"}],
+    }
+    both = whole_run(second, [0.001] * 2970 + [0.01] * 30, one)  # fmt: skip
+    assert both["processes"] == 2 and both["ticks"] == 4000 and both["episodes"] == 30
+    assert both["seconds"] == 6.0 and both["ticks_per_second"] == round(4000 / 6, 1)
+    assert both["resends"] == 2 and both["drops"] == {"act/stale-tick": 3, "obs/range": 1}
+    assert both["recoveries"] == [{"cause": "x"}]
+    lat = both["tick_latency_us"]  # 1000 ticks of 300 us, 2970 of 1 ms, 30 of 10 ms
+    assert 990 <= lat["p50"] <= 1012 and 990 <= lat["p99"] <= 1012, lat
+    assert 9900 <= lat["max"] <= 10120, lat
