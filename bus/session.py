@@ -154,6 +154,7 @@ def open_session(conf: zenoh.Config, *, link_wait: float = LINK_WAIT) -> zenoh.S
     connections for ``REFUSED_FOR`` seconds or none linked within ``link_wait``, with a
     ConnectionError naming the endpoints (Zenoh itself would have a peer wait alone)."""
     endpoints = connect_endpoints(conf)
+    log.debug("opening a Zenoh session%s", f" to {', '.join(endpoints)}" if endpoints else "")
     try:
         session = zenoh.open(conf)
     except Exception as exc:

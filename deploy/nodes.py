@@ -8,6 +8,7 @@ leaves behind into the run directory.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import json
 import logging
@@ -178,15 +179,14 @@ def run_world(
     run_dir = RunDir(runs_dir / spec.run.name)
     with claim_run(run_dir, resume=resume, overwrite=overwrite,
                    command=f"wolfpack world --run {spec.run.name}") as lock:  # fmt: skip
-        if not resume and not lock.inherited:  # this world creates the run
-            run_dir.write_spec(spec.to_toml())
+        create = not resume and not lock.inherited  # this world creates the run
         return _serve_world(spec, conf, run_dir, timeouts=timeouts, resume=resume,
                             history_limit=history_limit, evaluate=evaluate,
-                            approximator_wait=approximator_wait)  # fmt: skip
+                            approximator_wait=approximator_wait, create=create)  # fmt: skip
 
 
 def _serve_world(spec, conf, run_dir: RunDir, *, timeouts, resume, history_limit, evaluate,
-                 approximator_wait) -> dict:  # fmt: skip
+                 approximator_wait, create) -> dict:  # fmt: skip
     keys = Keys(spec.run.name)
     worlds = spec.world.build_replicas(spec.world_seed())
     env = worlds[0]
@@ -201,7 +201,11 @@ def _serve_world(spec, conf, run_dir: RunDir, *, timeouts, resume, history_limit
         from deploy.evaluation import evaluation_plan, evaluation_worlds
 
         plan = evaluation_plan(spec, env, evaluate, ("qtable", "kernel", "mlp"))
-    with run_dir.episodes_writer(keep) as episodes, open_session(conf) as session:
+    with contextlib.ExitStack() as stack:
+        session = stack.enter_context(open_session(conf))
+        if create:  # the bus is reached: the run begins, its spec written once, here
+            run_dir.write_spec(spec.to_toml())
+        episodes = stack.enter_context(run_dir.episodes_writer(keep))
         links = watch_links(session, connect_endpoints(conf), alone_for=ALONE_FOR, what="the world")
         evaluation = None
         if plan is not None:

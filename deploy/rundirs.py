@@ -69,8 +69,9 @@ def claim_run(
         if there and not resume:
             if not overwrite:
                 raise SpecError(
-                    f"{run.path} already holds {state_of(run)}: --resume continues it, "
-                    "--overwrite starts it again from nothing, or give another --run"
+                    f"{run.path} already holds {state_of(run)}: `wolfpack up --resume "
+                    f"{run.path}` continues it, --overwrite starts it again from nothing, or "
+                    "give another --run"
                 )
             run.clear(keep=(LOCK_NAME,))
     except BaseException:

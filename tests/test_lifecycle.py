@@ -234,9 +234,10 @@ def test_a_run_name_in_use_is_refused_and_overwrite_starts_it_from_nothing(tmp_p
             "--run", "reused", "--runs-dir", str(tmp_path), "--no-progress")  # fmt: skip
     r = run_wolfpack(*args, cwd=tmp_path)
     assert r.returncode == 2, r.stderr
-    assert f"{run.path} already holds a finished run: --resume continues it, --overwrite" in (
+    assert f"{run.path} already holds a finished run: `wolfpack up --resume {run.path}` " in (
         r.stderr
     ), r.stderr
+    assert "--overwrite starts it again from nothing" in r.stderr, r.stderr
     assert files_of(run) == before
     r = run_wolfpack(*args, "--overwrite", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
@@ -300,24 +301,37 @@ UNREACHED = {
 @pytest.mark.parametrize("command", sorted(UNREACHED))
 def test_an_unreachable_endpoint_is_named_within_10_s(tmp_path, command):
     """Every command that joins a bus, pointed at a port nobody listens on: one error line
-    naming the endpoint, exit 1, within 10 s of its start (a peer gives up once the endpoint
-    has refused connections for 2 s; a client at once)."""
+    naming the endpoint, exit 1, within 10 s (a peer gives up once the endpoint has refused
+    connections for 2 s; a client at once).  Timed from the session's opening (its DEBUG
+    line), so that a loaded machine's slow interpreter start does not count; from the
+    process's start too, loosely."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run = RunDir(tmp_path / "runs" / "gone")  # eval's run: only its spec is read first
     run.write_spec((PAPER.read_text()).replace('name = "grid-paper"', 'name = "gone"'))
     t0 = time.monotonic()
-    r = subprocess.run(
-        wolfpack_argv(*UNREACHED[command], "--connect", endpoint),
-        cwd=tmp_path, capture_output=True, text=True, timeout=60,
+    p = subprocess.Popen(
+        wolfpack_argv("--log-level", "DEBUG", *UNREACHED[command], "--connect", endpoint),
+        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "PYTHONPATH": str(PAPER.parents[2])},
     )  # fmt: skip
-    took = time.monotonic() - t0
-    errors = [line for line in r.stderr.splitlines() if "error" in line.lower()]
-    assert r.returncode == 1, r.stderr
-    assert len(errors) == 1 and errors[0].startswith("wolfpack: error: "), r.stderr
-    assert f"cannot reach {endpoint}" in errors[0], r.stderr
-    print(f"\n{command}: {took:.1f} s: {errors[0]}")
-    assert took < 10, f"{command} took {took:.1f} s to say {errors[0]!r}"
+    opened, lines = None, []
+    for line in p.stderr:
+        lines.append(line.rstrip("\n"))
+        if opened is None and "opening a Zenoh session" in line:
+            opened = time.monotonic()
+    code = p.wait(60)
+    ended = time.monotonic()
+    errors = [line for line in lines if line.startswith("wolfpack: error: ")]
+    assert code == 1, lines
+    assert len(errors) == 1 and not any(" ERROR " in line for line in lines), lines
+    assert f"cannot reach {endpoint}" in errors[0], lines
+    assert opened is not None, lines
+    print(f"\n{command}: {ended - opened:.1f} s from the session's opening "
+          f"({ended - t0:.1f} s from the start): {errors[0]}")  # fmt: skip
+    assert ended - opened < 10, f"{command}: {ended - opened:.1f} s to say {errors[0]!r}"
+    assert ended - t0 < 60
+    if command == "world":  # a world that never reached its bus began no run: the name is free
+        assert not (tmp_path / "runs" / "w").exists()
 
 
 def test_world_evaluate_without_an_approximator_fails_and_says_why(tmp_path, procs, router):

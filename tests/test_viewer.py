@@ -423,15 +423,18 @@ def test_late_stopped_killed_and_flooded_viewers_change_nothing(tmp_path, procs,
 
 
 @pytest.mark.parametrize("sinks", [[], ["--connect-viewer", "http://x"]], ids=["none", "bad"])
-def test_viewer_arguments_are_checked(tmp_path, sinks):
+def test_viewer_arguments_are_checked(tmp_path, sinks, request):
     ports = ["--web-port", str(free_port()), "--grpc-port", str(free_port())]
+    # bad sinks are refused before the bus is tried; good ones start once the bus is reached
+    # (an unreachable one is named first: tests/test_lifecycle.py), so: a router, no world
+    connect = f"tcp/127.0.0.1:{free_port()}" if sinks else request.getfixturevalue("router")
     r = run_wolfpack("viewer", "--run", "r", "--exit-at-end", "--join-timeout", "1", "--connect",
-                     f"tcp/127.0.0.1:{free_port()}", *ports, *sinks, cwd=tmp_path)  # fmt: skip
+                     connect, *ports, *sinks, cwd=tmp_path)  # fmt: skip
     if sinks:
         assert r.returncode == 2 and "rerun+http://" in r.stderr
-    else:  # no sink: it serves the web viewer, and says where; no router: a clear error
+    else:  # no sink: it serves the web viewer, and says where; no world: a clear error
         assert r.returncode == 1 and "web viewer: http://127.0.0.1:" in r.stdout
-        assert "could not open a Zenoh session" in r.stderr
+        assert "no valid reply on wolfpack/r/world/info within 1s" in r.stderr, r.stderr
 
 
 def test_the_viewers_q_table_reads_a_snapshot_as_the_learner_does():
