@@ -135,7 +135,8 @@ class Terminated(BaseException):
 
 
 def _terminate(signum, frame) -> None:
-    raise Terminated()
+    if lifeline.begin_stop():  # once: a second SIGTERM must not cut the unwinding short
+        raise Terminated()
 
 
 if __name__ == "__main__":

@@ -15,8 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
-import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -376,20 +374,9 @@ def _wait_for_viewer(child: Child, connect: str, keys: Keys, configs, write, tim
 def _stop_viewer(sup: Supervisor, write, timeout: float = 60.0) -> None:
     """SIGTERM the viewer first (it draws what has arrived and closes the recording), while
     the router still carries its last messages; report it if it failed."""
-    for c in sup.children:
-        if c.name != "viewer" or c.proc is None:
-            continue
-        if c.proc.poll() is None:
-            c.proc.send_signal(signal.SIGTERM)
-            try:
-                c.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                write(f"[viewer] did not stop in {timeout:.0f}s; killing it")
-                c.proc.kill()
-                c.proc.wait()
-        if c.proc.returncode not in (0, None):
-            write(f"wolfpack up: the viewer exited with code {c.proc.returncode} "
-                  "(the run is not affected)")  # fmt: skip
+    code = sup.stop_one("viewer", timeout)
+    if code not in (0, None):
+        write(f"wolfpack up: the viewer exited with code {code} (the run is not affected)")
 
 
 def _read_evaluation(spec: RunSpec, run_dir: RunDir, starts: str) -> dict:

@@ -21,6 +21,7 @@ way swallows it); ``deploy.cli`` turns it into one error line and exit code 1.
 
 from __future__ import annotations
 
+import _thread
 import ctypes
 import logging
 import os
@@ -35,7 +36,7 @@ PARENT_ENV = "WOLFPACK_PARENT_PID"
 """The supervisor's pid, set in its children's environment (``deploy.supervisor``)."""
 
 PR_SET_PDEATHSIG = 1
-HARD_EXIT_AFTER = 3.0
+HARD_EXIT_AFTER = 3.5
 """Seconds a child whose parent is gone gets to unwind before it exits without unwinding."""
 
 
@@ -44,10 +45,21 @@ class Stranded(BaseException):
 
 
 _reason: list[str] = []
+stopping = threading.Event()
+"""Set once this process has begun to stop (SIGTERM, Stranded): a second stop signal would
+cut its unwinding short (the stats it writes on the way out), so it is ignored."""
+
+
+def begin_stop() -> bool:
+    """Whether this is the first stop of this process (and mark that it is stopping)."""
+    first = not stopping.is_set()
+    stopping.set()
+    return first
 
 
 def _raise_stranded(signum, frame) -> None:
-    raise Stranded(_reason[-1] if _reason else "stranded")
+    if begin_stop():
+        raise Stranded(_reason[-1] if _reason else "stranded")
 
 
 def strand(reason: str, *, hard_exit: float | None = None) -> None:
@@ -58,7 +70,13 @@ def strand(reason: str, *, hard_exit: float | None = None) -> None:
         timer = threading.Timer(hard_exit, _exit_now, args=(reason,))
         timer.daemon = True
         timer.start()
-    signal.pthread_kill(threading.main_thread().ident, signal.SIGUSR1)
+    if stopping.is_set():  # already unwinding (a SIGTERM came first): let it finish
+        return
+    if signal.getsignal(signal.SIGUSR1) is _raise_stranded:
+        signal.pthread_kill(threading.main_thread().ident, signal.SIGUSR1)
+    else:  # install() was not called (not the CLI): a KeyboardInterrupt, after a log line
+        log.error("%s", reason)
+        _thread.interrupt_main()
 
 
 def _exit_now(reason: str) -> None:
@@ -122,6 +140,8 @@ def watch_links(
     returned event to stop watching (before the session is closed)."""
     stop = threading.Event()
     on_alone = on_alone or (lambda why: strand(why, hard_exit=HARD_EXIT_AFTER * 3))
+    if threading.current_thread() is threading.main_thread():
+        install()
 
     def watch() -> None:
         alone_since = None

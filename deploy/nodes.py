@@ -263,7 +263,7 @@ class _WorldStatsFile:
     def __init__(self, run_dir: RunDir, resume: bool, every: float = 5.0) -> None:
         self.run_dir, self.every = run_dir, every
         self.earlier = _earlier_world_stats(run_dir) if resume else None
-        self._last = time.monotonic()
+        self._last = -float("inf")  # the first checkpoint writes at once
         self._lock = threading.Lock()  # checkpoints write from the world's writer thread
         self._closed = False
 

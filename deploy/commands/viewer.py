@@ -7,6 +7,7 @@ import signal
 from pathlib import Path
 
 from bus.session import add_session_args
+from deploy import lifeline
 from deploy.commands.common import add_seconds
 from deploy.spec import check_run_name
 
@@ -82,6 +83,7 @@ def cmd_viewer(args: argparse.Namespace) -> int:
     stop = threading.Event()
 
     def graceful(signum, frame) -> None:
+        lifeline.begin_stop()  # its parent gone too: the watch lets this stop finish
         stop.set()  # draw what has arrived, close the recording, exit 0
 
     signal.signal(signal.SIGTERM, graceful)
