@@ -16,7 +16,7 @@ import sys
 import threading
 
 from deploy import lifeline
-from deploy.commands import certs, evaluate, layout, nodes, run, service, viewer
+from deploy.commands import certs, evaluate, layout, nodes, ros2, run, service, study, viewer
 from deploy.spec import SpecError
 
 log = logging.getLogger("wolfpack")
@@ -35,6 +35,8 @@ COMMANDS = (
     service.add_query,
     evaluate.add_eval,
     layout.add_layout,
+    study.add_study,
+    ros2.add_ros2,
 )
 
 

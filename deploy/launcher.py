@@ -39,7 +39,7 @@ from deploy.supervisor import (
     child_argv,
     wait_until_listening,
 )
-from learner.wolf_phc import WoLFPHC
+from learner.registry import load_learner
 from storage.lock import WriterLock
 from storage.rundir import RunDir
 
@@ -75,6 +75,10 @@ class UpOptions:
     ``runs/<run>/run.rrd``; the world starts once it listens, so the recording has every
     tick.  A viewer that fails never fails the run (it is reported).
 
+    ``ros2`` (``live`` or ``bag``): also start ``wolfpack ros2 bridge``, which republishes
+    the run on ROS 2 (with ``bag``: into ``runs/<run>/ros2-bag``); like the viewer, it never
+    fails the run.
+
     ``resume``: continue the run in ``runs_dir/<run>`` from its newest checkpoint (the spec
     must be the run's own); ``overwrite``: clear a run of that name first.  Without either,
     a run name already used is refused."""
@@ -87,6 +91,7 @@ class UpOptions:
     approximator: bool = True
     evaluate: str | None = None
     viewer: bool = False
+    ros2: str | None = None
     resume: bool = False
     overwrite: bool = False
     progress: bool = True
@@ -119,6 +124,7 @@ class UpOptions:
             approximator=not args.no_approximator,
             evaluate=args.evaluate,
             viewer=args.viewer,
+            ros2=args.ros2,
             resume=resume,
             overwrite=args.overwrite,
             progress=not args.no_progress,
@@ -137,6 +143,21 @@ def up(spec: RunSpec, options: UpOptions = UpOptions()) -> dict:
         return _Launch(spec, options, run_dir, lock).run()
     finally:
         lock.release()
+
+
+OPTIONAL = {"viewer", "ros2-bridge"}
+"""Children whose failure never fails the run (it is reported)."""
+
+
+def _bridge_args(run_dir: RunDir, ros2: str) -> list[str]:
+    """``wolfpack ros2 bridge``'s flags: ``--bag`` into a directory not used yet."""
+    if ros2 != "bag":
+        return ["--id", "ros2"]
+    bag, n = run_dir.path / "ros2-bag", 1
+    while bag.exists():
+        n += 1
+        bag = run_dir.path / f"ros2-bag-{n}"
+    return ["--id", "ros2", "--bag", str(bag)]
 
 
 UP_FILE = "up.json"
@@ -177,6 +198,8 @@ class _Launch:
                 self.bar.close()
             if self.options.viewer:
                 _stop_viewer(self.sup, self.write)
+            if self.options.ros2:
+                _stop_viewer(self.sup, self.write, "ros2-bridge")
             self.sup.stop()
         restarts = {c.name: c.restarts for c in self.sup.children if c.restarts}
         if restarts:
@@ -227,6 +250,12 @@ class _Launch:
                               "--no-exit-at-end", *common)  # fmt: skip
             _wait_for_viewer(sup.start("viewer", argv), connect, Keys(run), self.configs,
                              self.write)  # fmt: skip
+        if self.options.ros2:
+            argv = child_argv("ros2", "bridge", *_bridge_args(self.run_dir, self.options.ros2),
+                              "--run", run, "--connect", connect,
+                              log_level=self.options.log_level)  # fmt: skip
+            bridge = sup.start("ros2-bridge", argv)
+            _wait_for_viewer(bridge, connect, Keys(run), {}, self.write, ident="ros2")
         spec_file = str(self.run_dir.path / "spec.toml")
         world = ["--spec", spec_file, *common]
         world += ["--resume"] if self.options.resume else []
@@ -258,7 +287,7 @@ class _Launch:
                 # world whose evaluation failed (training is over; the report says why)
                 world = sup.children[[c.name for c in sup.children].index("world")]
                 done = {"world"} if world.returncode == EVALUATION_FAILED else set()
-                return among - {"viewer"} - set(rules.left) - done
+                return among - OPTIONAL - set(rules.left) - done
 
             while not sup.all_exited(workers):
                 bad = sup.failed(watched({c.name for c in sup.children}))
@@ -351,9 +380,12 @@ def _finish(spec: RunSpec, run_dir: RunDir, seconds: float, evaluate, *, extra=N
     return report
 
 
-def _wait_for_viewer(child: Child, connect: str, keys: Keys, configs, write, timeout=60.0):
-    """Until the viewer announces ``alive/viewer/0`` (it then listens to the run), or
-    ``timeout``; a viewer that dies or is slow is reported and the run goes on."""
+def _wait_for_viewer(
+    child: Child, connect: str, keys: Keys, configs, write, timeout=60.0, ident="0"
+):
+    """Until the viewer announces ``alive/viewer/<ident>`` (it then listens to the run; the
+    ROS 2 bridge is viewer ``ros2``), or ``timeout``; a viewer that dies or is slow is
+    reported and the run goes on."""
     conf_file = configs.get("viewer", [None, None])[1]
     # a client of the router even with a peer config (which would listen on the viewer's port)
     conf = make_config(conf_file, mode="client", connect=[connect])
@@ -361,22 +393,23 @@ def _wait_for_viewer(child: Child, connect: str, keys: Keys, configs, write, tim
     with open_session(conf) as session:
         while time.monotonic() < deadline:
             if child.proc.poll() is not None:
-                write(f"wolfpack up: the viewer exited with code {child.proc.returncode}; "
+                write(f"wolfpack up: the {child.name} exited with code {child.proc.returncode}; "
                       "the run goes on without it")  # fmt: skip
                 return
-            if any(r.ok is not None for r in session.liveliness().get(keys.alive("viewer", 0),
+            if any(r.ok is not None for r in session.liveliness().get(keys.alive("viewer", ident),
                                                                        timeout=1.0)):  # fmt: skip
                 return
             time.sleep(0.1)
-    write(f"wolfpack up: the viewer is not ready after {timeout:.0f}s; the run goes on")
+    write(f"wolfpack up: the {child.name} is not ready after {timeout:.0f}s; the run goes on")
 
 
-def _stop_viewer(sup: Supervisor, write, timeout: float = 60.0) -> None:
-    """SIGTERM the viewer first (it draws what has arrived and closes the recording), while
-    the router still carries its last messages; report it if it failed."""
-    code = sup.stop_one("viewer", timeout)
+def _stop_viewer(sup: Supervisor, write, name: str = "viewer", timeout: float = 60.0) -> None:
+    """SIGTERM the viewer (or the ROS 2 bridge) first (it draws what has arrived and closes
+    the recording), while the router still carries its last messages; report it if it
+    failed."""
+    code = sup.stop_one(name, timeout)
     if code not in (0, None):
-        write(f"wolfpack up: the viewer exited with code {code} (the run is not affected)")
+        write(f"wolfpack up: the {name} exited with code {code} (the run is not affected)")
 
 
 def _read_evaluation(spec: RunSpec, run_dir: RunDir, starts: str) -> dict:
@@ -424,7 +457,7 @@ def report_from_run(spec: RunSpec, run_dir: RunDir, seconds: float) -> dict:
     or restarted run's too), not of this ``up`` alone."""
     env = spec.world.build(spec.world_seed())
     robots = [
-        Robot(i, WoLFPHC.from_snapshot(run_dir.read_snapshot(i)), env.observation_space)
+        Robot(i, load_learner(run_dir.read_snapshot(i)), env.observation_space)
         for i in range(spec.world.agents)
     ]
     records = run_dir.read_episodes()

@@ -20,10 +20,11 @@ from agents.robot import Robot
 from deploy.progress import TrainingProgress
 from deploy.report import convergence, greedy_check
 from deploy.spec import RunSpec
-from learner.wolf_phc import WoLFPHC
+from learner.registry import build_learner
 from storage.rundir import RunDir
 from world.base import World
 from world.episodes import EpisodeSummary, Lockstep
+from world.lanes import Schedule
 from world.spaces import MultiDiscrete
 
 log = logging.getLogger("wolfpack.train")
@@ -39,7 +40,7 @@ class LocalRun:
 def make_robot(spec: RunSpec, agent_id: int, n_actions: int, space: MultiDiscrete) -> Robot:
     """Robot ``agent_id`` of a run, its learner seeded from the run seed: the one place robots
     are built, in-process and in agent processes alike."""
-    learner = WoLFPHC.from_config(n_actions, spec.learner, seed=spec.agent_seed(agent_id))
+    learner = build_learner(n_actions, spec.learner, seed=spec.agent_seed(agent_id))
     return Robot(agent_id, learner, space)
 
 
@@ -48,13 +49,14 @@ def make_robots(spec: RunSpec, n_actions: int, space: MultiDiscrete) -> list[Rob
 
 
 def play(
-    schedule,
+    schedule: Schedule,
     robots: Sequence[Robot],
     policies: Sequence,
     on_ended: Callable[[list], None] | None = None,
 ) -> None:
-    """The lockstep with the robots called directly, for any schedule (training's
-    ``world.episodes.Lockstep``, the evaluation's ``world.evaluation.EvaluationLoop``): what
+    """The lockstep with the robots called directly, for any schedule
+    (:class:`world.lanes.Schedule`: training's ``world.episodes.Lockstep``, the
+    evaluation's ``world.evaluation.EvaluationLoop``): what
     the world server and the agent processes do together over the bus, each robot answering
     every lane of a tick with its policy (``agents.policy``) and then doing what can wait.
     ``on_ended`` gets what ended at each tick (episode summaries, evaluation episodes)."""

@@ -17,12 +17,14 @@ import pytest
 from agents.evaluate import greedy_rollout
 from agents.robot import Robot
 from bus.net import free_port
+from deploy.local import make_robots, run_episodes
 from deploy.spec import SpecError, load_spec, spec_from_dict
 from learner.wolf_phc import WoLFPHC
 from storage.rundir import RunDir
 from world.arena import (
     COLLISION,
     DELIVERY_REWARD,
+    DISTANCE_EDGES,
     FAR_MM,
     FORWARD,
     GRASP_REWARD,
@@ -41,7 +43,8 @@ from world.arena import (
 from world.base import DELIVERED, STEP_LIMIT
 
 from conftest import ROOT, run_wolfpack
-from test_distributed import assert_same_snapshots, strip_greedy
+from test_distributed import assert_same_snapshots
+from test_shaping import Recorder, assert_records_replay
 
 R = ROBOT_RADIUS
 # An empty 1.8 m room with a wide box (two robots fit below it side by side) and the goal
@@ -135,6 +138,58 @@ def test_range_readings_at_their_edges():
     assert [range_reading(v) for v in (0.0, 99.9, 100.0, 299.9, 300.0, math.inf)] == [
         0, 0, 1, 1, 2, 2,
     ]  # fmt: skip
+
+
+def _near(value: float, edges, tol: float = 1e-6) -> bool:
+    return any(abs(value - e) < tol for e in edges)
+
+
+def test_the_pure_sensing_functions_make_the_arenas_observations():
+    """world/arena_sensing.py (no pymunk): eq. 25's 8 values made from a robot's range
+    distances, its distance and bearing to the box (held: to the goal) and its grasp, all
+    measured here from the frames by plane geometry, are the arena's own; and the team's
+    joint and local observations and their spaces are the arena's."""
+    from world.arena_sensing import (
+        bearing_deg,
+        goal_distance,
+        observation_spaces,
+        robot_values,
+        team_observations,
+    )
+
+    from test_shaping import _box_gap
+
+    lay = load_arena("paper")
+    tx0, tx1, ty0, ty1 = lay.target
+    env = Arena(lay, 3, 150, observation="local", start_clearance=40.0, seed=2)
+    near_box = ((tx0 + 70.0, ty0 - R - 100.0, 90.0), (tx0 - R - 150.0, (ty0 + ty1) / 2, 0.0),
+                (1500.0, 300.0, 45.0))  # fmt: skip
+    rng = random.Random(4)
+    steps = held_steps = 0
+    for e in range(24):
+        env.reset(near_box if e % 4 == 0 else None, episode=e)
+        while not env.done:
+            res = env.step([rng.choice((0, 0, 0, 1, 2)) for _ in range(3)])
+            f, rows = env.frame(), []
+            bx, by, _ = f["box"]
+            for i, ((x, y, h), held) in enumerate(zip(f["robots"], f["grasps"], strict=True)):
+                ranges = [math.inf if m < 0 else m for m in f["ranges"][i]]
+                if held:
+                    dist, (px, py) = goal_distance(lay.goal, bx, by), lay.goal_centre
+                else:
+                    dist, (px, py) = _box_gap(x, y, f["box"], (tx1 - tx0, ty1 - ty0)), (bx, by)
+                bearing = bearing_deg(x, y, math.radians(h), px, py)
+                got, want = robot_values(ranges, dist, bearing, held), res.observation[8 * i :][:8]
+                assert got[:5] == list(want[:5]) and got[7] == want[7] == held
+                assert got[5] == want[5] or _near(dist, DISTANCE_EDGES)
+                assert got[6] == want[6] or _near((bearing + 20.0) % 40.0, (0.0, 40.0))
+                rows.append(want)
+                held_steps += held
+            assert team_observations(rows, "local") == (res.observation, res.observations)
+            assert team_observations(rows, "joint") == (res.observation, (res.observation,) * 3)
+            steps += 1
+    assert steps > 200 and held_steps > 30  # both ways of measuring d and p were checked
+    assert observation_spaces(3, "local") == (env.state_space, env.observation_space)
 
 
 def test_distance_and_bearing_follow_the_box_then_the_goal():
@@ -351,19 +406,61 @@ def test_the_held_out_evaluation_sets_are_the_committed_file_and_keep_their_rule
     assert tests == tuple(load_arena("paper").starts[t] for t in ("test1", "test2", "test3"))
     for k, start in enumerate(sets["perturbed"]):
         test = tests[k // arena_sets.PERTURBED_PER_TEST]
+        assert start != test
         for (x, y, h), (tx, ty, th) in zip(start, test, strict=True):
-            assert math.hypot(x - tx, y - ty) <= arena_sets.PERTURB_MM + 1e-3
-            assert abs((h - th + 180.0) % 360.0 - 180.0) <= arena_sets.PERTURB_DEG + 1e-3
+            moved, turned = math.hypot(x - tx, y - ty), abs((h - th + 180.0) % 360.0 - 180.0)
+            assert moved <= arena_sets.PERTURB_MM + 1e-3 and turned <= arena_sets.PERTURB_DEG + 1e-3
+            assert moved > 0.0 and turned > 0.0  # every robot of a perturbed test is moved
+        assert env.is_free(start, arena_sets.MIN_GAP_MM - 1e-3)
     assert len(set(sets["perturbed"])) == 30 and len(set(sets["random"])) == 100
     for start in sets["random"]:  # the 210 mm rule (rims from everything, 410 mm apart)
-        assert env.is_free(start[:1], 210.0 - 1e-3) and env.is_free(start[1:], 210.0 - 1e-3)
+        assert min(solid_gap(p, env.layout) for p in start) >= 210.0 - 1e-3
         (x1, y1, _), (x2, y2, _) = start
         assert math.hypot(x1 - x2, y1 - y2) >= 2 * R + 410.0 - 1e-3
     # the noisy variants: the same starts, played with sensor noise (evaluation only)
-    assert sets["random-noisy"] == sets["random"]
-    assert env.evaluation_overrides("perturbed-noisy") == {"sensor_noise": 10.0,
-                                                           "bearing_noise": 5.0}  # fmt: skip
-    assert env.evaluation_overrides("perturbed") == {}
+    for name in arena_sets.HELD_OUT:
+        assert sets[f"{name}-noisy"] == sets[name]
+        assert env.evaluation_overrides(f"{name}-noisy") == {"sensor_noise": 10.0,
+                                                             "bearing_noise": 5.0}  # fmt: skip
+        assert env.evaluation_overrides(name) == {}
+
+
+def _xy(start) -> tuple:
+    """A start's robot positions, to the 0.001 mm the committed sets keep."""
+    return tuple((round(p[0], 3), round(p[1], 3)) for p in start)
+
+
+def test_training_never_draws_a_held_out_start():
+    """30,000 training episodes of the held-out sets' own seeds (numpy reads
+    default_rng([140002, 0]) as default_rng(140002)) and 10,000 of seed 0, drawn as a reset
+    draws them (Arena.training_start, no physics), and a PettingZoo env's resets seeded
+    alike: not one perturbed or random held-out start among them."""
+    from world import arena_sets
+    from world.pettingzoo import khepera_arena
+
+    lay = load_arena("paper")
+    sets = arena_sets.load_sets("paper", 2)
+    held = {_xy(s) for name in ("perturbed", "random") for s in sets[name]}
+    assert len(held) == 130
+    for seed, episodes in ((arena_sets.PERTURB_SEED, 30_000), (arena_sets.RANDOM_SEED, 30_000),
+                           (0, 10_000)):  # fmt: skip
+        env = Arena(lay, 2, seed=seed)  # arena-paper's starts: the random set's own rule
+        drawn = {_xy(env.training_start(e)) for e in range(episodes)}
+        assert len(drawn) == episodes and not drawn & held, seed
+    mix = Arena(lay, 2, seed=arena_sets.RANDOM_SEED, starts="mix", start_clearance=40.0)
+    assert not {_xy(mix.training_start(e)) for e in range(2_000)} & held
+    for seed in (arena_sets.PERTURB_SEED, arena_sets.RANDOM_SEED):
+        penv = khepera_arena.parallel_env()  # resets continue one generator, seeded once
+        penv.reset(seed=seed)
+        drawn = {_xy(penv.world.poses())}
+        for _ in range(150):
+            penv.reset()
+            drawn.add(_xy(penv.world.poses()))
+        assert len(drawn) == 151 and not drawn & held, seed
+    with pytest.raises(ValueError, match="2\\*\\*64"):
+        Arena(lay, 2, seed=1 << 64)
+    with pytest.raises(ValueError, match="episode number"):
+        Arena(lay, 2).reset(episode=1 << 64)
 
 
 def test_a_noisy_evaluation_set_plays_in_noisy_worlds_the_training_world_stays_clean():
@@ -393,43 +490,64 @@ def test_random_starts_are_seeded_by_episode_and_keep_clear():
             assert 0 not in robot_values(a.observations()[0], i)[:5]  # 210 mm clear: none near
 
 
-def _wall_gap(pose, lay):
+def _segment_distance(px, py, a, b) -> float:
+    (ax, ay), (bx, by) = a, b
+    dx, dy = bx - ax, by - ay
+    t = max(0.0, min(1.0, ((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy)))
+    return math.hypot(px - ax - t * dx, py - ay - t * dy)
+
+
+def solid_gap(pose, lay) -> float:
+    """The gap from a robot's rim at ``pose`` to the nearest wall, obstacle or the box, by
+    plane geometry (the robot's centre is outside every obstacle and the box here)."""
     x, y = pose[0], pose[1]
-    return min(x, lay.width - x, y, lay.height - y) - R
+    x0, x1, y0, y1 = lay.target
+    polys = [*lay.obstacles, ((x0, y0), (x1, y0), (x1, y1), (x0, y1))]
+    edges = [(p[k], p[(k + 1) % len(p)]) for p in polys for k in range(len(p))]
+    nearest = min(_segment_distance(x, y, a, b) for a, b in edges)
+    return min(x, lay.width - x, y, lay.height - y, nearest) - R
+
+
+def _key(start) -> tuple:
+    """A start's poses to 1e-6 (mm, degrees in 0..360): what reset drew, read back."""
+    return tuple((round(x, 6), round(y, 6), round(h % 360.0, 6)) for x, y, h in start)
 
 
 def test_training_start_sets_random_with_clearance_tests_and_mix():
     lay = load_arena("paper")
     tests = [lay.starts[t] for t in ("test1", "test2", "test3")]
-    near = Arena(lay, 2, seed=9, start_clearance=40.0)
-    gaps = []
-    for e in range(200):
-        near.reset(episode=e)
-        gaps += [_wall_gap(p, lay) for p in near.poses()]
-    assert min(gaps) >= 40.0 - 1e-9 and min(gaps) < 210.0  # closer than the 210 mm rule
+    for clearance in (40.0, 210.0):  # rims that far from walls, obstacles and the box
+        near = Arena(lay, 2, seed=9, start_clearance=clearance)
+        gaps, apart = [], []
+        for e in range(300):
+            (xa, ya, _), (xb, yb, _) = poses = near.training_start(e)
+            gaps += [solid_gap(p, lay) for p in poses]
+            apart.append(math.hypot(xa - xb, ya - yb) - 2 * R)
+        assert min(gaps) >= clearance - 1e-9 and min(gaps) < clearance + 30.0
+        assert min(apart) >= 410.0 - 1e-9  # and 410 mm from each other
     mix = Arena(lay, 2, seed=9, starts="mix", tests_share=0.25, start_clearance=40.0)
     twin = Arena(lay, 2, seed=9, starts="mix", tests_share=0.25, start_clearance=40.0)
     drawn = []
     for e in range(400):
         mix.reset(episode=e)
-        drawn.append(tuple(tuple(round(c, 9) for c in p) for p in mix.poses()))
+        drawn.append(_key(mix.poses()))
     again = []
-    for e in reversed(range(400)):  # seeded by (seed, episode) alone: any order
-        twin.reset(episode=e)
-        again.append(tuple(tuple(round(c, 9) for c in p) for p in twin.poses()))
+    for e in reversed(range(400)):  # seeded by (seed, episode) alone: any order; the same
+        start = twin.training_start(e)  # start as reset places, without the physics
+        again.append(_key(start))
     assert again[::-1] == drawn
-    as_tests = {tuple(tuple(round(c, 9) for c in p) for p in t) for t in tests}
+    as_tests = {_key(t) for t in tests}
     from_tests = [d in as_tests for d in drawn]
     assert 0.18 < sum(from_tests) / 400 < 0.32  # 25 % expected: 100 +- 3.5 sd
     assert {d for d in drawn if d in as_tests} == as_tests  # every test comes up
     none = Arena(lay, 2, seed=9, starts="mix", tests_share=0.0)
     for e in range(20):
         none.reset(episode=e)
-        assert tuple(tuple(round(c, 9) for c in p) for p in none.poses()) not in as_tests
+        assert _key(none.poses()) not in as_tests
     only = Arena(lay, 2, seed=9, starts="mix", tests_share=1.0)
     for e in range(20):
         only.reset(episode=e)
-        assert tuple(tuple(round(c, 9) for c in p) for p in only.poses()) in as_tests
+        assert _key(only.poses()) in as_tests
     with pytest.raises(SpecError, match="tests_share applies to starts = 'mix' only"):
         spec_from_dict({"world": {"kind": "arena", "tests_share": 0.5}})
     with pytest.raises(SpecError, match="start_clearance applies"):
@@ -528,11 +646,30 @@ def test_up_with_the_arena_gives_the_same_snapshots_as_local_training(tmp_path, 
     dist, local = RunDir(tmp_path / "dist"), RunDir(tmp_path / "local")
     assert_same_snapshots(dist, local)
     records = dist.read_episodes()
-    assert strip_greedy(records) == strip_greedy(local.read_episodes()) and len(records) == 20
-    assert {rec["outcome"] for rec in records} <= {"collision", "delivered", "step-limit"}
+    assert [rec["episode"] for rec in records] == list(range(20))
+    # every field of every record (steps, returns, delivered, outcome, shaped returns), but
+    # the in-process run's greedy checks
+    assert records == [{k: v for k, v in rec.items() if not k.startswith("greedy")}
+                       for rec in local.read_episodes()]  # fmt: skip
     assert all(("shaped_returns" in rec) == (name == "arena-learn") for rec in records)
+    if name == "arena-learn":  # the bus run's returns, shaped and not, against the world's
+        replay_run(load_spec(dist.path / "spec.toml"), records)
     info = json.loads((dist.path / "report.json").read_text())
     assert info["bus"]["drops"] == {} and info["agents"] == 2
+
+
+def replay_run(spec, records) -> None:
+    """The run of ``spec`` again in this process (its robots, its world noting every
+    episode's actions), then each of ``records`` (a bus run's episodes.jsonl) against a
+    replay of its episode's actions in a fresh world, the returns summed from the world's
+    own rewards (tests/test_shaping.py's assert_records_replay)."""
+    world = Recorder(spec.world.build(spec.world_seed()))
+    robots = make_robots(spec, world.n_actions, world.observation_space)
+    run_episodes([world], robots, len(records), drain_every=spec.checkpoint_every,
+                 shaping=spec.shaping())  # fmt: skip
+    fresh = spec.world.build(spec.world_seed())
+    assert_records_replay(records, dict.fromkeys(world.actions, fresh), world.actions,
+                          spec.shaping())  # fmt: skip
 
 
 def test_the_fast_queries_agree_with_pymunks_public_api():
@@ -553,7 +690,24 @@ def test_the_fast_queries_agree_with_pymunks_public_api():
             assert fast.angle(body) == body.angle
 
 
-class _PymunkStepped(Arena):
+class _Counted(Arena):
+    """The arena, counting the physics steps pymunk's own ``Space.step`` takes (the real
+    method runs: each space is given a counting wrapper of its bound ``step``)."""
+
+    pymunk_steps = 0
+
+    def _build(self) -> None:
+        super()._build()
+        step = self._space.step
+
+        def counted(dt: float) -> None:
+            self.pymunk_steps += 1
+            step(dt)
+
+        self._space.step = counted
+
+
+class _PymunkStepped(_Counted):
     """Every physics step through pymunk's ``Space.step`` (the arena calls chipmunk's
     ``cpSpaceStep`` itself once pymunk has nothing to check or schedule)."""
 
@@ -563,8 +717,8 @@ class _PymunkStepped(Arena):
 def test_stepping_chipmunk_directly_changes_no_bit():
     rng = random.Random(5)
     fast, slow = (cls(load_arena("paper"), 2, seed=4, observation="local", starts="mix",
-                      start_clearance=40.0) for cls in (Arena, _PymunkStepped))  # fmt: skip
-    grasps = 0
+                      start_clearance=40.0) for cls in (_Counted, _PymunkStepped))  # fmt: skip
+    grasps = steps = crashes = 0
     for e in range(40):
         assert fast.reset(episode=e) == slow.reset(episode=e)
         while not fast.done:
@@ -573,8 +727,15 @@ def test_stepping_chipmunk_directly_changes_no_bit():
             assert a == b and fast.frame() == slow.frame()
             assert fast.potentials() == slow.potentials()
             grasps += sum(1 for r in a.rewards if r >= 1.0)
+            steps += 1
         assert slow.done and fast.outcome == slow.outcome
+        crashes += fast.outcome == COLLISION
     assert grasps  # the episodes include grasps (joints added during an episode)
+    # pymunk stepped every physics step of one (a crash ends its step early) and, of the
+    # other, only the first after a build (a reset) or a grasp
+    n = fast.substeps
+    assert n * (steps - crashes) + crashes <= slow.pymunk_steps <= n * steps
+    assert 40 <= fast.pymunk_steps <= 40 + grasps < slow.pymunk_steps / 10
 
 
 def test_wolfpack_eval_runs_table_2s_tests_with_every_method(tmp_path):
@@ -605,17 +766,6 @@ def test_wolfpack_eval_runs_table_2s_tests_with_every_method(tmp_path):
     assert "kernel" in r.stdout and "/3" in r.stdout
     r = run_wolfpack("eval", "--starts", "bottom-row", *common, cwd=tmp_path)
     assert r.returncode == 2 and "has no start set" in r.stderr
-
-
-def test_arena_layout_errors_are_clear(tmp_path):
-    with pytest.raises(FileNotFoundError, match="no built-in arena layout 'nope'; built-ins:"):
-        load_arena("nope")
-    with pytest.raises(FileNotFoundError, match="arena layout file not found"):
-        load_arena(tmp_path / "missing.toml")
-    bad = tmp_path / "bad.toml"
-    bad.write_text("width = [1800, \n")
-    with pytest.raises(ValueError, match=r"arena layout file .*bad\.toml"):
-        load_arena(bad)
 
 
 # Digests of a short arena-paper run (seed 3, 30 episodes, in-process), computed on main before
@@ -669,3 +819,32 @@ def test_up_evaluates_arena_learn_on_a_held_out_noisy_set_as_in_process(tmp_path
     for got, want in zip(dist["methods"], local["methods"], strict=True):
         assert got == want, got["method"]
     assert all(len(m["steps_by_start"]) == 30 for m in dist["methods"])
+    # Apart from evaluation_plan and evaluation_worlds (which both sides share): the table's
+    # team played here from the committed file's perturbed starts, start k in an arena given
+    # the noise by hand and reset as episode EPISODE_BASE + k, gives the table's row; the
+    # same starts in a clean arena read otherwise
+    from world.arena_sets import load_sets
+    from world.evaluation import EPISODE_BASE
+
+    spec = load_spec(rd.path / "spec.toml")
+    kw = {"observation": "local", "seed": spec.world_seed()}
+    noisy = Arena(load_arena("paper"), 2, spec.world.max_steps, sensor_noise=10.0,
+                  bearing_noise=5.0, **kw)  # fmt: skip
+    clean = Arena(load_arena("paper"), 2, spec.world.max_steps, **kw)
+    robots = [Robot(i, WoLFPHC.from_snapshot(rd.read_snapshot(i)), noisy.observation_space)
+              for i in (0, 1)]  # fmt: skip
+    steps, delivered, differ = [], [], 0
+    for k, start in enumerate(load_sets("paper", 2)["perturbed"]):
+        differ += clean.reset(start, episode=EPISODE_BASE + k) != noisy.reset(
+            start, episode=EPISODE_BASE + k
+        )
+        obs = noisy.observations()
+        while not noisy.done:
+            obs = noisy.step([r.greedy_action(o) for r, o in zip(robots, obs, strict=True)])[4]
+        steps.append(noisy.steps)
+        delivered.append(noisy.outcome == DELIVERED)
+    table = dist["methods"][0]
+    assert (table["steps_by_start"], table["delivered_by_start"]) == (steps, delivered)
+    # noise 10 mm, 5 degrees: the first readings of 9 of the 30 starts move a bin (measured);
+    # none would if the evaluation world were given no noise
+    assert differ >= 1

@@ -20,9 +20,15 @@ SECTION = re.compile(r"^### (.+)$", re.MULTILINE)
 SESSION = "Zenoh session options"
 
 
-def commands() -> dict[str, argparse.ArgumentParser]:
-    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    return dict(sub.choices)
+def commands(parser: argparse.ArgumentParser | None = None) -> dict[str, argparse.ArgumentParser]:
+    """Every command by its words (``ros2 sim`` for a subcommand), its group too (``ros2``)."""
+    parser = parser or build_parser()
+    sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+    out = {}
+    for name, p in sub.choices.items() if sub is not None else ():
+        out[name] = p
+        out |= {f"{name} {inner}": q for inner, q in commands(p).items()}
+    return out
 
 
 def options(p: argparse.ArgumentParser, *, session: bool | None = None) -> set[str]:
@@ -67,7 +73,7 @@ def test_every_command_and_option_of_the_parser_is_in_the_page_and_no_other():
             session_options = shared
     assert set(OPTION.findall(page[SESSION])) == session_options
     takers = {c for c, p in cmds.items() if options(p, session=True)}
-    listed = set(re.findall(r"`(\w+)`", page[SESSION].split(" take ")[0]))
+    listed = set(re.findall(r"`(\w+(?: \w+)?)`", page[SESSION].split(" take ")[0]))
     assert listed == takers, (listed, takers)
 
 

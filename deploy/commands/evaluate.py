@@ -58,6 +58,15 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
         "episode shifts its greedy action by k (not the paper's policy; reported as such)",
     )
     p.add_argument(
+        "--policy",
+        default="greedy",
+        metavar="NAME",
+        help="evaluation policy: greedy (eq. 26, the default), sample (a sample of the learned "
+        "pi, eq. 10 with epsilon 0, drawn from a generator seeded by the run seed and the "
+        "start) or epsilon-greedy[:EPSILON] (default epsilon 0.05); results go to "
+        "eval-<starts>-<policy>.json",
+    )
+    p.add_argument(
         "--timeout", type=float, metavar="SECONDS",
         help="with --bus: seconds a robot waits for each answer (default: the spec's)",
     )  # fmt: skip
@@ -67,8 +76,10 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    from agents.choice import parse_choice
     from deploy.rundirs import resolve_run
 
+    parse_choice(args.policy)  # a bad name is an error before anything is read
     run_dir = resolve_run(args.run, args.runs_dir)
     spec = load_spec(run_dir.path / "spec.toml")
     args.run = spec.run.name  # the bus's run name, for --bus
@@ -85,7 +96,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         report = run_evaluation(
             spec, run_dir, methods=methods, starts=args.starts, count=args.count,
             ask=args.ask, client=client, timeout=args.timeout,
-            png=args.png, escape=args.escape,
+            png=args.png, escape=args.escape, policy=args.policy,
         )  # fmt: skip
     finally:
         if session is not None:

@@ -14,7 +14,7 @@ from deploy.spec import SpecError
 
 log = logging.getLogger("wolfpack")
 
-UP_ONLY = ("listen", "mode", "secure", "certs", "resume", "viewer", "no_approximator",
+UP_ONLY = ("listen", "mode", "secure", "certs", "resume", "viewer", "ros2", "no_approximator",
            "evaluate")  # fmt: skip
 """The flags of ``train`` that are ``up``'s: not for ``train --local``."""
 
@@ -102,6 +102,15 @@ def add_up_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also record the run with `wolfpack viewer` into runs/<NAME>/run.rrd "
         "(open it with `rerun runs/<NAME>/run.rrd`)",
+    )
+    p.add_argument(
+        "--ros2",
+        nargs="?",
+        const="live",
+        choices=["live", "bag"],
+        help="also republish the run on ROS 2 (`wolfpack ros2 bridge`: the arena's poses, "
+        "readings, grasps and markers, for RViz, Foxglove, ros2 bag record); `--ros2 bag` "
+        "also writes them to runs/<NAME>/ros2-bag (rosbag2). Needs the ros2 extra",
     )
     p.add_argument(
         "--child-log-level",
