@@ -28,16 +28,18 @@ time with each robot's ``Robot.fallback`` (the studies in ``bench/`` use it).
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from agents.evaluate import greedy_rollout
 from agents.robot import Robot
-from deploy.eval_report import MethodResult, loop_results, write_evaluation
+from deploy.eval_report import MethodResult, loop_results, method_result, write_evaluation
 from deploy.starts import start_set
 from learner.registry import load_learner
 from world.base import World
+from world.evaluation import EvalEpisode
 
 METHODS = ("qtable", "kernel", "mlp")
 
@@ -84,20 +86,19 @@ def evaluate(
     if fallback_factory is not None:
         for col, r in enumerate(robots):
             r.fallback = fallback_factory(r.agent_id, col)
-    res = MethodResult(method, len(starts), 0)
-    optima = {} if optima is None else optima
     frames = env.kind != "grid"  # the arena's paths are where its robots went
-    for s in starts:
+    episodes = []
+    for i, s in enumerate(starts):
         roll = greedy_rollout(env, robots, s, frames=frames, escape=escape)
-        path = roll.frames if frames else roll.observations
-        res.add(env, s, roll.steps, roll.delivered, path, len(robots), optima)
+        episodes.append(EvalEpisode(i, roll.steps, roll.delivered, roll.outcome,
+                                    roll.observations, roll.frames))  # fmt: skip
+    answered, failures = 0, Counter()
     for r in robots:
-        fb = r.fallback
-        if fb is not None:
-            res.answered += fb.answered
-            for k, v in fb.failures.items():
-                res.failures[k] = res.failures.get(k, 0) + v
-    return res
+        if r.fallback is not None:
+            answered += r.fallback.answered
+            failures.update(r.fallback.failures)
+    return method_result(method, episodes, len(robots), env, starts, answered=answered,
+                         failures=dict(failures), optima=optima)  # fmt: skip
 
 
 def model_ask(model, col: int):

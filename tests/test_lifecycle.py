@@ -22,9 +22,10 @@ from test_evaluation_bus import TRACE, FirstEvalObs, client
 from test_faults import Up
 
 from bus.net import free_port, wait_for_port
+from storage.lock import WriterLock
 from storage.rundir import RunDir
 
-from conftest import PAPER, run_wolfpack, wolfpack_argv
+from conftest import PAPER, child_env, run_wolfpack, wolfpack_argv
 from test_distributed import assert_same_snapshots, strip_greedy, train_locally
 
 pytestmark = pytest.mark.multiprocess
@@ -42,14 +43,27 @@ def kill_9(up: Up) -> tuple[list[psutil.Process], float]:
     up.proc.send_signal(signal.SIGKILL)
     up.proc.wait(10)
     t0 = time.monotonic()
-    _, alive = psutil.wait_procs(children, timeout=5.0)
+    alive = children
+    while alive and time.monotonic() - t0 < 5.0:
+        time.sleep(0.02)
+        alive = [p for p in alive if running(p)]
     gone_after = time.monotonic() - t0
-    left = [" ".join(p.cmdline()[3:6]) for p in alive if p.is_running()]
+    left = []
     for p in alive:  # orphans of a build that leaves them: the test's to end
-        with contextlib.suppress(psutil.NoSuchProcess):
+        with contextlib.suppress(psutil.Error):
+            left.append(" ".join(p.cmdline()[3:6]))
             p.kill()
     assert not alive, f"still running 5 s after kill -9 of up: {left}"
     return children, gone_after
+
+
+def running(p: psutil.Process) -> bool:
+    """Not ended: an ended orphan may stay a zombie until its new parent reaps it (a
+    container's init may never), and a zombie has ended."""
+    try:
+        return p.is_running() and p.status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
 
 
 def resume(tmp_path: Path, run: RunDir, *args: str, timeout: float = 240) -> tuple[int, str]:
@@ -89,7 +103,7 @@ def test_kill_9_of_up_leaves_no_process_and_a_resume_gives_the_clean_snapshots(t
     if phase == "start-up":
         wait_for(up, "waiting for agents")
     else:
-        up.wait_episodes(12)
+        up.wait_episodes(12, timeout=240)  # a loaded machine starts a run slowly
     _, gone_after = kill_9(up)
     print(f"\nkill -9 of up during {phase}: every child gone after {gone_after:.2f} s")
     lock = json.loads((up.run.path / ".writer.lock").read_text())
@@ -123,7 +137,7 @@ def test_kill_9_of_up_during_the_evaluation_leaves_no_process_and_resume_evaluat
             "--evaluate", "bottom-row")  # fmt: skip
     with client(f"tcp/127.0.0.1:{up.port}") as z:
         first = FirstEvalObs(z, "wolfpack/evalorphans")
-        assert first.seen.wait(150), up.text()
+        assert first.seen.wait(240), up.text()
         _, gone_after = kill_9(up)
     print(f"\nkill -9 of up during the evaluation: every child gone after {gone_after:.2f} s")
     episodes = (up.run.path / "episodes.jsonl").read_bytes()
@@ -246,6 +260,38 @@ def test_a_run_name_in_use_is_refused_and_overwrite_starts_it_from_nothing(tmp_p
         "snapshot-e000010.msgpack"
     ]
     assert_same_snapshots(run, train_locally(tmp_path, "fresh", 10, 1))
+
+
+def test_the_spec_is_written_once_and_a_world_under_up_reads_it_as_written(tmp_path, router):
+    """Whoever creates a run writes its spec.toml, once; a world given the run's lock by its
+    supervisor (as ``up`` gives it) reads the file as written and never writes it again (it
+    did: re-parsed and re-written, a hand-kept comment lost and the file replaced)."""
+    run = RunDir(tmp_path / "once")
+    text = "# the run's spec, as up wrote it\n" + PAPER.read_text().replace(
+        'name = "grid-paper"', 'name = "once"'
+    )
+    log = tmp_path / "world.log"
+    with WriterLock(run.path).acquire("wolfpack up --run once") as lock:
+        run.write_spec(text)
+        written = (run.path / "spec.toml").stat()
+        with open(log, "w") as out:
+            world = subprocess.Popen(
+                wolfpack_argv("world", "--spec", str(run.path / "spec.toml"), "--run", "once",
+                              "--runs-dir", str(tmp_path), "--connect", router),
+                cwd=tmp_path, stdout=out, stderr=subprocess.STDOUT,
+                env={**child_env(), **lock.handed_down()}, pass_fds=[lock.fd],
+            )  # fmt: skip
+        try:
+            deadline = time.monotonic() + 60
+            while "waiting for agents" not in log.read_text():
+                assert world.poll() is None and time.monotonic() < deadline, log.read_text()
+                time.sleep(0.05)
+        finally:
+            world.terminate()
+            world.wait(30)
+    after = (run.path / "spec.toml").stat()
+    assert (run.path / "spec.toml").read_text() == text, log.read_text()
+    assert (after.st_ino, after.st_mtime_ns) == (written.st_ino, written.st_mtime_ns)
 
 
 # -- a resume never rewrites a run -------------------------------------------------------------

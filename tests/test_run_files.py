@@ -76,6 +76,28 @@ def test_built_in_specs_load_by_name():
         load_spec("nope")
 
 
+def test_eval_and_a_resume_take_a_run_directory_or_a_run_name(tmp_path):
+    """``eval --run`` and ``up --resume`` name a run alike: by its directory (runs/NAME)
+    or by its name in --runs-dir; neither is a run: one error naming where it looked."""
+    runs = tmp_path / "runs"
+    spec = load_spec(PAPER).with_overrides(episodes=2, name="named")
+    train_local(spec, RunDir(runs / "named"), progress=False)
+    for run, where in (("runs/named", ()), ("named", ("--runs-dir", "runs"))):
+        r = run_wolfpack("eval", "--run", run, *where, "--method", "qtable", "--png",
+                         str(tmp_path / "p.png"), cwd=tmp_path)  # fmt: skip
+        assert r.returncode == 0 and "evaluation of named" in r.stdout, r.stdout + r.stderr
+        r = run_wolfpack("up", "--resume", run, *where, "--no-progress", "--listen",
+                         f"tcp/127.0.0.1:{free_port()}", cwd=tmp_path)  # fmt: skip
+        assert r.returncode == 0 and "is complete: nothing to resume" in r.stdout, r.stderr
+    for cmd in (("eval", "--run"), ("up", "--resume")):
+        r = run_wolfpack(*cmd, "nowhere", "--runs-dir", "runs", cwd=tmp_path)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.strip() == (
+            f"wolfpack: error: no run at {os.path.join('runs', 'nowhere')} (its spec.toml is "
+            "missing); give a run directory such as runs/NAME or a run name in --runs-dir (runs)"
+        ), r.stderr
+
+
 def test_certs_refuse_an_existing_ca_and_zero_agents(tmp_path):
     out = tmp_path / "c"
     args = ("certs", "--run", "r", "--out", str(out))

@@ -103,7 +103,12 @@ def _add_drive(sub) -> None:
         "eval-ros2-<starts>.json into the run directory. Every robot gets a zero Twist on "
         "exit, Ctrl-C or an error.",
     )
-    p.add_argument("--run", metavar="NAME", required=True, help="the finished run to drive")
+    p.add_argument(
+        "--run",
+        metavar="RUN",
+        required=True,
+        help="the finished run: its directory (e.g. runs/NAME) or its name in --runs-dir",
+    )
     p.add_argument("--runs-dir", default="runs", type=Path, help="run directories (default ./runs)")
     p.add_argument("--starts", default="tests", help="start set (default tests: Table 2)")
     p.add_argument(
@@ -139,11 +144,11 @@ def ros2_spec(spec, *, clock: str, namespace: str | None, timeout: float | None,
 
 def cmd_drive(args: argparse.Namespace) -> int:
     from deploy.commands.service import open_client
-    from storage.rundir import RunDir
+    from deploy.rundirs import resolve_run
 
-    check_run_name(args.run)
-    run_dir = RunDir(args.runs_dir / args.run)
+    run_dir = resolve_run(args.run, args.runs_dir)  # a directory or a name, as eval's
     spec = load_spec(run_dir.path / "spec.toml")
+    args.run = spec.run.name  # the bus's run name, for --bus
     spec = ros2_spec(spec, clock=args.clock, namespace=args.namespace,
                      timeout=args.reading_timeout, max_steps=args.max_steps)  # fmt: skip
     methods = ["qtable", "kernel", "mlp"] if args.method == "all" else [args.method]
