@@ -33,7 +33,7 @@ import numpy as np
 from bus.keys import check_run
 from learner.registry import DEFAULT_KIND, LearnerConfig, kind, kind_of
 from learner.wolf_phc import WoLFPHCConfig
-from world.config import WorldConfig
+from world.config import RANDOM_OBSTACLES, WorldConfig
 from world.shaping import SHAPINGS, PotentialShaping
 
 log = logging.getLogger("wolfpack.spec")
@@ -181,7 +181,13 @@ class RunSpec:
 
     def digest(self) -> str:
         """Content hash of the resolved spec (what world and agents must agree on)."""
-        canon = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        d = self.to_dict()
+        if self.world.kind == "grid" and self.world.layout != "random":
+            # obstacles is a random layout's count; beside a layout file it is that file's
+            # own (resolved), and the digest keeps the 6 such specs always held, so that
+            # every existing spec keeps its digest
+            d["world"]["obstacles"] = RANDOM_OBSTACLES
+        canon = json.dumps(d, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(canon.encode()).hexdigest()[:16]
 
     def with_overrides(
