@@ -50,7 +50,9 @@ def _add_sim(sub) -> None:
         "/clock published, physics advanced one action period once every robot has sent a "
         "Twist (the learner's mode). SIGTERM or Ctrl-C ends it.",
     )
-    p.add_argument("--clock", choices=["real", "sync"], default="real")
+    p.add_argument("--clock", choices=["real", "sync"], default="real",
+                   help="real: physics on the wall clock (default); sync: /clock published, "
+                   "one step once every robot has commanded")  # fmt: skip
     p.add_argument("--layout", default="paper", help="arena layout: name or TOML (default paper)")
     p.add_argument("--agents", type=int, default=2, help="robots (default 2)")
     p.add_argument(
@@ -101,10 +103,20 @@ def _add_drive(sub) -> None:
         "eval-ros2-<starts>.json into the run directory. Every robot gets a zero Twist on "
         "exit, Ctrl-C or an error.",
     )
-    p.add_argument("--run", metavar="NAME", required=True)
+    p.add_argument(
+        "--run",
+        metavar="RUN",
+        required=True,
+        help="the finished run: its directory (e.g. runs/NAME) or its name in --runs-dir",
+    )
     p.add_argument("--runs-dir", default="runs", type=Path, help="run directories (default ./runs)")
     p.add_argument("--starts", default="tests", help="start set (default tests: Table 2)")
-    p.add_argument("--method", choices=["qtable", "kernel", "mlp", "all"], default="all")
+    p.add_argument(
+        "--method",
+        choices=["qtable", "kernel", "mlp", "all"],
+        default="all",
+        help="which methods to drive (default all: the tables alone, kernel, mlp)",
+    )
     p.add_argument("--clock", choices=["sync", "real"], default="sync",
                    help="the robots' clock: the synchronous sim's, or real time")  # fmt: skip
     p.add_argument("--namespace", help="robot i's namespace (with {i}; default robot_{i})")
@@ -132,11 +144,11 @@ def ros2_spec(spec, *, clock: str, namespace: str | None, timeout: float | None,
 
 def cmd_drive(args: argparse.Namespace) -> int:
     from deploy.commands.service import open_client
-    from storage.rundir import RunDir
+    from deploy.rundirs import resolve_run
 
-    check_run_name(args.run)
-    run_dir = RunDir(args.runs_dir / args.run)
+    run_dir = resolve_run(args.run, args.runs_dir)  # a directory or a name, as eval's
     spec = load_spec(run_dir.path / "spec.toml")
+    args.run = spec.run.name  # the bus's run name, for --bus
     spec = ros2_spec(spec, clock=args.clock, namespace=args.namespace,
                      timeout=args.reading_timeout, max_steps=args.max_steps)  # fmt: skip
     methods = ["qtable", "kernel", "mlp"] if args.method == "all" else [args.method]
@@ -215,7 +227,7 @@ def _add_bridge(sub) -> None:
         "so that RViz, Foxglove or `ros2 bag record` see the run live; --bag DIR also writes "
         "what it publishes into a rosbag2 directory (rosbags). Exits when the run is over.",
     )
-    p.add_argument("--run", metavar="NAME", required=True)
+    p.add_argument("--run", metavar="NAME", required=True, help="the run to republish")
     p.add_argument("--bag", type=Path, metavar="DIR", help="also write a rosbag2 directory")
     p.add_argument("--namespace", default="robot_{i}", help="robot i's namespace (with {i})")
     p.add_argument("--join-timeout", type=float, default=120.0, help="seconds to wait for the run")
