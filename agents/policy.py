@@ -42,9 +42,13 @@ def lane_states(robot: Robot, views: TickViews) -> list[int | None]:
     """The tabular state of every lane (None where idle); ValueError, before anything is
     decided, if an observation lies outside the robot's observation space."""
     index = robot.space.index
-    states = []
-    for e, o in zip(views.episode, views.observation):  # noqa: B905 (one per lane: validated)
-        states.append(None if e is None else index(o))
+    observation = views.observation
+    states: list[int | None] = []
+    append = states.append
+    r = 0  # no zip/map: building the iterator costs more than a lane
+    for e in views.episode:
+        append(None if e is None else index(observation[r]))
+        r += 1  # noqa: SIM113 (enumerate builds an iterator a tick)
     return states
 
 

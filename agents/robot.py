@@ -94,9 +94,12 @@ class Robot:
             prevs = self._prevs = [None] * len(states)
         learner = self.learner
         actions: list[int | None] = []
-        for r, state in enumerate(states):  # lane r
+        append = actions.append
+        r = -1  # lane r (no enumerate/zip: building the iterator costs more than a lane)
+        for state in states:
+            r += 1
             if state is None:
-                actions.append(None)
+                append(None)
                 continue
             term, trunc = terminated[r], truncated[r]
             prev = prevs[r]
@@ -109,11 +112,11 @@ class Robot:
             if term or trunc:
                 prevs[r] = None
                 learner.end_episode(r)
-                actions.append(None)
+                append(None)
                 continue
             action = learner.act(state)
             prevs[r] = (state, action)
-            actions.append(action)
+            append(action)
         return actions
 
     def learn(self) -> None:

@@ -12,7 +12,6 @@ and the evaluation's ``eval_obs``/``eval_act``; this build refuses them saying s
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -54,9 +53,6 @@ def _retired(what: str) -> dict[int, str]:
         1: what.format("one world"),
         2: what.format("the replicas of a replicated run"),
     }
-
-
-_isfinite = math.isfinite
 
 
 def _optional_method(name: str, v: Any) -> str | None:
@@ -166,13 +162,22 @@ class Obs(Message):
             and len(step) == n == len(obs) == len(reward) == len(terminated) == len(truncated)
             and (method is None or method in EVAL_METHODS)
         ):
-            for e, s, o, r, t, u in zip(episode, step, obs, reward, terminated, truncated):  # noqa: B905 (lengths checked)
+            # no zip/map/enumerate here: building an iterator costs more than a lane's checks
+            floats = True  # every reward arrived a float (a world's own): kept as it is
+            r = 0
+            for e in episode:
+                s, o, w = step[r], obs[r], reward[r]
+                t, u = terminated[r], truncated[r]
+                r += 1
+                if w.__class__ is not float:
+                    if w.__class__ is not int:
+                        break
+                    floats = False
                 if not (
                     s.__class__ is int
                     and 0 <= s < I63
                     and o.__class__ is tuple
-                    and (r.__class__ is float or r.__class__ is int)
-                    and _isfinite(r)
+                    and w - w == 0  # finite (inf - inf and nan - nan are nan)
                     and t.__class__ is bool
                     and u.__class__ is bool
                     and (
@@ -195,7 +200,7 @@ class Obs(Message):
                         "episode": episode,
                         "step": step,
                         "observation": obs,
-                        "reward": tuple(map(float, reward)),
+                        "reward": reward if floats else tuple(map(float, reward)),
                         "terminated": terminated,
                         "truncated": truncated,
                         "method": method,

@@ -164,7 +164,9 @@ class Lockstep(Lanes):
             raise RuntimeError(self._over)
         self.tick += 1
         ended = []
-        for r, joint in enumerate(zip(*actions)):  # noqa: B905 (lane r: every agent's action)
+        r = -1  # lane r (no enumerate: building an iterator costs more than a lane's work)
+        for joint in zip(*actions):  # noqa: B905 (every agent's action in lane r)
+            r += 1
             ep = self._episode[r]
             if ep is None:
                 continue
@@ -188,16 +190,20 @@ class Lockstep(Lanes):
             res = self._step_lane(r, joint)
             self._joint[r] = res.observation
             ret = self._returns[r]
-            for i, x in enumerate(res.rewards):
+            i = 0
+            for x in res.rewards:
                 ret[i] += x
+                i += 1  # noqa: SIM113 (see r)
             if self.shaping is not None:
                 phi = env.potentials()
                 shaped = self.shaping.rewards(res.rewards, self._phi[r], phi, res.terminated)
                 self._phi[r] = phi
                 self._rewards[r] = shaped  # what the agents are shown
                 got = self._shaped[r]
-                for i, x in enumerate(shaped):
+                i = 0
+                for x in shaped:
                     got[i] += x
+                    i += 1  # noqa: SIM113 (see r)
         if ended:
             if self.done == self.episodes:
                 self.finished = True
