@@ -217,7 +217,12 @@ def fuzz_payloads(rng: random.Random, tick: int) -> dict[str, list[bytes]]:
             pack({**obs, "v": 4, "tick": tick + 1}),  # a future schema version
             pack({**obs, "v": 1, "tick": tick + 1}),  # a retired one
             pack({**obs, "tick": tick, "observation": [[99, 1, 0, 7, 1, 0]]}),  # out of range
-            pack({**obs, "tick": tick}),  # not what the world sent for this tick
+            # not what the world sent for a tick every agent has answered: the world is at
+            # ``tick`` (its state came), so each agent answered ``tick - 1`` (lockstep).  A
+            # well-formed obs of the tick an agent still expects is the world's own to it:
+            # on an open bus nothing tells them apart (once, at the suite's load, a forged
+            # one outran the world's); a secure run's access rules refuse its sender
+            pack({**obs, "tick": max(tick - 1, 0)}),
             pack({**obs, "tick": 10**12}),  # far future
             pack({**obs, "tick": "soon"}),  # wrong type
             pack({**obs, "tick": tick + 1, "episode": [0, 1]}),  # lists of other lengths
