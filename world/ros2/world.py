@@ -252,19 +252,7 @@ class Ros2World(World):
         """Each robot's shaping potential from the distances its d bins (as the arena's)."""
         return tuple(map(arena_potential, self._held, self._dists))
 
-    # -- views --------------------------------------------------------------------------------
-    @property
-    def steps(self) -> int:
-        return self._t
-
-    @property
-    def done(self) -> bool:
-        return self._done
-
-    @property
-    def outcome(self) -> str | None:
-        return self._outcome
-
+    # -- views (steps, done and outcome: world.base.World's) ---------------------------------
     def poses(self) -> tuple[tuple[float, float, float], ...]:
         """Every robot's (x, y mm, heading degrees) as last read."""
         if self._last is None:
