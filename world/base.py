@@ -84,6 +84,18 @@ class World(ABC):
     _done: bool  # no episode running (True before the first reset and after its end)
     _outcome: str | None  # how the current episode ended; None while it runs
 
+    def _check_step(self, actions: Sequence[int]) -> None:
+        """What every world's :meth:`step` refuses: a finished episode, a joint action of the
+        wrong length, an action that is not an int in ``[0, n_actions)``."""
+        if self._done:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        n, k = self.n_agents, self.n_actions
+        if len(actions) != n:
+            raise ValueError(f"expected {n} actions, got {len(actions)}")
+        for a in actions:
+            if a.__class__ is not int or not 0 <= a < k:
+                raise ValueError(f"action {a!r} is not an int in 0..{k - 1}")
+
     @property
     def steps(self) -> int:
         """Steps taken in the current episode."""

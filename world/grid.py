@@ -189,14 +189,8 @@ class GridTransport(World):
         return (self.observation(),) * self.n_agents
 
     def step(self, actions: Sequence[int]) -> StepResult:
-        if self._done:
-            raise RuntimeError("step() called on a finished episode; call reset() first")
+        self._check_step(actions)
         n = self.n_agents
-        if len(actions) != n:
-            raise ValueError(f"expected {n} actions, got {len(actions)}")
-        for a in actions:
-            if a.__class__ is not int or not 0 <= a < N_ACTIONS:
-                raise ValueError(f"action {a!r} is not an int in 0..{N_ACTIONS - 1}")
         rewards, delivered = self._advance(actions)
         self._t += 1
         truncated = not delivered and self._t >= self.max_steps

@@ -197,14 +197,7 @@ class Ros2World(World):
         return self._obs
 
     def step(self, actions: Sequence[int]) -> StepResult:
-        if self._done:
-            raise RuntimeError("step() called on a finished episode; call reset() first")
-        n = self.n_agents
-        if len(actions) != n:
-            raise ValueError(f"expected {n} actions, got {len(actions)}")
-        for a in actions:
-            if a.__class__ is not int or not 0 <= a < N_ACTIONS:
-                raise ValueError(f"action {a!r} is not an int in 0..{N_ACTIONS - 1}")
+        self._check_step(actions)
         carrying = all(self._held)
         twists = [action_twist(a if carrying or not h else STAND, self.substeps)
                   for a, h in zip(actions, self._held, strict=True)]  # fmt: skip
