@@ -232,11 +232,6 @@ def run_evaluation(
     ``runs/<run>/approximator/models/``, else they are fitted here with the default options.
     ``policy``: the evaluation policy by name (``agents.choice``: greedy, sample,
     epsilon-greedy[:EPSILON])."""
-    from approximator.client import bus_ask
-    from approximator.data import from_snapshots
-    from approximator.models import build_model
-    from approximator.store import ModelStore
-
     env = spec.world.build(spec.world_seed())
     snaps = {i: run_dir.read_snapshot(i) for i in range(spec.world.agents)}
     plan = evaluation_plan(
@@ -252,30 +247,7 @@ def run_evaluation(
         policy=policy,
     )
     choice = plan_choice(plan)
-    saved = ModelStore(run_dir.path / "approximator").load_models() if client is None else {}
-    data = None
-    asks: dict = {}
-    models = {}
-    for method in methods:
-        if method == "qtable":
-            continue
-        if client is not None:
-            asks[method] = lambda agent_id, col, m=method: bus_ask(
-                client, agent_id, m, timeout=plan.timeout
-            )
-            continue
-        if method in saved:
-            model, record = saved[method]
-            log(f"  {method}: the service's model version {record['version']}")
-            models[method] = record["version"]
-        else:
-            if data is None:
-                data = from_snapshots(snaps, env.observation_space)
-            model = build_model(method)
-            model.fit(data, env.observation_space)
-            log(f"  {method}: no saved model; fitted here with the default options")
-            models[method] = None
-        asks[method] = lambda agent_id, col, model=model: model_ask(model, col)
+    asks, models = method_asks(methods, run_dir, snaps, env, plan, client, log)
     robots = robots_from_snapshots(snaps, env, plan.ask)
     envs = evaluation_worlds(spec, plan)
     loop = play_lanes(envs, robots, plan, asks, choice=choice, seed=plan.seed)
@@ -293,3 +265,40 @@ def run_evaluation(
         extra={"models": models} if models else None,
         policy=choice.label,
     )
+
+
+def method_asks(methods, run_dir, snaps, env, plan, client, say) -> tuple[dict, dict]:
+    """Each approximator method's ask for :func:`play_lanes`: over the bus with ``client``
+    (``approximator/act``, the plan's timeout), else the service's saved model of the run, or
+    one fitted here on ``snaps`` with the default options; and the model version used
+    (None: fitted here).  ``say`` reports which."""
+    from approximator.client import bus_ask
+    from approximator.data import from_snapshots
+    from approximator.models import build_model
+    from approximator.store import ModelStore
+
+    saved = ModelStore(run_dir.path / "approximator").load_models() if client is None else {}
+    data = None
+    asks: dict = {}
+    models: dict = {}
+    for method in methods:
+        if method == "qtable":
+            continue
+        if client is not None:
+            asks[method] = lambda agent_id, col, m=method: bus_ask(
+                client, agent_id, m, timeout=plan.timeout
+            )
+            continue
+        if method in saved:
+            model, record = saved[method]
+            say(f"  {method}: the service's model version {record['version']}")
+            models[method] = record["version"]
+        else:
+            if data is None:
+                data = from_snapshots(snaps, env.observation_space)
+            model = build_model(method)
+            model.fit(data, env.observation_space)
+            say(f"  {method}: no saved model; fitted here with the default options")
+            models[method] = None
+        asks[method] = lambda agent_id, col, model=model: model_ask(model, col)
+    return asks, models

@@ -171,14 +171,10 @@ def drive(spec, run_dir, *, methods, starts: str = "tests", client=None, png=Non
     """Play ``starts`` greedily with the run's tables on the ROS 2 robots of ``spec``'s world
     (one lane: one team), as ``deploy.evaluation.run_evaluation`` does in the arena; write
     ``eval-ros2-<starts>.json``.  The robots are stopped however this ends."""
-    from approximator.client import bus_ask
-    from approximator.data import from_snapshots
-    from approximator.models import build_model
-    from approximator.store import ModelStore
     from deploy.eval_report import loop_results, write_evaluation
     from deploy.evaluation import (
         evaluation_plan,
-        model_ask,
+        method_asks,
         play_lanes,
         robots_from_snapshots,
     )
@@ -187,25 +183,7 @@ def drive(spec, run_dir, *, methods, starts: str = "tests", client=None, png=Non
     try:
         snaps = {i: run_dir.read_snapshot(i) for i in range(spec.world.agents)}
         plan = evaluation_plan(spec, env, starts, methods, lanes=1)
-        saved = ModelStore(run_dir.path / "approximator").load_models() if client is None else {}
-        asks, data = {}, None
-        for method in methods:
-            if method == "qtable":
-                continue
-            if client is not None:
-                asks[method] = lambda agent_id, col, m=method: bus_ask(
-                    client, agent_id, m, timeout=plan.timeout
-                )
-                continue
-            if method in saved:
-                model = saved[method][0]
-            else:
-                if data is None:
-                    data = from_snapshots(snaps, env.observation_space)
-                model = build_model(method)
-                model.fit(data, env.observation_space)
-                log.info("%s: no saved model; fitted here with the default options", method)
-            asks[method] = lambda agent_id, col, model=model: model_ask(model, col)
+        asks, _ = method_asks(methods, run_dir, snaps, env, plan, client, log.info)
         robots = robots_from_snapshots(snaps, env, plan.ask)
         loop = play_lanes([env], robots, plan, asks)
         results = loop_results(loop, env, plan.starts)
