@@ -14,7 +14,13 @@ TORCH_VERSION := $(shell $(PYTHON) -c "import tomllib; print(next(p['version'] f
 TORCH_INDEX ?=
 TORCH_FROM  := $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX),)
 UV_SYNC := UV_PROJECT_ENVIRONMENT=$(VENV) $(BIN)/uv sync --locked --all-extras --inexact \
-	--no-install-package torch
+	--no-install-package torch --compile-bytecode
+# Bytecode of our own packages, written beside them (__pycache__/, ignored by git).  Python does
+# not write it when PYTHONDONTWRITEBYTECODE is set (it is, on these machines), and then every
+# process compiles every module it imports from source: each agent, world, router and viewer
+# process of a test run did (docs/dependencies.md#the-test-suite).  Up-to-date files are skipped.
+PACKAGES := agents approximator bus deploy learner storage study viewer world tests bench
+COMPILE  := $(BIN)/python -m compileall -q -j 0 $(PACKAGES)
 LATEST ?= .venv-latest
 
 .PHONY: demo test lint format bench reproduce clean chromium lock upgrade lock-check test-latest
@@ -28,6 +34,7 @@ $(STAMP): pyproject.toml uv.lock
 	touch $@
 
 demo: $(STAMP)
+	$(COMPILE)
 	$(BIN)/wolfpack up --spec deploy/specs/grid-paper-trace.toml --evaluate bottom-row --viewer $(DEMO_ARGS)
 
 # The browser test needs Debian's chromium (CI runs as root on a clean machine).
@@ -39,6 +46,7 @@ chromium:
 test: $(STAMP) chromium
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(COMPILE)
 	$(BIN)/python -m pytest -q -n auto --dist loadgroup
 
 lint: $(STAMP)

@@ -26,6 +26,8 @@ from study.engine import jobs_of, run_study
 from study.report import write_outputs
 from study.run import run_job
 
+from conftest import sigint_default
+
 ROOT = Path(__file__).resolve().parents[1]
 
 TINY = """\
@@ -208,7 +210,8 @@ def test_a_study_stopped_with_ctrl_c_and_resumed_gives_the_table_of_one_run_thro
     proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "study", str(path), "--out",
                              str(part), "--no-progress"], cwd=tmp_path, start_new_session=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONPATH": str(ROOT)})  # fmt: skip
+                            env={**os.environ, "PYTHONPATH": str(ROOT)},
+                            preexec_fn=sigint_default)  # fmt: skip
     deadline = time.monotonic() + 240
     while not list(part.glob("runs/*/seed-*.json")) and time.monotonic() < deadline:
         time.sleep(0.05)
