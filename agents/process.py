@@ -113,6 +113,7 @@ class AgentProcess:
         self._last_tick = -1
         self._last_reply: bytes | None = None
         self._last_obs: bytes | None = None
+        self._pack = Act.packer()  # a Packer of its own: replies are packed under the lock
         self._episode = 0
         self._final_acked = False
         self._latest_snapshot: bytes | None = None
@@ -218,7 +219,7 @@ class AgentProcess:
         ``saved`` is the newest checkpoint on disk: the world records a checkpoint once
         every agent holds it, and the run's last answer waits for the final snapshot, so a
         world that has every last answer knows the run is complete."""
-        reply = Act.pack(tick, actions, self._saved, answered, failures)
+        reply = self._pack(tick, actions, self._saved, answered, failures)
         self._last_tick, self._last_reply, self._last_obs = tick, reply, payload
         self._act_pub.put(reply)
 

@@ -12,8 +12,12 @@ and the evaluation's ``eval_obs``/``eval_act``; this build refuses them saying s
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, ClassVar
+
+from msgpack import Packer
 
 from bus.codec import (
     I31,
@@ -66,11 +70,55 @@ def _optional_counts(name: str, v: Any) -> dict | None:
 _LISTS = ("episode", "step", "observation", "reward", "terminated", "truncated")
 
 
-def _actions_ok(action: tuple) -> bool:
-    for a in action:
-        if a is not None and (a.__class__ is not int or not 0 <= a < 65536):
-            return False
-    return True
+def _obs_packer(packb: Callable[[dict], bytes]) -> Callable[..., bytes]:
+    """``Obs.pack`` over ``packb`` (msgpack's ``packb``, or a kept ``Packer``'s ``pack``)."""
+
+    def pack(
+        tick: int,
+        episode: tuple,
+        step: tuple,
+        observation: tuple,
+        reward: tuple,
+        terminated: tuple,
+        truncated: tuple,
+        method: str | None = None,
+    ) -> bytes:
+        """``Obs(...).encode()`` without building the message (the world's hot path): the
+        same bytes, for values the world itself produced (no validation, no size check)."""
+        body = {
+            "v": 3, "kind": "obs", "tick": tick, "episode": episode, "step": step,
+            "observation": observation, "reward": reward, "terminated": terminated,
+            "truncated": truncated,
+        }  # fmt: skip
+        if method is not None:
+            body["method"] = method
+        return packb(body)
+
+    return pack
+
+
+def _act_packer(packb: Callable[[dict], bytes]) -> Callable[..., bytes]:
+    """``Act.pack`` over ``packb`` (see :func:`_obs_packer`)."""
+
+    def pack(
+        tick: int,
+        action: tuple,
+        saved: int | None,
+        answered: int | None = 0,
+        fallbacks: dict | None = None,
+    ) -> bytes:
+        """``Act(...).encode()`` without building the message (an agent's hot path): the
+        same bytes, for values the agent itself produced."""
+        body = {"v": 3, "kind": "act", "tick": tick, "action": action}
+        if saved is not None:
+            body["saved"] = saved
+        if answered:
+            body["answered"] = answered
+        if fallbacks:
+            body["fallbacks"] = fallbacks
+        return packb(body)
+
+    return pack
 
 
 @dataclass(frozen=True)
@@ -118,27 +166,14 @@ class Obs(Message):
     def lanes(self) -> int:
         return len(self.episode)
 
+    pack = staticmethod(_obs_packer(partial(packb, use_bin_type=True)))
+
     @staticmethod
-    def pack(
-        tick: int,
-        episode: tuple,
-        step: tuple,
-        observation: tuple,
-        reward: tuple,
-        terminated: tuple,
-        truncated: tuple,
-        method: str | None = None,
-    ) -> bytes:
-        """``Obs(...).encode()`` without building the message (the world's hot path): the
-        same bytes, for values the world itself produced (no validation, no size check)."""
-        body = {
-            "v": 3, "kind": "obs", "tick": tick, "episode": episode, "step": step,
-            "observation": observation, "reward": reward, "terminated": terminated,
-            "truncated": truncated,
-        }  # fmt: skip
-        if method is not None:
-            body["method"] = method
-        return packb(body, use_bin_type=True)
+    def packer() -> Callable[..., bytes]:
+        """:meth:`pack` with a msgpack ``Packer`` of its own, kept from call to call (not one
+        built a message): the same bytes.  For one thread at a time (the owner's lock: the
+        world's tick driver keeps one)."""
+        return _obs_packer(Packer(use_bin_type=True).pack)
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Obs:
@@ -256,24 +291,13 @@ class Act(Message):
         "evaluation: reason -> lanes whose query failed this tick (the table answered)",
     )
 
+    pack = staticmethod(_act_packer(packb))
+
     @staticmethod
-    def pack(
-        tick: int,
-        action: tuple,
-        saved: int | None,
-        answered: int | None = 0,
-        fallbacks: dict | None = None,
-    ) -> bytes:
-        """``Act(...).encode()`` without building the message (an agent's hot path): the same
-        bytes, for values the agent itself produced."""
-        body = {"v": 3, "kind": "act", "tick": tick, "action": action}
-        if saved is not None:
-            body["saved"] = saved
-        if answered:
-            body["answered"] = answered
-        if fallbacks:
-            body["fallbacks"] = fallbacks
-        return packb(body)
+    def packer() -> Callable[..., bytes]:
+        """:meth:`pack` with a msgpack ``Packer`` of its own (see :meth:`Obs.packer`; an agent
+        process keeps one, used under its lock)."""
+        return _act_packer(Packer(use_bin_type=True).pack)
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Act:
@@ -289,24 +313,34 @@ class Act(Message):
             and (saved is None or (saved.__class__ is int and 0 <= saved < I63))
             and (answered is None or (answered.__class__ is int and 0 <= answered < I63))
             and fallbacks is None
-            and _actions_ok(action)
         ):
-            return cls._fill(
-                {
-                    "tick": tick,
-                    "action": action,
-                    "saved": saved,
-                    "answered": answered,
-                    "fallbacks": None,
-                }
-            )
+            for a in action:  # inline, not a call: this arrives every tick, from every agent
+                if a is not None and (a.__class__ is not int or not 0 <= a < 65536):
+                    break
+            else:
+                return cls._fill(
+                    {
+                        "tick": tick,
+                        "action": action,
+                        "saved": saved,
+                        "answered": answered,
+                        "fallbacks": None,
+                    }
+                )
         return cls._from_body(body)  # raises with the precise reason
 
     @classmethod
     def decode_for(cls, payload: bytes, n_actions: int, lanes: int) -> Act:
         """Decode and check against the world's action space and the tick's lanes."""
         msg = cls.decode(payload)
-        check_actions(msg.action, n_actions, lanes)
+        action = msg.action
+        if len(action) == lanes:  # check_actions' checks, inline (every act, every tick)
+            for a in action:
+                if a is not None and a >= n_actions:
+                    break
+            else:
+                return msg
+        check_actions(action, n_actions, lanes)  # raises with the precise reason
         return msg
 
     @property

@@ -138,11 +138,13 @@ class Lanes:
         episode, term, trunc, _ = self._ends or self._episode_ends()
         # per lane -> per agent: zip(*) (every lane holds n_agents of each; zip's strict=
         # costs a keyword parse a call, every tick); tuple.__new__ skips the named tuple's
-        # argument parsing
-        per_agent = zip(zip(*self._obs), zip(*self._rewards))  # noqa: B905
-        return [
-            _new(LaneViews, (tick, episode, step, o, r, term, trunc, method)) for o, r in per_agent
-        ]
+        # argument parsing; a loop, not a list comprehension (on CPython 3.11 that builds a
+        # function object and a frame a call)
+        views = []
+        append = views.append
+        for o, r in zip(zip(*self._obs), zip(*self._rewards)):  # noqa: B905
+            append(_new(LaneViews, (tick, episode, step, o, r, term, trunc, method)))
+        return views
 
     def expected_nil(self) -> tuple[bool, ...]:
         """Per lane: agents answer None there this tick (idle, or its episode ended)."""

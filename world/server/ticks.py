@@ -101,9 +101,11 @@ class TickDriver:
         self._nil: tuple[bool, ...] = ()
         self._nils = 0
         self._pending: set[int] = set()
-        self._actions: dict[int, tuple] = {}
+        self._slot = {aid: k for k, aid in enumerate(self.agent_ids)}  # agent -> its entry
+        self._actions: list = []  # this tick's answers, in agent order (advance's argument)
         self._reports: dict[int, tuple[int, dict]] = {}
         self._payloads: dict[int, bytes] = {}
+        self._pack = Obs.packer()  # a Packer of its own: publish runs under the lock
         self._t_tick = 0.0
         self._timed = False
         self._on_advanced: Advanced = lambda ended: None
@@ -148,10 +150,10 @@ class TickDriver:
         self._nil = sched.expected_nil()
         self._nils = self._nil.count(True)  # lanes expected nil (most ticks: none)
         self._pending = set(self.agent_ids)
-        self._actions = {}
+        self._actions = [None] * len(self.agent_ids)
         self._reports = {}
         payloads, by_view = {}, {}
-        pack = Obs.pack
+        pack = self._pack
         for i, v in zip(self.agent_ids, views):  # noqa: B905 (one view an agent, every tick)
             key = (v.observation, v.reward)
             p = by_view.get(key)
@@ -212,7 +214,7 @@ class TickDriver:
             ):
                 self.drops.drop("act", "range", f"agent {aid}: more answers than lanes")
             else:
-                self._actions[aid] = msg.action
+                self._actions[self._slot[aid]] = msg.action
                 if msg.answered or msg.fallbacks:
                     self._reports[aid] = (msg.answered or 0, msg.fallbacks or {})
                 self._pending.discard(aid)
@@ -240,8 +242,7 @@ class TickDriver:
                     answered += n
                     failures.update(f)
             sched = self.schedule
-            ended = sched.advance(list(map(self._actions.__getitem__, self.agent_ids)),
-                                  answered, failures)  # fmt: skip
+            ended = sched.advance(self._actions, answered, failures)
             if ended:
                 self._on_advanced(ended)
             if sched.finished:
