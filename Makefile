@@ -19,7 +19,9 @@ UV_SYNC := UV_PROJECT_ENVIRONMENT=$(VENV) $(BIN)/uv sync --locked --all-extras -
 # not write it when PYTHONDONTWRITEBYTECODE is set (it is, on these machines), and then every
 # process compiles every module it imports from source: each agent, world, router and viewer
 # process of a test run did (docs/dependencies.md#the-test-suite).  Up-to-date files are skipped.
-PACKAGES := agents approximator bus deploy learner storage study viewer world tests bench
+# The top-level packages are pyproject.toml's (one list to keep), with tests and bench beside.
+PACKAGES := $(shell $(PYTHON) -c "import tomllib; print(*sorted({p.split('.')[0] for p in \
+	tomllib.load(open('pyproject.toml', 'rb'))['tool']['setuptools']['packages']}))") tests bench
 COMPILE  := $(BIN)/python -m compileall -q -j 0 $(PACKAGES)
 LATEST ?= .venv-latest
 
